@@ -1,0 +1,35 @@
+"""Shared fixtures: robot models and an isolated ROS environment for tests that start nodes."""
+
+from __future__ import annotations
+
+import os
+
+import pytest
+
+from flexbase_control.model import RobotModel
+
+MODEL_FILES = ["miro_flexbase_3d.xml", "miro_linear_guide.xml"]
+
+
+@pytest.fixture(scope="session", params=MODEL_FILES)
+def robot(request) -> RobotModel:
+    return RobotModel(request.param)
+
+
+@pytest.fixture(scope="session")
+def robot3d() -> RobotModel:
+    return RobotModel("miro_flexbase_3d.xml")
+
+
+@pytest.fixture(scope="session")
+def robot_guide() -> RobotModel:
+    return RobotModel("miro_linear_guide.xml")
+
+
+@pytest.fixture()
+def ros_env(monkeypatch, worker_domain_id=None) -> dict[str, str]:
+    """Environment for ROS processes: localhost discovery and a domain id of this test run's own."""
+    domain = str(20 + os.getpid() % 80)
+    monkeypatch.setenv("ROS_AUTOMATIC_DISCOVERY_RANGE", "LOCALHOST")
+    monkeypatch.setenv("ROS_DOMAIN_ID", domain)
+    return dict(os.environ)

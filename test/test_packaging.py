@@ -1,0 +1,59 @@
+"""The package builds with colcon as an ament_python package, and ros2 run would find its executables."""
+
+from __future__ import annotations
+
+import importlib.metadata
+import os
+import shutil
+import subprocess
+import sys
+from pathlib import Path
+
+import pytest
+
+ROOT = Path(__file__).resolve().parents[1]
+COLCON = Path(sys.executable).with_name("colcon")
+SKIP = {".venv", ".git", "build", "install", "log", "out", ".pytest_cache", ".ruff_cache", ".hypothesis"}
+
+
+def _console_scripts() -> list[str]:
+    dist = importlib.metadata.distribution("flexbase_control")
+    return sorted(ep.name for ep in dist.entry_points if ep.group == "console_scripts")
+
+
+@pytest.fixture(scope="module")
+def colcon_install(tmp_path_factory) -> Path:
+    workspace = tmp_path_factory.mktemp("ws")
+    shutil.copytree(ROOT, workspace / "src" / "flexbase_control",
+                    ignore=lambda d, names: [n for n in names if n in SKIP or n.endswith(".egg-info")])
+    result = subprocess.run([str(COLCON), "build", "--base-paths", "src"], cwd=workspace,
+                            capture_output=True, text=True, timeout=600)
+    assert result.returncode == 0, result.stdout + result.stderr
+    return workspace / "install"
+
+
+def test_colcon_installs_every_executable_and_the_index_marker(colcon_install):
+    prefix = colcon_install / "flexbase_control"
+    marker = prefix / "share" / "ament_index" / "resource_index" / "packages" / "flexbase_control"
+    assert marker.is_file()
+    scripts = _console_scripts()
+    for name in scripts:
+        exe = prefix / "lib" / "flexbase_control" / name
+        assert exe.is_file() and os.access(exe, os.X_OK), f"{exe} missing"
+
+
+def test_share_directory_found_through_the_ament_index(colcon_install):
+    prefix = colcon_install / "flexbase_control"
+    env = dict(os.environ, AMENT_PREFIX_PATH=str(prefix))
+    code = ("from ament_index_python.packages import get_package_share_directory as g; "
+            "print(g('flexbase_control'))")
+    out = subprocess.run([sys.executable, "-c", code], env=env, capture_output=True, text=True, check=True)
+    share = Path(out.stdout.strip())
+    assert share == prefix / "share" / "flexbase_control"
+    assert (share / "package.xml").is_file()
+    for model in (ROOT / "flexbase_control" / "models").glob("*.xml"):
+        assert (share / "models" / model.name).is_file()
+    configs = sorted(p.name for p in (ROOT / "config").glob("*.yaml"))
+    assert configs, "the package ships configuration presets"
+    for name in configs:
+        assert (share / "config" / name).is_file()
