@@ -56,7 +56,8 @@ def test_one_dof_spring():
 
 @pytest.mark.parametrize(("config", "message"), [
     ({"type": "linear", "k_n_per_m": -1.0}, "positive definite"),
-    ({"type": "linear", "k_n_per_m": [[1.0, 2.0, 0.0], [2.0, 1.0, 0.0], [0.0, 0.0, 1.0]]}, "positive definite"),
+    ({"type": "linear", "k_n_per_m": [[1.0, 2.0, 0.0], [2.0, 1.0, 0.0], [0.0, 0.0, 1.0]]},
+     "positive definite"),
     ({"type": "linear", "k_n_per_m": [[1.0, 2.0, 0.0], [0.0, 1.0, 0.0], [0.0, 0.0, 1.0]]}, "symmetric"),
     ({"type": "linear", "k_n_per_m": [1.0, 2.0]}, "expected a scalar or 3 values"),
     ({"type": "linear", "k_n_per_m": float("nan")}, "finite"),
