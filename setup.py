@@ -37,6 +37,7 @@ TEST_REQUIRES = [
 ]
 
 CONSOLE_SCRIPTS = [
+    "flexbase-simplified = flexbase_control.simplified:main",
 ]
 
 setup(

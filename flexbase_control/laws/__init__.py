@@ -1,0 +1,37 @@
+"""The four control laws behind one interface, ``law.compute(state) -> tau``, chosen by name."""
+
+from __future__ import annotations
+
+from collections.abc import Mapping
+from typing import Any
+
+from flexbase_control.coordinates import Coordinates
+from flexbase_control.laws.base import ControlState, Law, Task
+from flexbase_control.laws.ci import CartesianImpedance
+from flexbase_control.laws.ivd import InertialVibrationDamping
+from flexbase_control.laws.lvd import LinearVibrationDamper
+from flexbase_control.laws.pa import MomentumBasedApproach
+from flexbase_control.laws.params import LAW_NAMES, LawParameterError, check_law_name, gains_from
+from flexbase_control.model import RobotModel
+from flexbase_control.stiffness import Stiffness
+
+LAWS: dict[str, type[Law]] = {
+    "ci": CartesianImpedance,
+    "ivd": InertialVibrationDamping,
+    "lvd": LinearVibrationDamper,
+    "pa": MomentumBasedApproach,
+}
+assert tuple(LAWS) == LAW_NAMES
+
+
+def make_law(name: str, robot: RobotModel, stiffness: Stiffness, gains: Mapping[str, Any] | None = None,
+             *, q_desired: Any, coords: Coordinates | None = None, task: Task | None = None) -> Law:
+    """The law called ``name`` ('ci' | 'ivd' | 'lvd' | 'pa') with validated gains."""
+    return LAWS[check_law_name(name)](robot, stiffness, gains, q_desired=q_desired, coords=coords, task=task)
+
+
+__all__ = [
+    "LAWS", "LAW_NAMES", "CartesianImpedance", "ControlState", "Coordinates", "InertialVibrationDamping",
+    "Law", "LawParameterError", "LinearVibrationDamper", "MomentumBasedApproach", "Task", "gains_from",
+    "make_law",
+]

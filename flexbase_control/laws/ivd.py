@@ -1,0 +1,35 @@
+"""Inertial vibration damping (IVD), eq. (24): CI plus an arm inertial force against the base velocity."""
+
+from __future__ import annotations
+
+import numpy as np
+
+from flexbase_control.laws.base import ControlState
+from flexbase_control.laws.ci import CartesianImpedance
+
+
+class InertialVibrationDamping(CartesianImpedance):
+    """tau = tau_imp + M_1 M_2^+ D_b b_dot.
+
+    M_1 is the arm block of M and M_2 the base-arm coupling block: the arm accelerates by
+    M_2^+ D_b b_dot, which pushes the base with -M_2 M_2^+ D_b b_dot = -D_b b_dot (a damper),
+    as long as the bandwidths of base and arm stay apart (paper, Section IV-B).
+    """
+
+    name = "ivd"
+    uses_base_state = True
+    needs_transform = False
+
+    def configure(self) -> None:
+        """D_x as CI, plus D_b."""
+        super().configure()
+        self.D_b = self.gains["ivd.d_b_ns_per_m"]
+
+    def compute(self, state: ControlState) -> np.ndarray:
+        """Joint torques of (24)."""
+        self._update(state)
+        nb = self.robot.nb
+        M = self.coords.M
+        M1, M2 = M[nb:, nb:], M[:nb, nb:]
+        M2_pinv = M2.T @ np.linalg.inv(M2 @ M2.T)
+        return self.impedance_torque(state) + M1 @ (M2_pinv @ (self.D_b * state.db))

@@ -1,0 +1,41 @@
+"""The linear vibration damper (LVD), eqs. (25a-c): feedback-linearised CoM with base-state feedback."""
+
+from __future__ import annotations
+
+import numpy as np
+
+from flexbase_control.laws.base import ControlState, Law
+
+
+class LinearVibrationDamper(Law):
+    """f = Gamma_r xi + Lambda_r f_r / m_r,  f_r = -K_r (r - r_c) - D_r r_dot + K_b (b - b_d),
+    u = Gamma_v col(p, r_dot, 0) - Z grad U - D_v v, applied through the torque map (17).
+
+    It needs the full base state and the rest point b_d, and its stability argument is
+    linear (a linear spring), paper Section IV-C.
+    """
+
+    name = "lvd"
+
+    def configure(self) -> None:
+        """K_r, D_r, K_b, D_v from the gains."""
+        g, nb, k = self.gains, self.robot.nb, self.robot.n - self.robot.nb
+        self.K_r = g["lvd.kr_n_per_m"] * np.eye(nb)
+        self.D_r = g["lvd.dr_ns_per_m"] * np.eye(nb)
+        self.K_b = g["lvd.kb_n_per_m"] * np.eye(nb)
+        self.D_v = g["lvd.dn_nms_per_rad"] * np.eye(k)
+        self._xi_u = np.zeros(self.robot.nv)
+
+    def compute(self, state: ControlState) -> np.ndarray:
+        """Joint torques of (25) via (17)."""
+        self._update(state)
+        c, nb = self.coords, self.robot.nb
+        xi = c.xi
+        r_dot, v = xi[nb:2 * nb], xi[2 * nb:]
+        f_r = -self.K_r @ (c.r - self.task.r_desired) - self.D_r @ r_dot + self.K_b @ (state.b - self.b_rest)
+        f = c.Gamma_r @ xi + c.Lambda_r @ f_r / self.robot.m_r
+        e, J_x = self.task.error_and_jacobian(c, state.q_m)
+        xi_u = self._xi_u
+        xi_u[: 2 * nb] = xi[: 2 * nb]
+        u = c.Gamma_v @ xi_u - c.Z @ (J_x.T @ (self.K_x @ e)) - self.D_v @ v
+        return c.torque(c.force(state.b, self.stiffness), f, u)

@@ -1,0 +1,52 @@
+"""The paper's momentum-based approach (PA), eqs. (13), (14), (16), (17)."""
+
+from __future__ import annotations
+
+import numpy as np
+
+from flexbase_control.laws.base import ControlState, Law
+
+
+class MomentumBasedApproach(Law):
+    """The arm CoM tracks r_d = -K_p p + r_c (13), so that V_s of (11) decreases as -m_r/m F^T K_p F.
+
+    f = Gamma_r col(p, r_dot_d, v) + Lambda_r r_ddot_d - K_r r~ - D_r r~_dot   (14),
+    u = Gamma_v col(p, r_dot, 0) - Z grad U - D_v v                            (16),
+    with r_dot_d = -K_p p_dot and r_ddot_d = -K_p p_ddot taken from the momentum estimate
+    (p_dot = F(b), p_ddot = -Hess psi(b) b_dot for the model), and torques from (17).
+    No feedback linearisation of the CoM and no linear spring are needed.
+    """
+
+    name = "pa"
+
+    def configure(self) -> None:
+        """K_r, D_r, D_v, K_p from the gains."""
+        g, nb, k = self.gains, self.robot.nb, self.robot.n - self.robot.nb
+        self.K_r = g["pa.kr_n_per_m"] * np.eye(nb)
+        self.D_r = g["pa.dr_ns_per_m"] * np.eye(nb)
+        self.D_v = g["pa.dn_nms_per_rad"] * np.eye(k)
+        self.K_p = g["pa.kp_s_per_kg"] * np.eye(nb)
+        self._xi_f = np.zeros(self.robot.nv)
+        self._xi_u = np.zeros(self.robot.nv)
+
+    def reference(self, state: ControlState) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """(r_d, r_dot_d, r_ddot_d) of (13) and its derivatives, from the momentum estimate."""
+        return (self.task.r_desired - self.K_p @ state.p, -self.K_p @ state.dp, -self.K_p @ state.ddp)
+
+    def compute(self, state: ControlState) -> np.ndarray:
+        """Joint torques of (14), (16) via (17)."""
+        self._update(state)
+        c, nb = self.coords, self.robot.nb
+        xi = c.xi
+        r_dot = xi[nb:2 * nb]
+        r_d, r_dot_d, r_ddot_d = self.reference(state)
+        xi_f = self._xi_f
+        xi_f[:] = xi
+        xi_f[nb:2 * nb] = r_dot_d
+        f = (c.Gamma_r @ xi_f + c.Lambda_r @ r_ddot_d - self.K_r @ (c.r - r_d)
+             - self.D_r @ (r_dot - r_dot_d))
+        e, J_x = self.task.error_and_jacobian(c, state.q_m)
+        xi_u = self._xi_u
+        xi_u[: 2 * nb] = xi[: 2 * nb]
+        u = c.Gamma_v @ xi_u - c.Z @ (J_x.T @ (self.K_x @ e)) - self.D_v @ xi[2 * nb:]
+        return c.torque(c.force(state.b, self.stiffness), f, u)
