@@ -22,18 +22,21 @@ def share_dir() -> Path | None:
         return None
     try:
         return Path(get_package_share_directory(PACKAGE))
-    except (PackageNotFoundError, ValueError, LookupError):
+    except (PackageNotFoundError, ValueError, LookupError, OSError):  # OSError: no AMENT_PREFIX_PATH
         return None
 
 
 def config_dir() -> Path:
     """Directory of the YAML presets: the source tree, then the ament share, then sys.prefix/share."""
-    candidates = [_HERE.parent / "config"]
+    source_tree = _HERE.parent / "config"
+    if source_tree.is_dir():
+        return source_tree
+    candidates = [source_tree]
     share = share_dir()
     if share is not None:
         candidates.append(share / "config")
     candidates.append(Path(sys.prefix) / "share" / PACKAGE / "config")
-    for candidate in candidates:
+    for candidate in candidates[1:]:
         if candidate.is_dir():
             return candidate
     raise FileNotFoundError(f"no configuration directory of {PACKAGE} found (looked in {candidates})")

@@ -86,7 +86,7 @@ def test_lambda_dot_is_gamma_plus_gamma_transposed(robot):
         coords.update(q, dq)
         Z0, gamma = coords.Z.copy(), coords.Gamma.copy()
 
-        def lam(qq):
+        def lam(qq, Z0=Z0, dq=dq):
             other = Coordinates(robot)
             other.Z = Z0.copy()
             other.update(qq, dq)
