@@ -71,6 +71,7 @@ class Coordinates:
         offset = sum(self.model.inertias[j].mass * data.oMi[j].act(self.model.inertias[j].lever)
                      for j in self._base_joints) / robot.m_b - data.oMf[robot.base_frame_id].translation
         self._base_com_term = (robot.m_b / robot.m_r) * offset
+        self.base_com_term = self._base_com_term
         self.transform_valid = False
 
     # ------------------------------------------------------------------ per-cycle update
@@ -180,3 +181,31 @@ class Coordinates:
         nb = self.nb
         return (self.J_p[:, nb:].T @ (F / self.robot.m) + self.J_rm.T @ f + self.N_rm.T @ u
                 + self.g[nb:])
+
+
+class ArmCom:
+    """r and r_dot (arm CoM relative to the base, along the base axes) from the joint states alone.
+
+    The estimator's known input.  r depends on q_m only, since the base only translates, so it
+    is evaluated with the base at b = 0: r = S^T ((m/m_r) c - o), o a constant of the model.
+    """
+
+    def __init__(self, robot: RobotModel):
+        self.robot = robot
+        self.model = robot.model
+        self.data = robot.create_data()
+        self._q = pin.neutral(self.model)
+        self._v = np.zeros(robot.nv)
+        self._ratio = robot.m / robot.m_r
+        reference = Coordinates(robot)
+        reference.update(self._q, self._v, with_transform=False)
+        self._offset = self._ratio * reference.base_position + reference.base_com_term
+
+    def __call__(self, q_m: np.ndarray, dq_m: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """(r, r_dot) for the arm at q_m moving with dq_m."""
+        nb = self.robot.nb
+        self._q[nb:] = q_m
+        self._v[nb:] = dq_m
+        pin.centerOfMass(self.model, self.data, self._q, self._v)
+        S = self.robot.base_axes
+        return S.T @ (self._ratio * self.data.com[0] - self._offset), S.T @ (self._ratio * self.data.vcom[0])

@@ -216,3 +216,16 @@ def test_schur_complement_cancels_in_the_null_space_projector(robot):
         Z = coords.Z
         expected = np.linalg.solve(Z @ M_m @ Z.T, Z @ M_m)
         np.testing.assert_allclose(coords.N_rm, expected, atol=1e-9)
+
+
+def test_arm_com_from_joint_states_matches_the_transformation(robot):
+    from flexbase_control.coordinates import ArmCom
+
+    arm_com = ArmCom(robot)
+    coords = Coordinates(robot)
+    for q, dq in _states(robot, count=5):
+        coords.reset_null_space()
+        coords.update(q, dq)
+        r, r_dot = arm_com(q[robot.nb:], dq[robot.nb:])
+        np.testing.assert_allclose(r, coords.r, atol=1e-12)
+        np.testing.assert_allclose(r_dot, coords.xi[robot.nb:2 * robot.nb], atol=1e-12)

@@ -1,0 +1,93 @@
+"""What stands between a law and the motors: finite values, effort limits, an effort-rate limit, staleness.
+
+Every torque the controller publishes leaves through :class:`TorqueGuard`, whatever
+computed it, so the guarantees (finite, within the joint limits, within the rate limit of
+the previous output) hold for every law, every mode and every transport.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+
+class SafetyConfigError(ValueError):
+    """An invalid safety setting; the message names the parameter."""
+
+
+@dataclass(frozen=True)
+class SafetyConfig:
+    """Limits of the safety layer (parameters ``safety.*`` of the controller).
+
+    effort_limit_scale: fraction of the model's torque limits the guard allows (0, 1];
+    max_effort_rate_nm_per_s: the largest change of any joint torque per second;
+    joint_state_timeout_s / base_state_timeout_s: ages after which the inputs count as stale;
+    safe_mode_damping_nms_per_rad: joint damping of the safe mode (gravity compensation + damping).
+    """
+
+    effort_limit_scale: float = 1.0
+    max_effort_rate_nm_per_s: float = 2000.0
+    joint_state_timeout_s: float = 0.005
+    base_state_timeout_s: float = 0.02
+    safe_mode_damping_nms_per_rad: float = 2.0
+
+    def __post_init__(self) -> None:
+        # name: (value, lowest allowed, is the lowest itself allowed, highest allowed)
+        checks = {
+            "safety.effort_limit_scale": (self.effort_limit_scale, 0.0, False, 1.0),
+            "safety.max_effort_rate_nm_per_s": (self.max_effort_rate_nm_per_s, 0.0, False, None),
+            "safety.joint_state_timeout_s": (self.joint_state_timeout_s, 0.0, False, None),
+            "safety.base_state_timeout_s": (self.base_state_timeout_s, 0.0, False, None),
+            "safety.safe_mode_damping_nms_per_rad": (self.safe_mode_damping_nms_per_rad, 0.0, True, None),
+        }
+        for name, (value, low, low_allowed, high) in checks.items():
+            if isinstance(value, bool) or not isinstance(value, int | float) or not np.isfinite(value):
+                raise SafetyConfigError(f"{name}: expected a finite number, got {value!r}")
+            if value < low or (value == low and not low_allowed):
+                raise SafetyConfigError(f"{name}: must be {'>=' if low_allowed else '>'} {low}, got {value}")
+            if high is not None and value > high:
+                raise SafetyConfigError(f"{name}: must be <= {high}, got {value}")
+
+
+class TorqueGuard:
+    """Makes a torque command safe: finite, within +-limits, and within the rate limit of the last one.
+
+    ``apply`` never returns a non-finite value: a non-finite request is replaced by the
+    previous output (held, then rate-limited as usual) and reported through ``rejected``.
+    """
+
+    def __init__(self, effort_limits: np.ndarray, config: SafetyConfig, dt_s: float):
+        if not (np.isfinite(dt_s) and dt_s > 0):
+            raise SafetyConfigError(f"rate_hz: the control period must be positive, got {dt_s} s")
+        self.limits = config.effort_limit_scale * np.asarray(effort_limits, dtype=float)
+        self.config = config
+        self.dt_s = dt_s
+        self.max_step = config.max_effort_rate_nm_per_s * dt_s
+        self.previous = np.zeros_like(self.limits)
+        self._out = np.zeros_like(self.limits)
+        self.rejected = 0
+        self.clamped = 0
+        self.rate_limited = 0
+
+    def reset(self, tau: np.ndarray | None = None) -> None:
+        """Start from ``tau`` (default zero torque, what an idle robot applies)."""
+        self.previous[:] = 0.0 if tau is None else np.clip(tau, -self.limits, self.limits)
+
+    def apply(self, tau: np.ndarray) -> np.ndarray:
+        """The safe torque for this cycle (a new array); the guard remembers it as the previous one."""
+        out = self._out
+        if tau.shape != self.previous.shape or not np.all(np.isfinite(tau)):
+            self.rejected += 1
+            out[:] = self.previous
+        else:
+            np.clip(tau, -self.limits, self.limits, out=out)
+            if not np.array_equal(out, tau):
+                self.clamped += 1
+        step = out - self.previous
+        if np.abs(step).max() > self.max_step:
+            self.rate_limited += 1
+            np.clip(step, -self.max_step, self.max_step, out=step)
+            out[:] = self.previous + step
+        self.previous[:] = out
+        return out.copy()
