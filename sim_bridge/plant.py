@@ -15,6 +15,11 @@ forces are written from that fresh state (held torque, spring, end-effector forc
 the holding force of the rope while held), then ``mj_step2`` (accelerations, constraints,
 ``implicitfast`` integration). The arm torques enter through ``qfrc_applied``; the model's
 motor actuators stay at ``ctrl = 0``.
+
+Guide friction is MuJoCo's: joint ``damping`` (viscous, integrated implicitly) and
+``frictionloss`` (Coulomb / stiction). frictionloss is a soft constraint: under a force below
+it a joint still creeps slowly (about 9 mm/s under 170 N with the default solref 0.02 s), so
+"stuck" means nearly, not exactly, still; a smaller ``solreffriction`` in the MJCF stiffens it.
 """
 
 from __future__ import annotations
@@ -92,8 +97,8 @@ class EEForce:
     def __post_init__(self) -> None:
         for name in ("start_s", "amplitude_n", "omega_rad_s", "phase_ref_s", "phase_rad"):
             object.__setattr__(self, name, _finite_float(getattr(self, name), f"EEForce.{name}"))
-        if isinstance(self.end_s, bool) or not isinstance(self.end_s, int | float) or math.isnan(self.end_s):
-            raise PlantError(f"EEForce.end_s: expected a number or inf, got {self.end_s!r}")
+        end_s = math.inf if self.end_s == math.inf else _finite_float(self.end_s, "EEForce.end_s")
+        object.__setattr__(self, "end_s", end_s)
         if not self.end_s > self.start_s:
             raise PlantError(f"EEForce.end_s: must be after start_s = {self.start_s}, got {self.end_s}")
         direction = _vector(self.direction, 3, "EEForce.direction")
