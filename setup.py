@@ -38,6 +38,8 @@ TEST_REQUIRES = [
 
 CONSOLE_SCRIPTS = [
     "flexbase-simplified = flexbase_control.simplified:main",
+    "flexbase-analyze = flexbase_control.analysis:main",
+    "flexbase-experiment = flexbase_control.experiment:main",
 ]
 
 setup(

@@ -182,6 +182,16 @@ class BagWriter:
             raise BagError(f"path: {exc}") from None
         self._writer = writer
 
+    def set_custom_data(self, values: Mapping[str, str]) -> None:
+        """Add or replace metadata.yaml custom_data entries (string values), also while the bag is open."""
+        for key, value in values.items():
+            if not isinstance(key, str) or not isinstance(value, str):
+                raise BagError(f"custom_data[{key!r}]: keys and values must be strings (JSON-encode "
+                               f"arrays), got {type(value).__name__}")
+            self.custom_data[key] = value
+            if self._writer is not None:
+                self._writer.set_custom_data(key, value)
+
     def close(self) -> None:
         """Finish the MCAP file and write metadata.yaml."""
         writer, self._writer = self._require_open(), None
@@ -274,9 +284,14 @@ class BagWriter:
         self._write(topic, ODOMETRY, t_ns, msg)
 
     def marker_pose(self, t_s: float, position: Any, quaternion_xyzw: Any = (0.0, 0.0, 0.0, 1.0),
-                    frame_id: str = "world") -> None:
-        """One /base_marker/pose message (the camera marker on the base, world frame)."""
+                    frame_id: str = "world", *, log_time_s: float | None = None) -> None:
+        """One /base_marker/pose message (the camera marker on the base, world frame).
+
+        ``t_s`` is the capture time (header stamp); ``log_time_s`` the time it arrived, which
+        a camera's latency makes later (default: t_s).
+        """
         t_ns = _to_ns(t_s)
+        log_ns = t_ns if log_time_s is None else _to_ns(log_time_s, "log_time_s")
         px, py, pz = _vector(position, 3, "position")
         quat = _vector(quaternion_xyzw, 4, "quaternion_xyzw")
         if not abs(np.linalg.norm(quat) - 1.0) < 1e-6:
@@ -284,7 +299,7 @@ class BagWriter:
         qx, qy, qz, qw = quat
         pose = self._pose(position=self._point(x=px, y=py, z=pz),
                           orientation=self._quaternion(x=qx, y=qy, z=qz, w=qw))
-        self._write(TOPIC_MARKER_POSE, POSE_STAMPED, t_ns,
+        self._write(TOPIC_MARKER_POSE, POSE_STAMPED, log_ns,
                     self._pose_stamped(header=self._header_at(t_ns, frame_id), pose=pose))
 
     def write_serialized(self, topic: str, msgtype: str, t_ns: int, rawdata: bytes | memoryview, *,

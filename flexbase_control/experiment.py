@@ -1,0 +1,355 @@
+"""Run the paper's scenarios for several laws and record them as rosbag2 bags: ``flexbase-experiment``.
+
+Two transports run the same law objects (flexbase_control.controller.ControllerCore):
+
+- ``offline``: one process steps the MuJoCo plant at 3 kHz and calls the camera model, the
+  estimator and the controller directly; deterministic and faster than real time;
+- ``ros``: the sim bridge, estimator, controller and recorder nodes as separate processes over DDS.
+
+Each law gets ``DIR/<law>/bag`` with the contract topics (design.md part 2), stamped in
+simulation time; ``DIR/metrics.json`` is then computed from the bags by flexbase_control.analysis.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import math
+import sys
+import time
+from collections.abc import Callable, Sequence
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from flexbase_control.config import ConfigError, node_parameters, section
+from flexbase_control.controller import BaseInput, ControllerCore
+from flexbase_control.coordinates import ArmCom
+from flexbase_control.laws.params import LAW_NAMES
+from flexbase_control.model import RobotModel
+from flexbase_control.paths import resolve_config
+from flexbase_control.stiffness import stiffness_from_config
+
+SCENARIOS = ("release", "disturbance")
+#: a run whose base leaves this envelope (m from the rest point) or whose joints spin faster
+#: than this (rad/s) is stopped and reported as diverged
+DIVERGED_BASE_M = 0.3
+DIVERGED_JOINT_SPEED_RAD_S = 30.0
+
+
+class ExperimentError(RuntimeError):
+    """An experiment that could not be run, with the reason."""
+
+
+@dataclass
+class Scenario:
+    """A scenario's parameters, per node, merged from its preset, its gains file and the user's files."""
+
+    name: str
+    files: list[Path]
+    bridge: dict[str, Any]
+    estimator: dict[str, Any]
+    controller: dict[str, Any]
+    experiment: dict[str, Any]
+
+    @classmethod
+    def load(cls, name: str, extra_files: Sequence[str | Path] = ()) -> Scenario:
+        """The preset ``config/scenario_<name>.yaml``, its gains file, then ``extra_files`` (later wins)."""
+        if name not in SCENARIOS:
+            raise ExperimentError(f"--scenario: unknown scenario {name!r} (known: {', '.join(SCENARIOS)})")
+        try:
+            preset = resolve_config(f"scenario_{name}.yaml")
+            experiment = node_parameters([preset, *extra_files], "experiment")
+            gains = resolve_config(experiment.get("gains", "gains_table1.yaml"))
+            files = [gains, preset, *(resolve_config(f) for f in extra_files)]
+            return cls(name, files, node_parameters(files, "sim_bridge"), node_parameters(files, "estimator"),
+                       node_parameters(files, "controller"), node_parameters(files, "experiment"))
+        except (ConfigError, FileNotFoundError) as exc:
+            raise ExperimentError(str(exc)) from None
+
+    @property
+    def model_file(self) -> str:
+        """The robot model every node uses."""
+        return self.controller.get("model_file", self.bridge.get("model_file"))
+
+    @property
+    def stiffness_config(self) -> dict[str, Any]:
+        """The spring, as its YAML mapping."""
+        return section(self.bridge, "stiffness")
+
+    @property
+    def start_s(self) -> float:
+        """When the excitation starts: the release of the base, or the start of the disturbance."""
+        key = "release.time_s" if self.name == "release" else "disturbance.start_s"
+        return float(self.bridge.get(key, 0.0))
+
+    def duration_s(self, override: float | None) -> float:
+        """The run length: the command line's, else the preset's."""
+        value = override if override is not None else self.experiment.get("duration_s", 10.0)
+        if not (isinstance(value, int | float) and math.isfinite(value) and value > 0):
+            raise ExperimentError(f"--duration: expected a positive number of seconds, got {value!r}")
+        return float(value)
+
+
+@dataclass
+class RunResult:
+    """What one law's run produced."""
+
+    law: str
+    bag: Path
+    diverged: bool
+    simulated_s: float
+    wall_s: float
+    notes: list[str] = field(default_factory=list)
+
+    @property
+    def real_time_factor(self) -> float:
+        """Simulated seconds per wall-clock second."""
+        return self.simulated_s / self.wall_s if self.wall_s > 0 else math.inf
+
+
+def build_plant(scenario: Scenario):
+    """The MuJoCo plant of a scenario, reset to its initial state with its events scheduled."""
+    from sim_bridge.plant import EEForce, Plant
+
+    bridge = scenario.bridge
+    plant = Plant(scenario.model_file, scenario.stiffness_config,
+                  guide_viscous_ns_per_m=bridge.get("guide_viscous_ns_per_m"),
+                  guide_stiction_n=bridge.get("guide_stiction_n"),
+                  control_dt_s=1.0 / float(scenario.controller.get("rate_hz", 3000.0)))
+    q_m = bridge.get("initial.q_m_rad", scenario.controller.get("task.q_desired_rad"))
+    offset = np.asarray(bridge.get("initial.base_offset_m", [0.0] * plant.nb), dtype=float)
+    if offset.shape != (plant.nb,):
+        raise ExperimentError(f"initial.base_offset_m: expected {plant.nb} values, got {offset.tolist()}")
+    if scenario.name == "release":
+        plant.reset(q_m, b=plant.b_rest + offset, hold_base=True)
+        plant.schedule_release(scenario.start_s)
+    else:
+        plant.reset(q_m, b=plant.b_rest + offset)
+        omega = bridge.get("disturbance.omega_rad_s")
+        direction = tuple(bridge.get("disturbance.direction", (0.0, 0.0, 1.0)))
+        amplitude = float(bridge.get("disturbance.amplitude_n", 10.0))
+        if omega is None:
+            force = EEForce.paper_disturbance(plant.total_mass, start_s=scenario.start_s, amplitude_n=amplitude,
+                                              direction=direction)
+        else:
+            force = EEForce(start_s=scenario.start_s, amplitude_n=amplitude, omega_rad_s=float(omega),
+                            direction=direction)
+        plant.add_ee_force(force)
+    return plant
+
+
+def build_estimator(scenario: Scenario, robot: RobotModel, stiffness):
+    """The base-state estimator of a scenario, from the estimator node's parameters."""
+    from flexbase_control.estimation import BaseEstimator, EstimatorConfig
+
+    known = set(EstimatorConfig.__dataclass_fields__)
+    config = EstimatorConfig.from_mapping({k: v for k, v in scenario.estimator.items() if k in known})
+    return BaseEstimator(config, nb=robot.nb, m_b=robot.m_b, m_r=robot.m_r, weight=robot.weight_on_base(),
+                         stiffness=stiffness)
+
+
+def custom_data(scenario: Scenario, law: str, robot: RobotModel, b_rest: np.ndarray, transport: str,
+                state_source: str, diverged: bool, core: ControllerCore | None = None) -> dict[str, str]:
+    """The scenario facts an analysis needs, stored in the bag's metadata (string values, JSON arrays)."""
+    facts = {
+        "law": law, "scenario": scenario.name, "model_file": Path(scenario.model_file).name,
+        "b_rest_m": json.dumps(b_rest.tolist()), "base_axes": json.dumps(robot.base_axes.tolist()),
+        "q_desired_rad": json.dumps(list(map(float, scenario.controller.get("task.q_desired_rad")))),
+        "effort_limits_nm": json.dumps(robot.effort_limits.tolist()), "t_start_s": repr(scenario.start_s),
+        "diverged": "true" if diverged else "false", "stiffness": json.dumps(scenario.stiffness_config),
+        "transport": transport, "state_source": state_source,
+        "guide_viscous_ns_per_m": json.dumps(scenario.bridge.get("guide_viscous_ns_per_m")),
+        "guide_stiction_n": json.dumps(scenario.bridge.get("guide_stiction_n")),
+    }
+    if core is not None:
+        facts["gains"] = json.dumps(core.gains)
+    return facts
+
+
+def run_offline(scenario: Scenario, law: str, out_dir: Path, *, duration_s: float, state_source: str = "estimated",
+                progress: Callable[[str], None] | None = None) -> RunResult:
+    """One law through one scenario in a single process; the bag at ``out_dir/<law>/bag``."""
+    from flexbase_control.bag import (
+        TOPIC_BASE_STATE,
+        TOPIC_BASE_TRUTH,
+        TOPIC_MOMENTUM,
+        BagWriter,
+    )
+    from sim_bridge.camera import CameraConfig, CameraModel
+
+    robot = RobotModel(scenario.model_file)
+    stiffness = stiffness_from_config(scenario.stiffness_config, robot.nb)
+    plant = build_plant(scenario)
+    rate_hz = float(scenario.controller.get("rate_hz", 3000.0))
+    core = ControllerCore(robot, stiffness, {**scenario.controller, "law": law}, rate_hz=rate_hz)
+    estimator = build_estimator(scenario, robot, stiffness) if state_source == "estimated" else None
+    camera = CameraModel(CameraConfig.from_mapping(section(scenario.bridge, "camera")))
+    arm_com = ArmCom(robot)
+    S = robot.base_axes
+    b_rest = plant.b_rest
+    names = list(robot.arm_joint_names)
+    steps = round(duration_s * rate_hz)
+    truth_every = max(1, round(rate_hz / 1000.0))
+    bag_path = out_dir / law / "bag"
+    bag_path.parent.mkdir(parents=True, exist_ok=True)
+    if bag_path.exists():
+        raise ExperimentError(f"{bag_path} exists: choose a new --out directory")
+    diverged = False
+    notes: list[str] = []
+    base: BaseInput | None = None
+    base_stamp = -math.inf
+    wall0 = time.perf_counter()
+    with BagWriter(bag_path) as bag:
+        for k in range(steps):
+            t = plant.time_s
+            q_m, dq_m = plant.q_m, plant.dq_m
+            b_true, db_true = plant.b, plant.db
+            if estimator is not None:
+                r, r_dot = arm_com(q_m, dq_m)
+                estimator.set_arm_com(t, r, r_dot)
+            for meas in camera.observe(t, plant.marker_position()):
+                bag.marker_pose(meas.stamp_s, meas.position, log_time_s=t)
+                if estimator is None:
+                    continue
+                estimator.add_measurement(meas.stamp_s, S.T @ (meas.position - plant.marker_origin), now_s=t)
+                est = estimator.estimate(t)
+                base = BaseInput(est.b, est.b_dot, est.p, est.p_dot, est.p_ddot, est.health)
+                base_stamp = t
+                bag.odometry(TOPIC_BASE_STATE, t, S @ est.b, S @ est.b_dot,
+                             pose_covariance=_pose_cov(S, est.cov_b), twist_covariance=_pose_cov(S, est.cov_b_dot))
+                bag.odometry(TOPIC_MOMENTUM, t, S @ est.p, S @ est.p_dot, angular=S @ est.p_ddot,
+                             pose_covariance=_pose_cov(S, est.cov_p), twist_covariance=_pose_cov(S, est.cov_p_dot),
+                             child_frame_id="momentum")
+            if estimator is None:
+                p = plant.momentum()
+                base = BaseInput(b_true, db_true, p, robot.weight_on_base() - stiffness.gradient(b_true),
+                                 -stiffness.hessian(b_true) @ db_true)
+                base_stamp = t
+                if k % truth_every == 0:
+                    bag.odometry(TOPIC_BASE_STATE, t, S @ b_true, S @ db_true)
+                    bag.odometry(TOPIC_MOMENTUM, t, S @ p, S @ base.dp, angular=S @ base.ddp,
+                                 child_frame_id="momentum")
+            tau = core.step(t, q_m, dq_m, base, joint_age_s=0.0, base_age_s=t - base_stamp)
+            plant.set_torque(tau)
+            bag.joint_state(t, names, q_m, dq_m, plant.applied_torque)
+            bag.effort_command(t, tau)
+            if k % truth_every == 0:
+                bag.odometry(TOPIC_BASE_TRUTH, t, S @ b_true, S @ db_true)
+            plant.step()
+            if (not np.all(np.isfinite(plant.dq_m)) or np.abs(plant.b - b_rest).max() > DIVERGED_BASE_M
+                    or np.abs(plant.dq_m).max() > DIVERGED_JOINT_SPEED_RAD_S):
+                diverged = True
+                notes.append(f"stopped at t = {plant.time_s:.3f} s: the run left the sane envelope "
+                             f"(|b - b_d| <= {DIVERGED_BASE_M} m, |q_dot| <= {DIVERGED_JOINT_SPEED_RAD_S} rad/s)")
+                break
+            if progress is not None and k and k % int(rate_hz) == 0:
+                progress(f"  {law}: {plant.time_s:5.1f} / {duration_s:.1f} s simulated")
+        bag.set_custom_data(custom_data(scenario, law, robot, b_rest, "offline", state_source, diverged, core))
+    wall = time.perf_counter() - wall0
+    return RunResult(law, bag_path, diverged, plant.time_s, wall, notes)
+
+
+def _pose_cov(S: np.ndarray, cov: np.ndarray) -> np.ndarray:
+    """A 6x6 pose/twist covariance with the nb x nb base block placed along the axes S."""
+    out = np.zeros((6, 6))
+    out[:3, :3] = S @ cov @ S.T
+    return out
+
+
+def parse_laws(text: str) -> list[str]:
+    """'pa,lvd' -> ['pa', 'lvd'], refusing unknown names and duplicates."""
+    laws = [name.strip().lower() for name in text.split(",") if name.strip()]
+    unknown = [name for name in laws if name not in LAW_NAMES]
+    if not laws or unknown:
+        raise argparse.ArgumentTypeError(f"unknown law(s) {unknown} (known: {', '.join(LAW_NAMES)})")
+    if len(set(laws)) != len(laws):
+        raise argparse.ArgumentTypeError(f"a law is listed twice: {laws}")
+    return laws
+
+
+def _positive_float(text: str) -> float:
+    try:
+        value = float(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"not a number: {text!r}") from None
+    if not (math.isfinite(value) and value > 0):
+        raise argparse.ArgumentTypeError(f"must be a positive number, got {text}")
+    return value
+
+
+def build_parser() -> argparse.ArgumentParser:
+    """The command line of flexbase-experiment."""
+    parser = argparse.ArgumentParser(
+        prog="flexbase-experiment",
+        description="Run a scenario of the paper for several control laws; write DIR/<law>/bag and DIR/metrics.json.")
+    parser.add_argument("--scenario", choices=SCENARIOS, required=True)
+    parser.add_argument("--laws", type=parse_laws, default=list(LAW_NAMES), help="comma-separated, e.g. pa,lvd,ivd,ci")
+    parser.add_argument("--transport", choices=("offline", "ros"), default="offline")
+    parser.add_argument("--duration", type=_positive_float, default=None, metavar="S",
+                        help="simulated seconds (default: the scenario preset's)")
+    parser.add_argument("--out", type=Path, required=True, metavar="DIR")
+    parser.add_argument("--config", action="append", default=[], metavar="YAML",
+                        help="extra ROS parameter files, applied after the preset (repeatable)")
+    parser.add_argument("--state", choices=("truth", "estimated"), default="estimated",
+                        help="base and momentum state from the estimator (default) or the simulator's truth")
+    parser.add_argument("--no-report", action="store_true", help="skip the figures in DIR/report")
+    return parser
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    """Entry point of ``flexbase-experiment``."""
+    parser = build_parser()
+    args = parser.parse_args(argv)
+    try:
+        scenario = Scenario.load(args.scenario, args.config)
+        duration = scenario.duration_s(args.duration)
+    except ExperimentError as exc:
+        parser.error(str(exc))
+    out: Path = args.out
+    try:
+        out.mkdir(parents=True, exist_ok=True)
+    except OSError as exc:
+        parser.error(f"--out: cannot create {out}: {exc.strerror}")
+    results: list[RunResult] = []
+    for law in args.laws:
+        print(f"[{law}] {args.scenario} scenario, {duration:.1f} s, {args.transport} transport, "
+              f"{args.state} state ...", flush=True)
+        try:
+            if args.transport == "offline":
+                result = run_offline(scenario, law, out, duration_s=duration, state_source=args.state)
+            else:
+                from flexbase_control.ros_experiment import run_ros
+
+                result = run_ros(scenario, law, out, duration_s=duration, state_source=args.state)
+        except ExperimentError as exc:
+            print(f"flexbase-experiment: error: {exc}", file=sys.stderr)
+            return 1
+        results.append(result)
+        status = "DIVERGED" if result.diverged else "done"
+        print(f"[{law}] {status}: {result.simulated_s:.2f} s simulated in {result.wall_s:.1f} s "
+              f"(real-time factor {result.real_time_factor:.2f}) -> {result.bag}", flush=True)
+        for note in result.notes:
+            print(f"[{law}] {note}", flush=True)
+    from flexbase_control.analysis import compute_metrics, write_metrics_json
+
+    metrics = {result.law: compute_metrics(result.bag) for result in results}
+    write_metrics_json(metrics, out / "metrics.json")
+    print(f"metrics: {out / 'metrics.json'}")
+    for law, m in metrics.items():
+        settle = m.get("base_settling_time_s")
+        print(f"  {law:4s} settling {settle if settle is None else round(settle, 3)} s, peak deflection "
+              f"{m.get('base_peak_deflection_m', float('nan')):.4f} m, max effort ratio "
+              f"{m.get('max_effort_ratio', float('nan')):.2f}")
+    if not args.no_report:
+        from flexbase_control.report import write_report
+
+        for path in write_report(out, [r.bag for r in results], scenario=args.scenario):
+            print(f"figure: {path}")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
