@@ -1,0 +1,139 @@
+"""Checks of every input a node receives, without ROS: a message is used, reordered, or refused with a fault.
+
+A fault is a short name (``wrong_length``, ``non_finite``, ``missing_joints`` ...) that the
+nodes count per topic on /diagnostics and log, throttled, with the topic's name; the message
+itself is then dropped, so a bad message never reaches a law or a filter.
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Sequence
+
+import numpy as np
+
+#: joint positions beyond this (rad) or speeds beyond this (rad/s) are not a robot's
+HUGE_POSITION_RAD = 100.0
+HUGE_VELOCITY_RAD_S = 100.0
+HUGE_EFFORT_NM = 1.0e5
+#: base or marker positions beyond this (m) and speeds beyond this (m/s) are not a base's
+HUGE_DISTANCE_M = 100.0
+HUGE_SPEED_M_S = 100.0
+
+
+class InputFault(ValueError):
+    """A refused input; ``kind`` names the fault, the message says what was wrong."""
+
+    def __init__(self, kind: str, detail: str):
+        super().__init__(f"{kind}: {detail}")
+        self.kind = kind
+        self.detail = detail
+
+
+class JointStateReader:
+    """Maps /joint_states onto the configured joint order (by name), or raises InputFault.
+
+    A message with the same joints in another order is reordered; one with joints missing
+    or extra, with arrays of the wrong length, empty, non-finite or huge is refused.
+    """
+
+    def __init__(self, joint_names: Sequence[str]):
+        self.joint_names = list(joint_names)
+        self._index = {name: i for i, name in enumerate(self.joint_names)}
+        self._order: np.ndarray | None = None
+        self._last_names: list[str] | None = None
+        self.n = len(self.joint_names)
+
+    def read(self, names: Sequence[str], position: Sequence[float],
+             velocity: Sequence[float]) -> tuple[np.ndarray, np.ndarray]:
+        """(q, dq) in the configured order, new arrays."""
+        names = list(names)
+        if not names and len(position) == 0:
+            raise InputFault("empty", "no joints in the message")
+        if len(names) != len(position) or len(velocity) != len(position):
+            raise InputFault("wrong_length", f"{len(names)} names, {len(position)} positions, "
+                             f"{len(velocity)} velocities")
+        order = self._order if names == self._last_names else self._map(names)
+        q = np.asarray(position, dtype=float)[order]
+        dq = np.asarray(velocity, dtype=float)[order]
+        if not (np.all(np.isfinite(q)) and np.all(np.isfinite(dq))):
+            raise InputFault("non_finite", "NaN or Inf in position or velocity")
+        if np.abs(q).max() > HUGE_POSITION_RAD or np.abs(dq).max() > HUGE_VELOCITY_RAD_S:
+            raise InputFault("huge_values", f"|q| up to {np.abs(q).max():.3g} rad, |dq| up to "
+                             f"{np.abs(dq).max():.3g} rad/s")
+        return q, dq
+
+    def _map(self, names: list[str]) -> np.ndarray:
+        if len(set(names)) != len(names):
+            raise InputFault("duplicate_joints", f"a joint is named twice: {names}")
+        missing = [name for name in self.joint_names if name not in names]
+        extra = [name for name in names if name not in self._index]
+        if missing:
+            raise InputFault("missing_joints", f"missing {missing}" + (f", unknown {extra}" if extra else ""))
+        if extra:
+            raise InputFault("extra_joints", f"unknown joints {extra}")
+        position_of = {name: i for i, name in enumerate(names)}
+        order = np.array([position_of[name] for name in self.joint_names])
+        self._order, self._last_names = order, names
+        return order
+
+
+class StampGuard:
+    """Refuses stamps from the future, stamps going backwards and repeated stamps, per topic.
+
+    ``max_future_s`` allows for clock offsets between machines; a clock that jumps backwards
+    by more than ``reset_after_backwards_s`` (a restarted simulation) resets the guard
+    instead of locking the topic out forever.
+    """
+
+    def __init__(self, max_future_s: float = 0.005, reset_after_backwards_s: float = 1.0):
+        self.max_future_s = max_future_s
+        self.reset_after_backwards_s = reset_after_backwards_s
+        self.last_s: float | None = None
+        self.resets = 0
+
+    def check(self, stamp_s: float, now_s: float) -> None:
+        """Accept ``stamp_s`` (remembering it) or raise InputFault."""
+        if not math.isfinite(stamp_s):
+            raise InputFault("bad_stamp", f"stamp {stamp_s}")
+        if stamp_s > now_s + self.max_future_s:
+            raise InputFault("future_stamp", f"stamp {stamp_s:.6f} s is {stamp_s - now_s:.6f} s ahead of now")
+        last = self.last_s
+        if last is not None:
+            if stamp_s == last:
+                raise InputFault("duplicate", f"stamp {stamp_s:.6f} s seen already")
+            if stamp_s < last:
+                if last - stamp_s > self.reset_after_backwards_s and now_s < last:
+                    self.resets += 1  # the clock itself went back (simulation restarted)
+                else:
+                    raise InputFault("stamp_backwards", f"stamp {stamp_s:.6f} s before the last {last:.6f} s")
+        self.last_s = stamp_s
+
+    def reset(self) -> None:
+        """Forget the last stamp."""
+        self.last_s = None
+
+
+def check_frame(frame_id: str, expected: str) -> None:
+    """Refuse a message in another frame than ``expected`` (empty ``expected`` accepts any)."""
+    if expected and frame_id != expected:
+        raise InputFault("wrong_frame", f"frame_id {frame_id!r}, expected {expected!r}")
+
+
+def check_vector(values: Sequence[float], limit: float, what: str) -> np.ndarray:
+    """A finite vector no larger than ``limit`` in any component, as an array."""
+    arr = np.asarray(values, dtype=float)
+    if not np.all(np.isfinite(arr)):
+        raise InputFault("non_finite", f"NaN or Inf in {what}")
+    if arr.size and np.abs(arr).max() > limit:
+        raise InputFault("huge_values", f"{what} up to {np.abs(arr).max():.3g}")
+    return arr
+
+
+def check_effort_command(data: Sequence[float], n: int) -> np.ndarray:
+    """A joint torque command of n finite values, or InputFault."""
+    if len(data) == 0:
+        raise InputFault("empty", "no torques in the command")
+    if len(data) != n:
+        raise InputFault("wrong_length", f"{len(data)} torques for {n} joints")
+    return check_vector(data, HUGE_EFFORT_NM, "the torques")

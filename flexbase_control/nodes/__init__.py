@@ -1,0 +1,1 @@
+"""rclpy adapters: each node converts messages to arrays, calls the core, and publishes."""

@@ -1,0 +1,206 @@
+"""What every flexbase_control node shares: QoS, the main() wrapper, parameters, diagnostics, fault logs.
+
+Kept thin on purpose: the nodes convert messages to arrays and back and call the core.
+"""
+
+from __future__ import annotations
+
+import math
+import sys
+import time
+from collections.abc import Callable, Mapping, Sequence
+from dataclasses import dataclass
+from typing import Any
+
+import numpy as np
+import rclpy
+from builtin_interfaces.msg import Time as TimeMsg
+from diagnostic_msgs.msg import DiagnosticArray, DiagnosticStatus, KeyValue
+from rcl_interfaces.msg import ParameterDescriptor
+from rclpy.executors import ExternalShutdownException
+from rclpy.node import Node
+from rclpy.qos import DurabilityPolicy, HistoryPolicy, QoSProfile, ReliabilityPolicy
+
+#: high-rate topics: the latest sample is all that matters (design.md part 2)
+QOS_HIGH_RATE = QoSProfile(depth=1, history=HistoryPolicy.KEEP_LAST, reliability=ReliabilityPolicy.BEST_EFFORT,
+                           durability=DurabilityPolicy.VOLATILE)
+#: configuration and diagnostics: nothing may be lost
+QOS_RELIABLE = QoSProfile(depth=10, history=HistoryPolicy.KEEP_LAST, reliability=ReliabilityPolicy.RELIABLE,
+                          durability=DurabilityPolicy.VOLATILE)
+TOPIC_DIAGNOSTICS = "/diagnostics"
+TOPIC_CLOCK = "/clock"
+
+OK, WARN, ERROR = DiagnosticStatus.OK, DiagnosticStatus.WARN, DiagnosticStatus.ERROR
+
+
+class NodeStartError(RuntimeError):
+    """A node that cannot start (bad parameter, missing file); the message names the cause."""
+
+
+def stamp_to_s(stamp: TimeMsg) -> float:
+    """A header stamp in seconds."""
+    return stamp.sec + 1e-9 * stamp.nanosec
+
+
+def s_to_stamp(t_s: float) -> TimeMsg:
+    """Seconds as a header stamp (t_s >= 0)."""
+    sec = math.floor(t_s)
+    nanosec = round((t_s - sec) * 1e9)
+    if nanosec >= 1_000_000_000:
+        sec, nanosec = sec + 1, nanosec - 1_000_000_000
+    return TimeMsg(sec=int(sec), nanosec=int(nanosec))
+
+
+def now_s(node: Node) -> float:
+    """The node's clock (simulation time when use_sim_time is set) in seconds."""
+    return node.get_clock().now().nanoseconds * 1e-9
+
+
+@dataclass(frozen=True)
+class ParamSpec:
+    """One declared parameter: dotted name, default (its type is the parameter's type) and meaning."""
+
+    name: str
+    default: Any
+    description: str
+    read_only: bool = False
+
+
+def declare(node: Node, specs: Sequence[ParamSpec]) -> dict[str, Any]:
+    """Declare the parameters and return their values (from the parameter file where given).
+
+    Parameters the file sets for this node that no spec declares are logged once as ignored,
+    so a typo does not pass silently.
+    """
+    values = {}
+    for spec in specs:
+        descriptor = ParameterDescriptor(description=spec.description, read_only=spec.read_only)
+        try:
+            param = node.declare_parameter(spec.name, spec.default, descriptor)
+        except Exception as exc:  # wrong type in the file: rclpy raises InvalidParameterTypeException
+            raise NodeStartError(f"{spec.name}: {exc}") from None
+        values[spec.name] = param.value
+    declared = {spec.name for spec in specs} | {"use_sim_time"}
+    overrides = set(getattr(node, "_parameter_overrides", {}))
+    ignored = sorted(overrides - declared)
+    if ignored:
+        node.get_logger().info(f"parameters not used by this node (ignored): {', '.join(ignored)}")
+    return values
+
+
+def status(name: str, level: int, message: str, values: Mapping[str, Any], hardware_id: str = "") -> DiagnosticStatus:
+    """A DiagnosticStatus with its values as strings."""
+    level_byte = bytes([level]) if isinstance(level, int) else level
+    return DiagnosticStatus(level=level_byte, name=name, message=message, hardware_id=hardware_id,
+                            values=[KeyValue(key=str(k), value=_fmt(v)) for k, v in values.items()])
+
+
+def _fmt(value: Any) -> str:
+    if isinstance(value, float):
+        return f"{value:.6g}"
+    return str(value)
+
+
+def diagnostic_array(node: Node, statuses: Sequence[DiagnosticStatus]) -> DiagnosticArray:
+    """A DiagnosticArray stamped with the node's clock."""
+    msg = DiagnosticArray(status=list(statuses))
+    msg.header.stamp = node.get_clock().now().to_msg()
+    return msg
+
+
+class FaultLog:
+    """Counts refused inputs per (topic, fault) and logs each kind at most once per ``throttle_s``."""
+
+    def __init__(self, node: Node, throttle_s: float = 2.0):
+        self.node = node
+        self.throttle_s = throttle_s
+        self.counts: dict[tuple[str, str], int] = {}
+        self._last_logged: dict[tuple[str, str], float] = {}
+
+    def report(self, topic: str, kind: str, detail: str) -> None:
+        """Count one fault, and log it unless the same kind was logged less than throttle_s ago."""
+        key = (topic, kind)
+        self.counts[key] = self.counts.get(key, 0) + 1
+        now = time.monotonic()
+        if now - self._last_logged.get(key, -math.inf) >= self.throttle_s:
+            self._last_logged[key] = now
+            self.node.get_logger().warning(f"{topic}: refused input ({kind}): {detail} "
+                                           f"[{self.counts[key]} so far]")
+
+    def total(self) -> int:
+        """All faults counted."""
+        return sum(self.counts.values())
+
+    def as_values(self) -> dict[str, int]:
+        """{'<topic> <fault>': count} for /diagnostics."""
+        return {f"fault {topic} {kind}": count for (topic, kind), count in sorted(self.counts.items())}
+
+
+class RateStats:
+    """Cycle periods and compute times of a loop: achieved rate, percentiles, deadline misses."""
+
+    def __init__(self, period_s: float, window: int = 4096):
+        self.period_s = period_s
+        self.window = window
+        self.compute_us = np.zeros(window)
+        self.period_us = np.zeros(window)
+        self.count = 0
+        self.misses = 0
+        self.total_cycles = 0
+        self._last_start: float | None = None
+        self._window_start: float | None = None
+        self._window_cycles = 0
+
+    def record(self, start_s: float, compute_s: float, missed: bool) -> None:
+        """One cycle that started at start_s (monotonic) and computed for compute_s."""
+        i = self.count % self.window
+        self.compute_us[i] = compute_s * 1e6
+        self.period_us[i] = 0.0 if self._last_start is None else (start_s - self._last_start) * 1e6
+        self._last_start = start_s
+        if self._window_start is None:
+            self._window_start = start_s
+        self.count += 1
+        self.total_cycles += 1
+        self._window_cycles += 1
+        self.misses += int(missed)
+
+    def summary(self, now_s: float) -> dict[str, float]:
+        """Rate since the last summary and compute-time/jitter percentiles over the window; resets the rate."""
+        filled = min(self.count, self.window)
+        compute = self.compute_us[:filled]
+        periods = self.period_us[:filled][self.period_us[:filled] > 0]
+        elapsed = now_s - self._window_start if self._window_start is not None else 0.0
+        rate = self._window_cycles / elapsed if elapsed > 0 else 0.0
+        self._window_start, self._window_cycles = now_s, 0
+        out = {"rate_hz": rate, "cycles": float(self.total_cycles), "deadline_misses": float(self.misses)}
+        if compute.size:
+            out.update(compute_p50_us=float(np.percentile(compute, 50)),
+                       compute_p99_us=float(np.percentile(compute, 99)), compute_max_us=float(compute.max()))
+        if periods.size:
+            jitter = np.abs(periods - self.period_s * 1e6)
+            out.update(period_jitter_p99_us=float(np.percentile(jitter, 99)))
+        return out
+
+
+def run_node(factory: Callable[[], Node], args: Sequence[str] | None = None,
+             spin: Callable[[Node], None] | None = None) -> int:
+    """main() of a node: init, build, spin until SIGINT/SIGTERM, clean up; exit code 2 if it cannot start."""
+    rclpy.init(args=list(args) if args is not None else sys.argv)
+    node: Node | None = None
+    code = 0
+    try:
+        node = factory()
+        (spin or rclpy.spin)(node)
+    except NodeStartError as exc:
+        print(f"[FATAL] cannot start: {exc}", file=sys.stderr, flush=True)
+        code = 2
+    except (KeyboardInterrupt, ExternalShutdownException):
+        pass
+    finally:
+        if node is not None:
+            close = getattr(node, "close", None)
+            if close is not None:
+                close()
+            node.destroy_node()
+        rclpy.try_shutdown()
+    return code

@@ -1,0 +1,87 @@
+"""Helpers for tests that run ROS 2 nodes as processes over DDS, isolated on localhost and their own domain."""
+
+from __future__ import annotations
+
+import contextlib
+import os
+import signal
+import subprocess
+import sys
+import time
+from collections.abc import Callable, Iterator, Sequence
+from pathlib import Path
+
+import rclpy
+from rclpy.executors import SingleThreadedExecutor
+
+BIN = Path(sys.executable).parent
+_next_domain = [0]
+
+
+def fresh_domain_id() -> int:
+    """A ROS_DOMAIN_ID of this test process's own (0..101 are valid with the default port base)."""
+    _next_domain[0] += 1
+    return 1 + (os.getpid() * 7 + _next_domain[0]) % 100
+
+
+def ros_env(domain_id: int, **extra: str) -> dict[str, str]:
+    """Environment of a node process: localhost-only discovery, the given domain."""
+    env = dict(os.environ)
+    env.update(ROS_AUTOMATIC_DISCOVERY_RANGE="LOCALHOST", ROS_DOMAIN_ID=str(domain_id), PYTHONUNBUFFERED="1")
+    env.pop("ROS_STATIC_PEERS", None)
+    env.update(extra)
+    return env
+
+
+@contextlib.contextmanager
+def node_process(executable: str, args: Sequence[str], domain_id: int, log_path: Path,
+                 **env: str) -> Iterator[subprocess.Popen]:
+    """Run ``executable`` (a console script of this package) with args; SIGINT and wait on exit."""
+    log = open(log_path, "w")
+    proc = subprocess.Popen([str(BIN / executable), *args], env=ros_env(domain_id, **env), stdout=log,
+                            stderr=subprocess.STDOUT, start_new_session=True)
+    try:
+        yield proc
+    finally:
+        stop(proc)
+        log.close()
+
+
+def stop(proc: subprocess.Popen, sig: int = signal.SIGINT, timeout_s: float = 10.0) -> int | None:
+    """Send ``sig`` and wait; SIGKILL if it does not end in time. The exit code."""
+    if proc.poll() is None:
+        with contextlib.suppress(ProcessLookupError):
+            proc.send_signal(sig)
+        try:
+            proc.wait(timeout_s)
+        except subprocess.TimeoutExpired:
+            proc.kill()
+            proc.wait(5)
+    return proc.returncode
+
+
+@contextlib.contextmanager
+def test_context(domain_id: int) -> Iterator[rclpy.context.Context]:
+    """An rclpy context of the test process itself on ``domain_id`` (localhost discovery)."""
+    os.environ["ROS_AUTOMATIC_DISCOVERY_RANGE"] = "LOCALHOST"
+    context = rclpy.context.Context()
+    rclpy.init(context=context, domain_id=domain_id, signal_handler_options=rclpy.signals.SignalHandlerOptions.NO)
+    try:
+        yield context
+    finally:
+        rclpy.try_shutdown(context=context)
+
+
+def spin_until(node, condition: Callable[[], bool], timeout_s: float, executor=None) -> bool:
+    """Spin ``node`` until condition() holds or timeout_s passes; whether it held."""
+    executor = executor or SingleThreadedExecutor(context=node.context)
+    executor.add_node(node)
+    deadline = time.monotonic() + timeout_s
+    try:
+        while time.monotonic() < deadline:
+            if condition():
+                return True
+            executor.spin_once(timeout_sec=0.01)
+        return condition()
+    finally:
+        executor.remove_node(node)
