@@ -40,6 +40,7 @@ CONSOLE_SCRIPTS = [
     "flexbase-simplified = flexbase_control.simplified:main",
     "flexbase-analyze = flexbase_control.analysis:main",
     "flexbase-experiment = flexbase_control.experiment:main",
+    "controller = flexbase_control.nodes.controller:main",
 ]
 
 setup(

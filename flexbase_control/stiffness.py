@@ -67,7 +67,8 @@ class Stiffness(ABC):
         guess = np.linalg.solve(self.hessian(np.zeros(self.nb)), weight)
         sol = root(lambda b: self.gradient(b) - weight, guess, jac=self.hessian, tol=1e-14)
         b_d = sol.x
-        if (not sol.success or not np.all(np.isfinite(b_d))
+        # judged by the residual: scipy may report "no progress" once it is already at round-off
+        if (not np.all(np.isfinite(b_d))
                 or np.abs(self.gradient(b_d) - weight).max() > 1e-9 * max(1.0, np.abs(weight).max())):
             raise StiffnessError(f"the spring cannot carry the robot's weight {weight} N "
                                  "(no rest point found)")

@@ -49,6 +49,12 @@ def test_cubic_rest_point_balances_the_weight():
     assert -18.4 * 9.81 / 2260.0 < z < 0  # a hardening spring deflects less than its linear part
 
 
+def test_cubic_rest_point_on_one_axis():
+    spring = CubicStiffness(2260.0, 100.0, nb=1)
+    z = spring.rest_point(np.array([-180.5]))[0]
+    assert 2260.0 * (z + 100.0 * z**3) == pytest.approx(-180.5, rel=1e-12)
+
+
 def test_one_dof_spring():
     spring = stiffness_from_config({"type": "linear", "k_n_per_m": 2260.0}, nb=1)
     assert spring.rest_point(np.array([-180.5]))[0] == pytest.approx(-180.5 / 2260.0)

@@ -1,0 +1,418 @@
+"""The controller node: the selected law at 3 kHz on the latest joint state and base estimate.
+
+``ros2 run flexbase_control controller --ros-args --params-file config/gains_table2.yaml
+--params-file config/scenario_release.yaml``
+
+Subscribes /joint_states, /flexbase/base_state and /flexbase/momentum; publishes
+/effort_controller/commands (std_msgs/Float64MultiArray, joint order of ``joints``) and
+/diagnostics at 1 Hz. The cycle itself is flexbase_control.controller.ControllerCore; this
+node only moves messages in and out of it.
+
+Loop modes (parameter ``loop.mode``):
+
+- ``thread`` (default): a dedicated thread with absolute deadlines on the monotonic clock.
+  It takes the newest messages straight from the subscriptions (no executor in the loop),
+  so the loop and the executor thread that serves parameters and diagnostics do not
+  compete for the GIL at 3 kHz.
+- ``timer``: an rclpy timer at ``rate_hz`` on the node's executor.
+- ``triggered``: one cycle per received joint state, for the sim bridge's ``lockstep`` pacing.
+
+Base estimate health: the estimator marks a ``lost`` estimate with pose covariance[0] = -1
+(the ROS convention for "no estimate"); stale or lost estimates make the laws that need
+the base fall back to CI holding the pose, stale joint states switch to the safe mode.
+"""
+
+from __future__ import annotations
+
+import ctypes
+import math
+import os
+import sys
+import threading
+import time
+from collections.abc import Sequence
+from typing import Any
+
+import numpy as np
+import rclpy
+from diagnostic_msgs.msg import DiagnosticArray
+from nav_msgs.msg import Odometry
+from rcl_interfaces.msg import SetParametersResult
+from rclpy.executors import SingleThreadedExecutor
+from rclpy.node import Node
+from rclpy.parameter import Parameter
+from rosgraph_msgs.msg import Clock
+from sensor_msgs.msg import JointState
+from std_msgs.msg import Float64MultiArray, MultiArrayDimension
+
+from flexbase_control.bag import TOPIC_BASE_STATE, TOPIC_EFFORT_COMMANDS, TOPIC_JOINT_STATES, TOPIC_MOMENTUM
+from flexbase_control.controller import (
+    DEFAULT_Q_DESIRED_RAD,
+    MODE_RUN,
+    BaseInput,
+    ControllerConfigError,
+    ControllerCore,
+)
+from flexbase_control.inputs import HUGE_DISTANCE_M, InputFault, JointStateReader, StampGuard, check_vector
+from flexbase_control.laws.params import GAINS, LawParameterError
+from flexbase_control.model import ModelError, RobotModel
+from flexbase_control.nodes.common import (
+    ERROR,
+    OK,
+    QOS_HIGH_RATE,
+    QOS_RELIABLE,
+    TOPIC_CLOCK,
+    TOPIC_DIAGNOSTICS,
+    WARN,
+    FaultLog,
+    NodeStartError,
+    ParamSpec,
+    RateStats,
+    declare,
+    diagnostic_array,
+    run_node,
+    stamp_to_s,
+    status,
+)
+from flexbase_control.safety import SafetyConfig, SafetyConfigError
+from flexbase_control.stiffness import StiffnessError, stiffness_from_config
+
+LOOP_MODES = ("thread", "timer", "triggered")
+_SAFETY_DEFAULTS = SafetyConfig()
+
+#: parameters that can change while running (validated by ControllerCore.update_parameters)
+RUNTIME_PARAMETERS = {"law", *(spec.name for spec in GAINS)}
+
+PARAMETERS: tuple[ParamSpec, ...] = (
+    ParamSpec("law", "pa", "control law: ci | ivd | lvd | pa (run-time)"),
+    ParamSpec("rate_hz", 3000.0, "control rate, Hz", read_only=True),
+    ParamSpec("model_file", "miro_flexbase_3d.xml", "robot model (MJCF path or shipped name)", read_only=True),
+    ParamSpec("stiffness.type", "linear", "base spring: linear | cubic", read_only=True),
+    ParamSpec("stiffness.k_n_per_m", 2260.0, "spring stiffness k, N/m", read_only=True),
+    ParamSpec("stiffness.c_per_m2", 0.0, "cubic hardening c, 1/m^2 (cubic springs only)", read_only=True),
+    ParamSpec("task.q_desired_rad", list(DEFAULT_Q_DESIRED_RAD), "arm configuration of the task x_d, rad",
+              read_only=True),
+    *(ParamSpec(spec.name, spec.default, spec.description + " (run-time)") for spec in GAINS),
+    ParamSpec("enable.mode", "always", "when the law takes over from CI: always | base_above | base_below",
+              read_only=True),
+    ParamSpec("enable.axis", 0, "base coordinate of the enable condition", read_only=True),
+    ParamSpec("enable.threshold_m", 0.0, "enable threshold on b - b_d, m", read_only=True),
+    ParamSpec("safety.effort_limit_scale", _SAFETY_DEFAULTS.effort_limit_scale,
+              "fraction of the model's torque limits allowed", read_only=True),
+    ParamSpec("safety.max_effort_rate_nm_per_s", _SAFETY_DEFAULTS.max_effort_rate_nm_per_s,
+              "largest torque change per second, N m/s", read_only=True),
+    ParamSpec("safety.joint_state_timeout_s", _SAFETY_DEFAULTS.joint_state_timeout_s,
+              "joint states older than this switch to the safe mode, s", read_only=True),
+    ParamSpec("safety.base_state_timeout_s", _SAFETY_DEFAULTS.base_state_timeout_s,
+              "base estimates older than this make the laws fall back to CI, s", read_only=True),
+    ParamSpec("safety.safe_mode_damping_nms_per_rad", _SAFETY_DEFAULTS.safe_mode_damping_nms_per_rad,
+              "joint damping of the safe mode, N m s/rad", read_only=True),
+    ParamSpec("joints", [""], "joint order of the commands (default: the model's arm joints)", read_only=True),
+    ParamSpec("loop.mode", "thread", "thread | timer | triggered (one cycle per joint state)", read_only=True),
+    ParamSpec("loop.cpu", -1, "pin the loop thread to this CPU (-1: no pinning)", read_only=True),
+    ParamSpec("loop.realtime_priority", 0, "SCHED_FIFO priority of the loop thread (0: normal)", read_only=True),
+    ParamSpec("base_frame_id", "world", "expected frame_id of the base estimate", read_only=True),
+    ParamSpec("diagnostics_period_s", 1.0, "period of /diagnostics, s", read_only=True),
+)
+
+
+def _set_timer_slack_ns(ns: int) -> bool:
+    """Tighten the kernel's sleep slack for this thread (Linux prctl); False where not possible."""
+    try:
+        libc = ctypes.CDLL(None, use_errno=True)
+        return libc.prctl(29, ctypes.c_ulong(ns), 0, 0, 0) == 0  # 29 = PR_SET_TIMERSLACK
+    except (OSError, AttributeError):
+        return False
+
+
+class ControllerNode(Node):
+    """rclpy adapter of ControllerCore; see the module docstring."""
+
+    def __init__(self, **kwargs: Any):
+        super().__init__("controller", **kwargs)
+        values = declare(self, PARAMETERS)
+        self.values = values
+        try:
+            self.robot = RobotModel(values["model_file"])
+            spring = {"type": values["stiffness.type"], "k_n_per_m": values["stiffness.k_n_per_m"]}
+            if values["stiffness.type"] == "cubic":
+                spring["c_per_m2"] = values["stiffness.c_per_m2"]
+            self.stiffness = stiffness_from_config(spring, self.robot.nb)
+            core_params = {name: value for name, value in values.items()
+                           if name in RUNTIME_PARAMETERS or name.split(".")[0] in ("task", "enable", "safety")}
+            self.core = ControllerCore(self.robot, self.stiffness, core_params, rate_hz=values["rate_hz"])
+        except (ModelError, StiffnessError, ControllerConfigError, LawParameterError, SafetyConfigError) as exc:
+            raise NodeStartError(str(exc)) from None
+        if values["loop.mode"] not in LOOP_MODES:
+            raise NodeStartError(f"loop.mode: expected one of {LOOP_MODES}, got {values['loop.mode']!r}")
+        if values["diagnostics_period_s"] <= 0:
+            raise NodeStartError(f"diagnostics_period_s: must be > 0, got {values['diagnostics_period_s']}")
+        self._setup_joint_order(values["joints"])
+        self.period_s = 1.0 / values["rate_hz"]
+        self.use_sim_time = bool(self.get_parameter("use_sim_time").value)
+        self.faults = FaultLog(self)
+        self.stats = RateStats(self.period_s)
+        self.reader = JointStateReader(self.robot.arm_joint_names)
+        self.joint_stamps = StampGuard()
+        self.base_stamps = StampGuard()
+        self.base_frame_id = values["base_frame_id"]
+        S = self.robot.base_axes
+        self._S_T = S.T
+        nb = self.robot.nb
+        self.q_m = np.zeros(self.robot.n)
+        self.dq_m = np.zeros(self.robot.n)
+        self.joint_stamp_s = -math.inf
+        self.base_stamp_s = -math.inf
+        self.momentum_stamp_s = -math.inf
+        self.base = BaseInput(np.zeros(nb), np.zeros(nb), np.zeros(nb), np.zeros(nb), np.zeros(nb), "lost")
+        self.have_base = False
+        self.clock_s: float | None = None
+        self.last_mode = None
+        self._stop = threading.Event()
+
+        # The hot subscriptions live on a node of their own that no executor spins: the loop takes
+        # their newest messages itself (or, in triggered mode, spins that node alone).
+        io_overrides = [Parameter("use_sim_time", Parameter.Type.BOOL, False)]
+        self.io = rclpy.create_node(f"{self.get_name()}_io", namespace=self.get_namespace(),
+                                    context=self.context, start_parameter_services=False,
+                                    parameter_overrides=io_overrides, enable_rosout=False)
+        triggered = values["loop.mode"] == "triggered"
+        self.sub_joints = self.io.create_subscription(
+            JointState, TOPIC_JOINT_STATES, self._on_joint_state_triggered if triggered else _ignore, QOS_HIGH_RATE)
+        self.sub_base = self.io.create_subscription(Odometry, TOPIC_BASE_STATE, _ignore, QOS_HIGH_RATE)
+        self.sub_momentum = self.io.create_subscription(Odometry, TOPIC_MOMENTUM, _ignore, QOS_HIGH_RATE)
+        self.sub_clock = self.io.create_subscription(Clock, TOPIC_CLOCK, _ignore, QOS_HIGH_RATE) \
+            if self.use_sim_time else None
+        self.pub_command = self.io.create_publisher(Float64MultiArray, TOPIC_EFFORT_COMMANDS, QOS_HIGH_RATE)
+        self.command = Float64MultiArray()
+        self.command.layout.dim = [MultiArrayDimension(label="joints", size=self.robot.n, stride=self.robot.n)]
+        self.pub_diagnostics = self.create_publisher(DiagnosticArray, TOPIC_DIAGNOSTICS, QOS_RELIABLE)
+        self.add_on_set_parameters_callback(self._on_set_parameters)
+        self.create_timer(values["diagnostics_period_s"], self._publish_diagnostics)
+        self._thread: threading.Thread | None = None
+        if values["loop.mode"] == "thread":
+            self._thread = threading.Thread(target=self._run_thread, name="control-loop", daemon=True)
+            self._thread.start()
+        elif values["loop.mode"] == "timer":
+            self.create_timer(self.period_s, self._timer_cycle)
+        else:
+            self._thread = threading.Thread(target=self._run_triggered, name="control-loop", daemon=True)
+            self._thread.start()
+        self.get_logger().info(
+            f"law {self.core.law_name} at {values['rate_hz']:.0f} Hz ({values['loop.mode']} loop) on "
+            f"{self.robot.path.name}; enable: {self.core.enable.mode}; commands on {TOPIC_EFFORT_COMMANDS}")
+
+    # ------------------------------------------------------------------ configuration
+    def _setup_joint_order(self, joints: Sequence[str]) -> None:
+        names = self.robot.arm_joint_names
+        joints = [j for j in joints if j] or list(names)
+        if sorted(joints) != sorted(names):
+            raise NodeStartError(f"joints: must name the model's arm joints {names} once each, got {joints}")
+        self.joint_names = joints
+        self._command_order = np.array([names.index(j) for j in joints])
+
+    def _on_set_parameters(self, params: list[Parameter]) -> SetParametersResult:
+        changes = {}
+        for param in params:
+            if param.name == "use_sim_time":
+                continue
+            if param.name not in RUNTIME_PARAMETERS:
+                return SetParametersResult(successful=False,
+                                           reason=f"{param.name}: cannot change while running (read-only)")
+            changes[param.name] = param.value
+        if not changes:
+            return SetParametersResult(successful=True)
+        try:
+            self.core.update_parameters(changes)
+        except LawParameterError as exc:
+            self.get_logger().warning(f"parameter change refused: {exc}")
+            return SetParametersResult(successful=False, reason=str(exc))
+        self.get_logger().info(f"parameter change accepted, applied at the next cycle: {changes}")
+        return SetParametersResult(successful=True)
+
+    # ------------------------------------------------------------------ loops
+    def _run_thread(self) -> None:
+        self._tune_thread()
+        period = self.period_s
+        deadline = time.monotonic()
+        while not self._stop.is_set() and self.context.ok():
+            deadline += period
+            start = time.monotonic()
+            self._cycle()
+            end = time.monotonic()
+            missed = end > deadline
+            self.stats.record(start, end - start, missed)
+            if missed and end - deadline > 10 * period:
+                deadline = end  # a long stall: restart the schedule instead of bursting to catch up
+                continue
+            delay = deadline - time.monotonic()
+            if delay > 0:
+                time.sleep(delay)
+
+    def _timer_cycle(self) -> None:
+        start = time.monotonic()
+        self._cycle()
+        end = time.monotonic()
+        self.stats.record(start, end - start, end - start > self.period_s)
+
+    def _run_triggered(self) -> None:
+        self._tune_thread()
+        executor = SingleThreadedExecutor(context=self.context)
+        executor.add_node(self.io)
+        while not self._stop.is_set() and self.context.ok():
+            executor.spin_once(timeout_sec=0.05)
+        executor.remove_node(self.io)
+
+    def _on_joint_state_triggered(self, msg: JointState) -> None:
+        start = time.monotonic()
+        self._cycle(msg)
+        end = time.monotonic()
+        self.stats.record(start, end - start, False)
+
+    def _tune_thread(self) -> None:
+        _set_timer_slack_ns(1000)
+        cpu = self.values["loop.cpu"]
+        if cpu >= 0:
+            try:
+                os.sched_setaffinity(0, {cpu})
+            except (OSError, ValueError) as exc:
+                self.get_logger().warning(f"loop.cpu: cannot pin the loop to CPU {cpu} ({exc}); running unpinned")
+        priority = self.values["loop.realtime_priority"]
+        if priority > 0:
+            try:
+                os.sched_setscheduler(0, os.SCHED_FIFO, os.sched_param(priority))
+            except (OSError, AttributeError) as exc:
+                self.get_logger().warning(f"loop.realtime_priority: SCHED_FIFO {priority} not permitted ({exc}); "
+                                          "running at normal priority")
+
+    # ------------------------------------------------------------------ one cycle
+    def _now_s(self) -> float | None:
+        """ROS time: the newest /clock under use_sim_time (None before the first), else the system clock."""
+        if self.sub_clock is not None:
+            taken = _take_latest(self.sub_clock, Clock)
+            if taken is not None:
+                self.clock_s = stamp_to_s(taken.clock)
+            return self.clock_s
+        return time.time()
+
+    def _cycle(self, joint_msg: JointState | None = None) -> None:
+        now = self._now_s()
+        if now is None:
+            return  # simulation time has not started
+        msg = joint_msg if joint_msg is not None else _take_latest(self.sub_joints, JointState)
+        if msg is not None:
+            self._read_joint_state(msg, now)
+        base_msg = _take_latest(self.sub_base, Odometry)
+        if base_msg is not None:
+            self._read_base_state(base_msg, now)
+        momentum_msg = _take_latest(self.sub_momentum, Odometry)
+        if momentum_msg is not None:
+            self._read_momentum(momentum_msg, now)
+        joint_age = now - self.joint_stamp_s
+        base_age = now - min(self.base_stamp_s, self.momentum_stamp_s)
+        if self.joint_stamp_s == -math.inf:
+            return  # nothing to act on yet: publish nothing rather than a guess
+        tau = self.core.step(now, self.q_m, self.dq_m, self.base if self.have_base else None, joint_age, base_age)
+        self.command.data = tau[self._command_order].tolist()
+        self.pub_command.publish(self.command)
+        mode = self.core.mode
+        if mode != self.last_mode:
+            self._log_mode(mode)
+            self.last_mode = mode
+
+    def _read_joint_state(self, msg: JointState, now: float) -> None:
+        try:
+            q, dq = self.reader.read(msg.name, msg.position, msg.velocity)
+            self.joint_stamps.check(stamp_to_s(msg.header.stamp), now)
+        except InputFault as fault:
+            self.faults.report(TOPIC_JOINT_STATES, fault.kind, fault.detail)
+            return
+        self.q_m, self.dq_m = q, dq
+        self.joint_stamp_s = stamp_to_s(msg.header.stamp)
+
+    def _read_base_state(self, msg: Odometry, now: float) -> None:
+        try:
+            if self.base_frame_id and msg.header.frame_id != self.base_frame_id:
+                raise InputFault("wrong_frame", f"frame_id {msg.header.frame_id!r}, expected {self.base_frame_id!r}")
+            position = msg.pose.pose.position
+            velocity = msg.twist.twist.linear
+            b = check_vector((position.x, position.y, position.z), HUGE_DISTANCE_M, "the base position")
+            db = check_vector((velocity.x, velocity.y, velocity.z), HUGE_DISTANCE_M, "the base velocity")
+            self.base_stamps.check(stamp_to_s(msg.header.stamp), now)
+        except InputFault as fault:
+            self.faults.report(TOPIC_BASE_STATE, fault.kind, fault.detail)
+            return
+        self.base.b = self._S_T @ b
+        self.base.db = self._S_T @ db
+        self.base.health = "lost" if msg.pose.covariance[0] < 0 else "ok"
+        self.base_stamp_s = stamp_to_s(msg.header.stamp)
+
+    def _read_momentum(self, msg: Odometry, now: float) -> None:
+        try:
+            p, dp, ddp = msg.pose.pose.position, msg.twist.twist.linear, msg.twist.twist.angular
+            values = check_vector((p.x, p.y, p.z, dp.x, dp.y, dp.z, ddp.x, ddp.y, ddp.z), 1e7, "the momentum")
+            stamp = stamp_to_s(msg.header.stamp)
+            if stamp > now + self.base_stamps.max_future_s:
+                raise InputFault("future_stamp", f"stamp {stamp:.6f} s ahead of now {now:.6f} s")
+        except InputFault as fault:
+            self.faults.report(TOPIC_MOMENTUM, fault.kind, fault.detail)
+            return
+        S_T = self._S_T
+        self.base.p, self.base.dp, self.base.ddp = S_T @ values[:3], S_T @ values[3:6], S_T @ values[6:]
+        self.momentum_stamp_s = stamp
+        self.have_base = True
+
+    def _log_mode(self, mode: str) -> None:
+        logger = self.get_logger()
+        text = {"safe": "SAFE MODE (gravity compensation + joint damping): joint states stale or law failure",
+                "hold": "holding the pose with CI until the enable condition is met",
+                "fallback": "FALLBACK to CI holding the pose: the base estimate is stale or lost "
+                            f"({self.core.law_name} needs it)",
+                "run": f"running {self.core.law_name}"}[mode]
+        if self.core.last_failure and mode == "safe":
+            text += f" (last failure: {self.core.last_failure})"
+        (logger.info if mode == MODE_RUN or mode == "hold" else logger.warning)(text)
+
+    # ------------------------------------------------------------------ diagnostics
+    def _publish_diagnostics(self) -> None:
+        summary = self.stats.summary(time.monotonic())
+        core = self.core
+        mode = core.mode
+        level = OK if mode in ("run", "hold") else (WARN if mode == "fallback" else ERROR)
+        values = {"law": core.law_name, "mode": mode, **summary, "law_failures": core.law_failures,
+                  "torques_clamped": core.guard.clamped, "torques_rate_limited": core.guard.rate_limited,
+                  "torques_rejected": core.guard.rejected, "faults_total": self.faults.total(),
+                  **{f"cycles_in_{m}": c for m, c in core.mode_counts.items()}, **self.faults.as_values()}
+        message = f"{core.law_name} {mode} at {summary['rate_hz']:.0f} Hz"
+        self.pub_diagnostics.publish(diagnostic_array(self, [status(f"{self.get_name()}: control loop", level,
+                                                                      message, values)]))
+
+    def close(self) -> None:
+        """Stop the loop thread and release the I/O node."""
+        self._stop.set()
+        if self._thread is not None:
+            self._thread.join(timeout=2.0)
+        self.io.destroy_node()
+
+
+def _ignore(_msg: object) -> None:
+    """Callback of the subscriptions the loop takes from directly (never spun)."""
+
+
+def _take_latest(subscription, msg_type):
+    """The newest message waiting on ``subscription`` (older ones discarded), or None."""
+    latest = None
+    while True:
+        taken = subscription.handle.take_message(msg_type, False)
+        if taken is None:
+            return latest
+        latest = taken[0]
+
+
+def main(args: Sequence[str] | None = None) -> int:
+    """Entry point of ``ros2 run flexbase_control controller``."""
+    return run_node(ControllerNode, args)
+
+
+if __name__ == "__main__":
+    sys.exit(main())
