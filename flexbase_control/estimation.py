@@ -23,12 +23,12 @@ Two process models, chosen by ``EstimatorConfig.kind``:
 
     Outputs: b, b-dot = (p - m_r r-dot)/m (10), p, and
 
-    * p-dot = F(b) + f_ext: the estimated *total* force on the base coordinates, i.e. the rate
-      at which the estimated momentum actually evolves (its mean), not the model force F(b)
-      alone. PA builds r_d = -K_p p + r_c from the estimated p and needs r-dot_d = -K_p p-dot to
-      be the derivative of that same r_d; with friction or a push present, F(b) alone would not
-      be, and the law would track an inconsistent reference. F(b) alone is
-      ``p_dot - f_ext`` (``BaseEstimate.f_ext`` is reported beside it).
+    * p-dot = F(b) at the estimated b, the paper's (8c): the model force of spring and gravity.
+      The estimated external force f_ext is reported beside it (``BaseEstimate.f_ext``), not
+      added: it lags a changing push (a random walk cannot follow a 1.8 Hz disturbance), and
+      PA fed F(b) + f_ext damped the disturbance scenario worse than PA on the true state
+      (24 % higher peak deflection) while PA fed F(b) matched it (test_closed_loop.py).
+      F(b) + f_ext, the rate the estimated momentum actually follows, is ``p_dot + f_ext``.
     * p-ddot = -Hess psi(b) b-dot, the paper's definition; the random walk has no mean rate.
 
 ``"model_free"``
@@ -195,8 +195,8 @@ class EstimatorConfig:
 class BaseEstimate:
     """The base state at ``t_s``: each vector (nb,) in base coordinates, each covariance (nb, nb).
 
-    ``p_dot`` is the estimated total force (see the module docstring); ``f_ext`` the estimated
-    external force it contains beyond F(b) (model-based filter only, None otherwise).
+    ``p_dot`` is the model force F(b) (8c) at the estimate (see the module docstring); ``f_ext``
+    the estimated external force beyond it (model-based filter only, None otherwise).
     ``t_s`` is the time the estimate refers to: the requested time, or the filter's own time if
     that is later. ``health`` is judged at the requested time.
     """
@@ -351,7 +351,6 @@ class _SpringMomentumModel:
         self._initial_cov[nb:2 * nb, nb:2 * nb] = (m * config.initial_std_b_dot_m_per_s)**2 * eye
         self._initial_cov[2 * nb:, 2 * nb:] = config.initial_std_external_force_n**2 * eye
         self._j_force = np.zeros((nb, self.n))
-        self._j_force[:, 2 * nb:] = eye
         self._j_jerk = np.zeros((nb, self.n))
         if self.linear:
             self._set_hessian(stiffness.hessian(np.zeros(nb)))
@@ -396,7 +395,7 @@ class _SpringMomentumModel:
         cov_pp = cov[sp, sp]
         return {
             "b": b, "b_dot": b_dot, "p": p,
-            "p_dot": self.weight - self.stiffness.gradient(b) + f_ext, "p_ddot": -hess @ b_dot,
+            "p_dot": self.weight - self.stiffness.gradient(b), "p_ddot": -hess @ b_dot,
             "cov_b": cov[sc, sc].copy(), "cov_b_dot": cov_pp / m**2, "cov_p": cov_pp.copy(),
             "cov_p_dot": j_force @ cov @ j_force.T, "cov_p_ddot": j_jerk @ cov @ j_jerk.T,
             "f_ext": f_ext, "cov_f_ext": cov[sf, sf].copy(),

@@ -169,85 +169,147 @@ def custom_data(scenario: Scenario, law: str, robot: RobotModel, b_rest: np.ndar
     return facts
 
 
-def run_offline(scenario: Scenario, law: str, out_dir: Path, *, duration_s: float, state_source: str = "estimated",
-                progress: Callable[[str], None] | None = None) -> RunResult:
-    """One law through one scenario in a single process; the bag at ``out_dir/<law>/bag``."""
-    from flexbase_control.bag import (
-        TOPIC_BASE_STATE,
-        TOPIC_BASE_TRUTH,
-        TOPIC_MOMENTUM,
-        BagWriter,
-    )
-    from sim_bridge.camera import CameraConfig, CameraModel
+@dataclass
+class StepRecord:
+    """What one control cycle of the offline loop saw and did (arrays are this cycle's own)."""
 
-    robot = RobotModel(scenario.model_file)
-    stiffness = stiffness_from_config(scenario.stiffness_config, robot.nb)
-    plant = build_plant(scenario)
-    rate_hz = float(scenario.controller.get("rate_hz", 3000.0))
-    core = ControllerCore(robot, stiffness, {**scenario.controller, "law": law}, rate_hz=rate_hz)
-    estimator = build_estimator(scenario, robot, stiffness) if state_source == "estimated" else None
-    camera = CameraModel(CameraConfig.from_mapping(section(scenario.bridge, "camera")))
-    arm_com = ArmCom(robot)
+    t_s: float
+    q_m: np.ndarray
+    dq_m: np.ndarray
+    b: np.ndarray
+    db: np.ndarray
+    tau: np.ndarray
+    applied: np.ndarray
+    base: BaseInput | None
+    markers: list
+    estimates: list
+    mode: str
+
+
+class OfflineLoop:
+    """The closed loop of one law in one process: plant, camera, estimator and controller, at 3 kHz.
+
+    ``state_source`` "estimated" feeds the controller from the estimator on the camera model,
+    as on the real robot; "truth" from the simulator's true base state and momentum (with
+    p_dot = F(b), p_ddot = -Hess psi(b) b_dot).  ``controller_params`` override the
+    scenario's controller parameters (gains for a sweep, for example).
+    """
+
+    def __init__(self, scenario: Scenario, law: str, *, state_source: str = "estimated",
+                 controller_params: dict[str, Any] | None = None):
+        from sim_bridge.camera import CameraConfig, CameraModel
+
+        if state_source not in ("estimated", "truth"):
+            raise ExperimentError(f"--state: expected truth or estimated, got {state_source!r}")
+        self.scenario = scenario
+        self.law = law
+        self.state_source = state_source
+        self.robot = robot = RobotModel(scenario.model_file)
+        self.stiffness = stiffness_from_config(scenario.stiffness_config, robot.nb)
+        self.plant = build_plant(scenario)
+        self.rate_hz = float(scenario.controller.get("rate_hz", 3000.0))
+        params = {**scenario.controller, **(controller_params or {}), "law": law}
+        self.core = ControllerCore(robot, self.stiffness, params, rate_hz=self.rate_hz)
+        self.estimator = build_estimator(scenario, robot, self.stiffness) if state_source == "estimated" else None
+        self.camera = CameraModel(CameraConfig.from_mapping(section(scenario.bridge, "camera")))
+        self.arm_com = ArmCom(robot)
+        self.base: BaseInput | None = None
+        self.base_stamp_s = -math.inf
+
+    def step(self) -> StepRecord:
+        """Run one control cycle and advance the plant by one period."""
+        plant, robot = self.plant, self.robot
+        S = robot.base_axes
+        t = plant.time_s
+        q_m, dq_m = plant.q_m, plant.dq_m
+        b_true, db_true = plant.b, plant.db
+        estimator = self.estimator
+        if estimator is not None:
+            r, r_dot = self.arm_com(q_m, dq_m)
+            estimator.set_arm_com(t, r, r_dot)
+        markers = self.camera.observe(t, plant.marker_position())
+        estimates = []
+        if estimator is not None:
+            for meas in markers:
+                estimator.add_measurement(meas.stamp_s, S.T @ (meas.position - plant.marker_origin), now_s=t)
+            if markers:
+                est = estimator.estimate(t)
+                estimates.append(est)
+                self.base = BaseInput(est.b, est.b_dot, est.p, est.p_dot, est.p_ddot, est.health)
+                self.base_stamp_s = t
+        else:
+            self.base = BaseInput(b_true, db_true, plant.momentum(),
+                                  robot.weight_on_base() - self.stiffness.gradient(b_true),
+                                  -self.stiffness.hessian(b_true) @ db_true)
+            self.base_stamp_s = t
+        tau = self.core.step(t, q_m, dq_m, self.base, joint_age_s=0.0, base_age_s=t - self.base_stamp_s)
+        applied = plant.set_torque(tau)
+        record = StepRecord(t, q_m, dq_m, b_true, db_true, tau, applied, self.base, markers, estimates,
+                            self.core.mode)
+        plant.step()
+        return record
+
+    def diverged(self) -> str | None:
+        """Why the run left the sane envelope, or None."""
+        plant = self.plant
+        if not np.all(np.isfinite(plant.dq_m)) or not np.all(np.isfinite(plant.b)):
+            return "non-finite state"
+        if np.abs(plant.b - plant.b_rest).max() > DIVERGED_BASE_M:
+            return f"|b - b_d| > {DIVERGED_BASE_M} m"
+        if np.abs(plant.dq_m).max() > DIVERGED_JOINT_SPEED_RAD_S:
+            return f"|q_dot| > {DIVERGED_JOINT_SPEED_RAD_S} rad/s"
+        return None
+
+
+def run_offline(scenario: Scenario, law: str, out_dir: Path, *, duration_s: float, state_source: str = "estimated",
+                progress: Callable[[str], None] | None = None,
+                controller_params: dict[str, Any] | None = None) -> RunResult:
+    """One law through one scenario in a single process; the bag at ``out_dir/<law>/bag``."""
+    from flexbase_control.bag import TOPIC_BASE_STATE, TOPIC_BASE_TRUTH, TOPIC_MOMENTUM, BagWriter
+
+    loop = OfflineLoop(scenario, law, state_source=state_source, controller_params=controller_params)
+    robot, plant = loop.robot, loop.plant
     S = robot.base_axes
-    b_rest = plant.b_rest
     names = list(robot.arm_joint_names)
-    steps = round(duration_s * rate_hz)
-    truth_every = max(1, round(rate_hz / 1000.0))
+    steps = round(duration_s * loop.rate_hz)
+    truth_every = max(1, round(loop.rate_hz / 1000.0))
     bag_path = out_dir / law / "bag"
     bag_path.parent.mkdir(parents=True, exist_ok=True)
     if bag_path.exists():
         raise ExperimentError(f"{bag_path} exists: choose a new --out directory")
     diverged = False
     notes: list[str] = []
-    base: BaseInput | None = None
-    base_stamp = -math.inf
     wall0 = time.perf_counter()
     with BagWriter(bag_path) as bag:
         for k in range(steps):
-            t = plant.time_s
-            q_m, dq_m = plant.q_m, plant.dq_m
-            b_true, db_true = plant.b, plant.db
-            if estimator is not None:
-                r, r_dot = arm_com(q_m, dq_m)
-                estimator.set_arm_com(t, r, r_dot)
-            for meas in camera.observe(t, plant.marker_position()):
+            rec = loop.step()
+            t = rec.t_s
+            for meas in rec.markers:
                 bag.marker_pose(meas.stamp_s, meas.position, log_time_s=t)
-                if estimator is None:
-                    continue
-                estimator.add_measurement(meas.stamp_s, S.T @ (meas.position - plant.marker_origin), now_s=t)
-                est = estimator.estimate(t)
-                base = BaseInput(est.b, est.b_dot, est.p, est.p_dot, est.p_ddot, est.health)
-                base_stamp = t
+            for est in rec.estimates:
                 bag.odometry(TOPIC_BASE_STATE, t, S @ est.b, S @ est.b_dot,
                              pose_covariance=_pose_cov(S, est.cov_b), twist_covariance=_pose_cov(S, est.cov_b_dot))
                 bag.odometry(TOPIC_MOMENTUM, t, S @ est.p, S @ est.p_dot, angular=S @ est.p_ddot,
                              pose_covariance=_pose_cov(S, est.cov_p), twist_covariance=_pose_cov(S, est.cov_p_dot),
                              child_frame_id="momentum")
-            if estimator is None:
-                p = plant.momentum()
-                base = BaseInput(b_true, db_true, p, robot.weight_on_base() - stiffness.gradient(b_true),
-                                 -stiffness.hessian(b_true) @ db_true)
-                base_stamp = t
-                if k % truth_every == 0:
-                    bag.odometry(TOPIC_BASE_STATE, t, S @ b_true, S @ db_true)
-                    bag.odometry(TOPIC_MOMENTUM, t, S @ p, S @ base.dp, angular=S @ base.ddp,
-                                 child_frame_id="momentum")
-            tau = core.step(t, q_m, dq_m, base, joint_age_s=0.0, base_age_s=t - base_stamp)
-            plant.set_torque(tau)
-            bag.joint_state(t, names, q_m, dq_m, plant.applied_torque)
-            bag.effort_command(t, tau)
             if k % truth_every == 0:
-                bag.odometry(TOPIC_BASE_TRUTH, t, S @ b_true, S @ db_true)
-            plant.step()
-            if (not np.all(np.isfinite(plant.dq_m)) or np.abs(plant.b - b_rest).max() > DIVERGED_BASE_M
-                    or np.abs(plant.dq_m).max() > DIVERGED_JOINT_SPEED_RAD_S):
+                bag.odometry(TOPIC_BASE_TRUTH, t, S @ rec.b, S @ rec.db)
+                if loop.estimator is None:
+                    base = rec.base
+                    bag.odometry(TOPIC_BASE_STATE, t, S @ base.b, S @ base.db)
+                    bag.odometry(TOPIC_MOMENTUM, t, S @ base.p, S @ base.dp, angular=S @ base.ddp,
+                                 child_frame_id="momentum")
+            bag.joint_state(t, names, rec.q_m, rec.dq_m, rec.applied)
+            bag.effort_command(t, rec.tau)
+            reason = loop.diverged()
+            if reason is not None:
                 diverged = True
-                notes.append(f"stopped at t = {plant.time_s:.3f} s: the run left the sane envelope "
-                             f"(|b - b_d| <= {DIVERGED_BASE_M} m, |q_dot| <= {DIVERGED_JOINT_SPEED_RAD_S} rad/s)")
+                notes.append(f"stopped at t = {plant.time_s:.3f} s: the run left the sane envelope ({reason})")
                 break
-            if progress is not None and k and k % int(rate_hz) == 0:
+            if progress is not None and k and k % round(loop.rate_hz) == 0:
                 progress(f"  {law}: {plant.time_s:5.1f} / {duration_s:.1f} s simulated")
-        bag.set_custom_data(custom_data(scenario, law, robot, b_rest, "offline", state_source, diverged, core))
+        bag.set_custom_data(custom_data(scenario, law, robot, plant.b_rest, "offline", state_source, diverged,
+                                        loop.core))
     wall = time.perf_counter() - wall0
     return RunResult(law, bag_path, diverged, plant.time_s, wall, notes)
 

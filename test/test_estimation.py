@@ -420,7 +420,7 @@ def test_steady_state_covariance_and_gain_match_the_dare(kind, nb, spring, filte
     _assert_matrix_close(post.cov_b, ref.posterior[cc, cc])
     _assert_matrix_close(post.cov_p, p_scale**2 * ref.posterior[pp, pp])
     if kind == "model":
-        jac = np.hstack([-k_matrix, np.zeros((nb, nb)), np.eye(nb)])  # p-dot = w - K b + f_ext
+        jac = np.hstack([-k_matrix, np.zeros((nb, nb)), np.zeros((nb, nb))])  # p-dot = F(b) = w - K b
         _assert_matrix_close(post.cov_p_dot, jac @ ref.posterior @ jac.T)
         _assert_matrix_close(post.cov_f_ext, ref.posterior[ff, ff])
     else:
@@ -513,7 +513,7 @@ def test_cubic_spring_uses_the_ekf():
 
 
 def test_external_force_state_absorbs_an_unmodelled_push():
-    """A 10 N push on the base from t = 1 s (friction, a hand): f_ext learns it, p-dot includes it."""
+    """A 10 N push on the base from t = 1 s (friction, a hand): f_ext learns it, p-dot stays the model F(b)."""
     spring = LinearStiffness(K_SPRING, nb=1)
     b_d = spring.rest_point(WEIGHT_1D)
     truth = IvpTruth(spring, WEIGHT_1D, Arm(np.array([0.1])), b0=b_d - AMPLITUDE_M, t_end=3.0,
@@ -525,8 +525,14 @@ def test_external_force_state_absorbs_an_unmodelled_push():
     errors = _errors(trace, truth, 1.5)
     _report("10 N push from t = 1 s (RMS errors from 1.5 s)", {"model": errors})
     assert errors["b_mm"] <= 0.25 and errors["b_dot_mm_s"] <= 10.0
-    # p-dot is the total force F(b) + push, which is what the momentum really does
-    assert errors["p_dot_n"] < 2.0
+    # p-dot is the model force F(b) (8c) at the estimate: the true total force minus the push ...
+    sel = trace.t >= 1.5
+    push = np.where(trace.t[sel] >= 1.0, 10.0, 0.0)[:, None]
+    model_force = truth.p_dot(trace.t[sel]) - push
+    assert np.sqrt(np.mean((trace.p_dot[sel] - model_force) ** 2)) < 2.0
+    # ... and p-dot + f_ext the total force the momentum really follows
+    total = trace.p_dot[sel] + trace.f_ext[sel]
+    assert np.sqrt(np.mean((total - truth.p_dot(trace.t[sel])) ** 2)) < 2.0
 
 
 def test_three_dof_base_with_coupled_spring():
