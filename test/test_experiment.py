@@ -1,0 +1,79 @@
+"""flexbase-experiment --transport offline: bags with the contract topics, metrics from the bags, figures."""
+
+from __future__ import annotations
+
+import json
+
+import matplotlib.image
+import pytest
+
+from flexbase_control.analysis import compute_metrics
+from flexbase_control.bag import (
+    TOPIC_BASE_STATE,
+    TOPIC_BASE_TRUTH,
+    TOPIC_EFFORT_COMMANDS,
+    TOPIC_JOINT_STATES,
+    TOPIC_MARKER_POSE,
+    TOPIC_MOMENTUM,
+    bag_custom_data,
+    read_bag,
+)
+from flexbase_control.experiment import main
+
+METRIC_KEYS = ("base_settling_time_s", "base_settling_time_1mm_s", "base_peak_deflection_m",
+               "task_position_error_rms_m", "task_orientation_error_rms_rad", "max_effort_ratio", "diverged")
+
+
+@pytest.fixture(scope="module")
+def release_run(tmp_path_factory):
+    out = tmp_path_factory.mktemp("release")
+    assert main(["--scenario", "release", "--laws", "ci,pa", "--duration", "1.5", "--out", str(out)]) == 0
+    return out
+
+
+def test_every_law_has_a_bag_with_the_contract_topics(release_run):
+    for law in ("ci", "pa"):
+        bag = release_run / law / "bag"
+        data = read_bag(bag)
+        for topic in (TOPIC_JOINT_STATES, TOPIC_EFFORT_COMMANDS, TOPIC_BASE_STATE, TOPIC_BASE_TRUTH,
+                      TOPIC_MARKER_POSE, TOPIC_MOMENTUM):
+            assert topic in data and len(data[topic]) > 0, topic
+        joints = data[TOPIC_JOINT_STATES]
+        # 3 kHz joint states and commands, 1 kHz camera, stamped in simulation time from 0
+        assert len(joints) == pytest.approx(1.5 * 3000, abs=2)
+        assert len(data[TOPIC_EFFORT_COMMANDS]) == len(joints)
+        assert len(data[TOPIC_MARKER_POSE]) == pytest.approx(1.5 * 1000, abs=3)
+        assert joints.t_s[0] == 0.0
+        assert (data[TOPIC_MARKER_POSE].bag_t_s - data[TOPIC_MARKER_POSE].t_s).min() >= 1e-3 - 1e-9  # latency
+        facts = bag_custom_data(bag)
+        assert facts["law"] == law and facts["scenario"] == "release" and facts["diverged"] == "false"
+        assert facts["state_source"] == "estimated"
+
+
+def test_metrics_json_is_computed_from_the_bags(release_run):
+    metrics = json.loads((release_run / "metrics.json").read_text())
+    assert set(metrics) == {"ci", "pa"}
+    for law, values in metrics.items():
+        for key in METRIC_KEYS:
+            assert key in values, key
+        recomputed = compute_metrics(release_run / law / "bag")
+        assert values["base_peak_deflection_m"] == pytest.approx(recomputed["base_peak_deflection_m"])
+        assert values["base_peak_deflection_m"] == pytest.approx(0.075, abs=1e-3)  # released from -7.5 cm
+        assert 0 < values["max_effort_ratio"] <= 1.0
+
+
+def test_report_figures_are_written(release_run):
+    for name in ("fig3_simplified.png", "fig7_base_release.png", "fig6_task_error_release.png"):
+        image = matplotlib.image.imread(release_run / "report" / name)
+        assert image.shape[0] > 200 and image.shape[1] > 300
+        assert image[..., :3].std() > 0.01  # not blank
+
+
+def test_bad_arguments_are_refused(tmp_path, capsys):
+    for argv in (["--scenario", "earthquake", "--out", str(tmp_path)],
+                 ["--scenario", "release", "--laws", "pa,mpc", "--out", str(tmp_path)],
+                 ["--scenario", "release", "--duration", "-1", "--out", str(tmp_path)],
+                 ["--scenario", "release", "--config", str(tmp_path / "missing.yaml"), "--out", str(tmp_path)]):
+        with pytest.raises(SystemExit) as exc:
+            main(argv)
+        assert exc.value.code == 2
