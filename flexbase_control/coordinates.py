@@ -40,6 +40,9 @@ class Coordinates:
     The null-space basis Z is kept continuous between calls: each cycle the previous basis is
     projected onto the new null space of J_r,m and re-orthonormalised, so it never flips or
     spins the way a basis recomputed from scratch can.
+
+    Written for the 3 kHz loop: a handful of pinocchio calls, then as few numpy calls as the
+    algebra allows (LAPACK directly, the base axes as row selections, Lambda only on demand).
     """
 
     #: a carried basis this far from orthonormal after projection is too stale to carry on (re-seeded)
@@ -54,6 +57,9 @@ class Coordinates:
         if self.k < 0:
             raise ValueError(f"the arm needs at least {nb} joints for the transformation, has {n}")
         self.S = robot.base_axes
+        # the base axes are, in practice, world axes: S^T x is then a row selection, not a product
+        rows = np.argmax(np.abs(self.S), axis=0)
+        self._axis_rows = rows if np.array_equal(self.S, np.eye(3)[:, rows]) else None
         self._base_joints = [j for j in range(1, self.model.njoints)
                              if self.model.idx_vs[j] < nb and self.model.inertias[j].mass > 0]
         self.Z: np.ndarray | None = None  # (k, n)
@@ -64,15 +70,20 @@ class Coordinates:
         self._eye = np.eye(nv)
         self._eye_k = np.eye(self.k)
         self._minus_weight = -robot.m * robot.gravity
+        self._inputs = np.zeros(nv)
+        self._lambda: np.ndarray | None = None
         # (m_b / m_r) times the base CoM offset from the base origin, fixed since the base only translates
         data = self.data
         pin.forwardKinematics(self.model, data, pin.neutral(self.model))
         pin.updateFramePlacements(self.model, data)
         offset = sum(self.model.inertias[j].mass * data.oMi[j].act(self.model.inertias[j].lever)
                      for j in self._base_joints) / robot.m_b - data.oMf[robot.base_frame_id].translation
-        self._base_com_term = (robot.m_b / robot.m_r) * offset
-        self.base_com_term = self._base_com_term
+        self.base_com_term = (robot.m_b / robot.m_r) * offset
         self.transform_valid = False
+
+    def along_base(self, x: np.ndarray) -> np.ndarray:
+        """S^T x: a world vector (3,) or matrix (3, k) expressed along the base axes."""
+        return x[self._axis_rows] if self._axis_rows is not None else self.S.T @ x
 
     # ------------------------------------------------------------------ per-cycle update
     def update(self, q: np.ndarray, dq: np.ndarray, *, with_transform: bool = True) -> None:
@@ -95,63 +106,78 @@ class Coordinates:
         self.base_rotation = base.rotation
         self.J_ee_local = pin.getFrameJacobian(model, data, robot.ee_frame_id, _LOCAL)
         self.transform_valid = False
+        self._lambda = None
         if not with_transform:
             return
 
-        S, ratio = self.S, robot.m / robot.m_r
-        C = pin.computeCoriolisMatrix(model, data, self.q, self.dq)
-        dJc = pin.computeCentroidalMapTimeVariation(model, data, self.q, self.dq)[:3] / robot.m
-        self.C = C
-        # Arm CoM relative to the base origin: c_arm = (m c - m_b c_b) / m_r, with the base CoM a fixed
-        # offset from the base origin (the base only translates).
-        self.r = S.T @ (ratio * (data.com[0] - self.base_position) - self._base_com_term)
-        # J_r = S^T (m J_c - m [S, 0]) / m_r: the base block vanishes, the arm block is (m/m_r) S^T J_c,m.
-        self.J_rm = ratio * (S.T @ self.Jc[:, nb:])
-        self.dJ_rm = ratio * (S.T @ dJc[:, nb:])
+        C = self.C = pin.computeCoriolisMatrix(model, data, self.q, self.dq)
+        dAg = pin.computeCentroidalMapTimeVariation(model, data, self.q, self.dq)
         T, dT = self.T, self.dT
-        T[:nb] = robot.m * (S.T @ self.Jc)
-        dT[:nb] = robot.m * (S.T @ dJc)
+        # J_p = m S^T J_c: the linear rows of the centroidal map Ag are m J_c (and of dAg, m J_c_dot)
+        T[:nb] = self.along_base(data.Ag[:3])
+        dT[:nb] = self.along_base(dAg[:3])
+        # J_r = S^T (m J_c - m [S, 0]) / m_r: no base block, and its arm block is J_p,m / m_r
+        inv_m_r = 1.0 / robot.m_r
+        self.J_rm = T[nb:2 * nb, nb:] = T[:nb, nb:] * inv_m_r
+        self.dJ_rm = dT[nb:2 * nb, nb:] = dT[:nb, nb:] * inv_m_r
         self.J_p = T[:nb]
-        T[nb:2 * nb, nb:] = self.J_rm
-        dT[nb:2 * nb, nb:] = self.dJ_rm
+        # arm CoM relative to the base origin: c_arm = (m c - m_b c_b) / m_r, c_b a fixed offset from it
+        self.r = self.along_base((robot.m * inv_m_r) * (data.com[0] - self.base_position) - self.base_com_term)
         self._update_null_space()
 
         # N_r,m = (Z M_m Z^T)^-1 Z M_m (27).  M_m (the arm block with the base replaced by the CoM) is
         # M_mm - M_mb M_bm / m, and M_bm Z^T = m S^T J_c,m Z^T = 0, so Z M_m = Z M_mm: the Schur
         # complement cancels and the plain arm block gives the same N (and its derivative).
         M_mm = self.M[nb:, nb:]
-        dM_mm = C[nb:, nb:] + C[nb:, nb:].T  # passivity: M_dot = C + C^T
+        C_mm = C[nb:, nb:]
         Z, dZ = self.Z, self.dZ
         ZM = Z @ M_mm
         A = ZM @ Z.T
-        N_rm = _solve(A, ZM)
-        dZM = dZ @ M_mm + Z @ dM_mm
+        ZMdot = Z @ (C_mm + C_mm.T)  # passivity: M_dot = C + C^T
+        dZM = dZ @ M_mm + ZMdot
         dA = dZM @ Z.T + ZM @ dZ.T
-        T[2 * nb:, nb:] = N_rm
-        dT[2 * nb:, nb:] = _solve(A, dZM - dA @ N_rm)
-        self.N_rm = T[2 * nb:, nb:]
-        self.dN_rm = dT[2 * nb:, nb:]
+        # one LAPACK call for N and its rate: A [N, N_dot] = [ZM, dZM - dA N] needs N first, so two
+        self.N_rm = T[2 * nb:, nb:] = _solve(A, ZM)
+        self.dN_rm = dT[2 * nb:, nb:] = _solve(A, dZM - dA @ self.N_rm)
         T_inv = self.T_inv = _solve(T, self._eye)
         self.xi = T @ self.dq
-        self.Lambda = T_inv.T @ self.M @ T_inv
-        self.Lambda_r = self.Lambda[nb:2 * nb, nb:2 * nb]
-        self.Lambda_v = self.Lambda[2 * nb:, 2 * nb:]
         self.Gamma = T_inv.T @ (C - self.M @ (T_inv @ dT)) @ T_inv
         self.Gamma_r = self.Gamma[nb:2 * nb]
         self.Gamma_v = self.Gamma[2 * nb:]
         self.transform_valid = True
 
+    @property
+    def Lambda(self) -> np.ndarray:
+        """T^-T M T^-1 = blockdiag(I/m, Lambda_r, Lambda_v), computed when first asked for in a cycle."""
+        if self._lambda is None:
+            self._lambda = self.T_inv.T @ self.M @ self.T_inv
+        return self._lambda
+
+    @property
+    def Lambda_r(self) -> np.ndarray:
+        """The CoM block of the transformed inertia (nb, nb)."""
+        nb = self.nb
+        if self._lambda is not None:
+            return self._lambda[nb:2 * nb, nb:2 * nb]
+        cols = self.T_inv[:, nb:2 * nb]
+        return cols.T @ self.M @ cols
+
+    @property
+    def Lambda_v(self) -> np.ndarray:
+        """The null-space block of the transformed inertia (k, k)."""
+        return self.Lambda[2 * self.nb:, 2 * self.nb:]
+
     def _update_null_space(self) -> None:
         """Carry Z (k x n, orthonormal rows, J_r,m Z^T = 0) to this cycle, and its rate Z_dot."""
-        J, dJ = self.J_rm, self.dJ_rm
-        J_pinv = _solve(J @ J.T, J).T  # J^T (J J^T)^-1
+        J = self.J_rm
+        J_pinv_T = _solve(J @ J.T, J)  # (J^T (J J^T)^-1)^T
         Z = self.Z
         if Z is not None:
-            Z = Z - (Z @ J.T) @ J_pinv.T  # project the previous basis onto the new null space
+            Z = Z - (Z @ J.T) @ J_pinv_T  # project the previous basis onto the new null space
             gram = Z @ Z.T
-            drift = np.abs(gram - self._eye_k).max()
-            if drift < self._RESEED_DRIFT:
-                # one Newton-Schulz step towards the polar factor: orthonormal again to O(drift^2)
+            # one Newton-Schulz step towards the polar factor: orthonormal again to O(drift^2); the drift
+            # of one 3 kHz step is tiny, a large one means the configuration jumped (re-seed instead)
+            if abs(gram.trace() - self.k) < self._RESEED_DRIFT:
                 Z = 1.5 * Z - 0.5 * gram @ Z
             else:
                 Z = None
@@ -160,7 +186,7 @@ class Coordinates:
         self.Z = Z
         # The rate of the carried basis: no rotation within the null space, only what keeps
         # J Z^T = 0 (d/dt: dJ Z^T + J dZ^T = 0, dZ^T in the row space of J).
-        self.dZ = -(J_pinv @ (dJ @ Z.T)).T
+        self.dZ = -(Z @ self.dJ_rm.T) @ J_pinv_T
 
     def reset_null_space(self) -> None:
         """Forget the carried basis (after a jump in q); the next update seeds a new one."""
@@ -171,7 +197,6 @@ class Coordinates:
         """F(b) = S^T m g - grad psi(b) (8c): the sum of external forces on the system along the base axes."""
         return self.robot.weight_on_base() - stiffness.gradient(b)
 
-
     def torque(self, F: np.ndarray, f: np.ndarray, u: np.ndarray) -> np.ndarray:
         """Joint torques from the new-coordinate inputs, (17)/(29) with B_m = I.
 
@@ -179,8 +204,11 @@ class Coordinates:
         T^T col(F/m, f, u) + g.
         """
         nb = self.nb
-        return (self.J_p[:, nb:].T @ (F / self.robot.m) + self.J_rm.T @ f + self.N_rm.T @ u
-                + self.g[nb:])
+        inputs = self._inputs
+        inputs[:nb] = F / self.robot.m
+        inputs[nb:2 * nb] = f
+        inputs[2 * nb:] = u
+        return inputs @ self.T[:, nb:] + self.g[nb:]
 
 
 class ArmCom:
