@@ -41,6 +41,9 @@ CONSOLE_SCRIPTS = [
     "flexbase-analyze = flexbase_control.analysis:main",
     "flexbase-experiment = flexbase_control.experiment:main",
     "controller = flexbase_control.nodes.controller:main",
+    "estimator = flexbase_control.nodes.estimator:main",
+    "recorder = flexbase_control.nodes.recorder:main",
+    "sim_bridge = sim_bridge.node:main",
 ]
 
 setup(

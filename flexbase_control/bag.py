@@ -608,3 +608,23 @@ def bag_custom_data(path: str | Path) -> dict[str, str]:
     if not isinstance(custom, Mapping):
         raise BagError(f"{meta_path}: custom_data is not a mapping")
     return {str(k): str(v) for k, v in custom.items()}
+
+
+def update_custom_data(path: str | Path, values: Mapping[str, str]) -> None:
+    """Add or replace custom_data entries in a closed bag's metadata.yaml (string values)."""
+    import yaml
+
+    meta_path = Path(path) / "metadata.yaml"
+    if not meta_path.is_file():
+        raise BagError(f"path: {path} has no metadata.yaml (not a closed rosbag2 bag)")
+    for key, value in values.items():
+        if not isinstance(key, str) or not isinstance(value, str):
+            raise BagError(f"custom_data[{key!r}]: keys and values must be strings, got {type(value).__name__}")
+    meta = yaml.safe_load(meta_path.read_text())
+    info = meta["rosbag2_bagfile_information"]
+    custom = dict(info.get("custom_data") or {})
+    custom.update(values)
+    info["custom_data"] = custom
+    tmp = meta_path.with_suffix(".yaml.tmp")
+    tmp.write_text(yaml.safe_dump(meta, sort_keys=False))
+    tmp.replace(meta_path)

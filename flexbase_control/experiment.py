@@ -357,6 +357,9 @@ def build_parser() -> argparse.ArgumentParser:
                         help="extra ROS parameter files, applied after the preset (repeatable)")
     parser.add_argument("--state", choices=("truth", "estimated"), default="estimated",
                         help="base and momentum state from the estimator (default) or the simulator's truth")
+    parser.add_argument("--pacing", choices=("lockstep", "realtime"), default="lockstep",
+                        help="ros transport: the sim bridge waits for every answer (repeatable, default) or runs "
+                             "against the wall clock like hardware")
     parser.add_argument("--no-report", action="store_true", help="skip the figures in DIR/report")
     return parser
 
@@ -385,7 +388,8 @@ def main(argv: Sequence[str] | None = None) -> int:
             else:
                 from flexbase_control.ros_experiment import run_ros
 
-                result = run_ros(scenario, law, out, duration_s=duration, state_source=args.state)
+                result = run_ros(scenario, law, out, duration_s=duration, state_source=args.state,
+                                 pacing=args.pacing)
         except ExperimentError as exc:
             print(f"flexbase-experiment: error: {exc}", file=sys.stderr)
             return 1
