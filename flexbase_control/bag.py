@@ -28,6 +28,7 @@ b is the base displacement from the unstretched-spring position and S the base a
 from __future__ import annotations
 
 import math
+import struct
 from collections.abc import Iterable, Mapping, Sequence
 from dataclasses import dataclass, field
 from functools import lru_cache
@@ -118,13 +119,73 @@ def _vector(value: Any, size: int | None, name: str) -> np.ndarray:
     return arr
 
 
+_ZERO_COVARIANCE = np.zeros(36)
+_ZERO_COVARIANCE.flags.writeable = False
+
+
 def _covariance(value: Any, name: str) -> np.ndarray:
     if value is None:
-        return np.zeros(36)
+        return _ZERO_COVARIANCE
     arr = np.asarray(value, dtype=np.float64)
     if arr.size != 36:
         raise BagError(f"{name}: expected a 6x6 matrix (36 values), got shape {arr.shape}")
-    return arr.reshape(36).copy()
+    return arr.reshape(36)
+
+
+class _Template:
+    """A message of fixed layout (same strings, same array lengths) serialised by patching its numbers.
+
+    rosbags serialises a message in about 15 us; a 3 kHz run writes 10,000 of them per simulated
+    second. A template is serialised once by rosbags with a sentinel in every patched field, the
+    byte offsets of those fields are found, and each message is then a copy of the template with
+    the stamp and the doubles written in place (little-endian CDR, as rosbags writes it). The
+    test suite compares the bytes with rosbags' own serialisation.
+    """
+
+    _SENTINEL_SEC, _SENTINEL_NSEC = 0x5EC0_5EC1, 0x2A5F_0E11
+
+    def __init__(self, store: Typestore, msgtype: str, msg: object, arrays: Mapping[str, int],
+                 stamped: bool = True):
+        data = bytes(store.serialize_cdr(msg, msgtype))
+        if data[:4] != b"\x00\x01\x00\x00":
+            raise BagError(f"{msgtype}: expected little-endian CDR from rosbags")
+        self.template = data
+        self.stamp_offset = self._find(data, struct.pack("<iI", self._SENTINEL_SEC, self._SENTINEL_NSEC),
+                                       f"{msgtype} stamp") if stamped else None
+        self.offsets = {}
+        for name, base in arrays.items():
+            self.offsets[name] = self._find(data, struct.pack("<d", _sentinel(base)), f"{msgtype}.{name}")
+
+    @staticmethod
+    def _find(data: bytes, pattern: bytes, what: str) -> int:
+        offset = data.find(pattern)
+        if offset < 0 or data.find(pattern, offset + 1) >= 0:
+            raise BagError(f"{what}: cannot locate the field in the serialised template")
+        return offset
+
+    def render(self, t_ns: int | None, arrays: Mapping[str, np.ndarray]) -> bytes:
+        """The serialised message with this stamp and these arrays (doubles, lengths as in the template)."""
+        buf = self._buffer
+        if self.stamp_offset is not None:
+            sec, nanosec = divmod(t_ns, _NS_PER_S)
+            struct.pack_into("<iI", buf, self.stamp_offset, sec, nanosec)
+        views = self._views
+        for name, values in arrays.items():
+            views[name][:] = values
+        return bytes(buf)
+
+    def bind(self, sizes: Mapping[str, int]) -> _Template:
+        """Prepare the writable buffer and the little-endian views of its arrays (sizes in doubles)."""
+        self._buffer = bytearray(self.template)
+        self._views = {name: np.frombuffer(self._buffer, dtype="<f8", count=sizes[name], offset=offset)
+                       for name, offset in self.offsets.items()}
+        return self
+
+
+def _sentinel(base: int, count: int = 1) -> float | np.ndarray:
+    """Distinct, recognisable doubles for locating fields in a serialised template."""
+    values = 1.0e-300 * (1 + base * 97 + np.arange(count)) + 0.123456789e-301
+    return float(values[0]) if count == 1 else values
 
 
 class BagWriter:
@@ -167,6 +228,7 @@ class BagWriter:
         self._vector3 = types["geometry_msgs/msg/Vector3"]
         self._quaternion = types["geometry_msgs/msg/Quaternion"]
         self._pose_stamped = types[POSE_STAMPED]
+        self._templates: dict[tuple, _Template] = {}
 
     # -- lifecycle ---------------------------------------------------------------------------
     def open(self) -> None:
@@ -232,34 +294,49 @@ class BagWriter:
         self._connections[topic] = conn
         return conn
 
-    def _write(self, topic: str, msgtype: str, t_ns: int, msg: object) -> None:
-        conn = self._connection(topic, msgtype)
-        self._require_open().write(conn, t_ns, self._store.serialize_cdr(msg, msgtype))
-
-    def _header_at(self, t_ns: int, frame_id: str) -> object:
-        sec, nanosec = divmod(t_ns, _NS_PER_S)
-        return self._header(stamp=self._time(sec=sec, nanosec=nanosec), frame_id=frame_id)
-
     # -- contract topics ----------------------------------------------------------------------
+    def _stamp_template(self, frame_id: str):
+        return self._header(stamp=self._time(sec=_Template._SENTINEL_SEC, nanosec=_Template._SENTINEL_NSEC),
+                            frame_id=frame_id)
+
+    def _write_raw(self, topic: str, msgtype: str, t_ns: int, data: bytes) -> None:
+        conn = self._connection(topic, msgtype)
+        self._require_open().write(conn, t_ns, data)
+
     def joint_state(self, t_s: float, names: Sequence[str], position: Any, velocity: Any,
                     effort: Any) -> None:
         """One /joint_states message; velocity or effort may be None (sent empty, as ROS allows)."""
         t_ns = _to_ns(t_s)
-        names = [str(n) for n in names]
+        names = tuple(str(n) for n in names)
         n = len(names)
-        pos = _vector(position, n, "position")
-        vel = np.empty(0) if velocity is None else _vector(velocity, n, "velocity")
-        eff = np.empty(0) if effort is None else _vector(effort, n, "effort")
-        msg = self._joint_state(header=self._header_at(t_ns, ""), name=names, position=pos,
-                                velocity=vel, effort=eff)
-        self._write(TOPIC_JOINT_STATES, JOINT_STATE, t_ns, msg)
+        arrays = {"position": _vector(position, n, "position")}
+        if velocity is not None:
+            arrays["velocity"] = _vector(velocity, n, "velocity")
+        if effort is not None:
+            arrays["effort"] = _vector(effort, n, "effort")
+        key = (JOINT_STATE, names, tuple(arrays))
+        template = self._templates.get(key)
+        if template is None:
+            fields = {name: _sentinel(i, n) if name in arrays else np.empty(0)
+                      for i, name in enumerate(("position", "velocity", "effort"))}
+            msg = self._joint_state(header=self._stamp_template(""), name=list(names), **fields)
+            template = self._templates[key] = _Template(
+                self._store, JOINT_STATE, msg, {name: i for i, name in enumerate(("position", "velocity", "effort"))
+                                                if name in arrays}).bind(dict.fromkeys(arrays, n))
+        self._write_raw(TOPIC_JOINT_STATES, JOINT_STATE, t_ns, template.render(t_ns, arrays))
 
     def effort_command(self, t_s: float, tau: Any) -> None:
         """One /effort_controller/commands message (joint torques, N m, arm joint order)."""
         t_ns = _to_ns(t_s)
-        msg = self._multi_array(layout=self._layout(dim=[], data_offset=0),
-                                data=_vector(tau, None, "tau"))
-        self._write(TOPIC_EFFORT_COMMANDS, FLOAT64_MULTI_ARRAY, t_ns, msg)
+        data = _vector(tau, None, "tau")
+        key = (FLOAT64_MULTI_ARRAY, data.size)
+        template = self._templates.get(key)
+        if template is None:
+            msg = self._multi_array(layout=self._layout(dim=[], data_offset=0), data=_sentinel(0, data.size)
+                                    if data.size > 1 else np.array([_sentinel(0)]))
+            template = self._templates[key] = _Template(self._store, FLOAT64_MULTI_ARRAY, msg, {"data": 0},
+                                                        stamped=False).bind({"data": data.size})
+        self._write_raw(TOPIC_EFFORT_COMMANDS, FLOAT64_MULTI_ARRAY, t_ns, template.render(None, {"data": data}))
 
     def odometry(self, topic: str, t_s: float, position: Any, velocity: Any, *,
                  pose_covariance: Any = None, twist_covariance: Any = None, angular: Any = None,
@@ -271,17 +348,25 @@ class BagWriter:
         /flexbase/momentum (p, p-dot, p-ddot as ``angular``, child_frame_id "momentum").
         """
         t_ns = _to_ns(t_s)
-        px, py, pz = _vector(position, 3, "position")
-        vx, vy, vz = _vector(velocity, 3, "velocity")
-        ax, ay, az = (0.0, 0.0, 0.0) if angular is None else _vector(angular, 3, "angular")
-        pose = self._pose(position=self._point(x=px, y=py, z=pz),
-                          orientation=self._quaternion(x=0.0, y=0.0, z=0.0, w=1.0))
-        twist = self._twist(linear=self._vector3(x=vx, y=vy, z=vz), angular=self._vector3(x=ax, y=ay, z=az))
-        msg = self._odometry(
-            header=self._header_at(t_ns, frame_id), child_frame_id=child_frame_id,
-            pose=self._pose_cov(pose=pose, covariance=_covariance(pose_covariance, "pose_covariance")),
-            twist=self._twist_cov(twist=twist, covariance=_covariance(twist_covariance, "twist_covariance")))
-        self._write(topic, ODOMETRY, t_ns, msg)
+        arrays = {"position": _vector(position, 3, "position"), "linear": _vector(velocity, 3, "velocity"),
+                  "angular": np.zeros(3) if angular is None else _vector(angular, 3, "angular"),
+                  "pose_covariance": _covariance(pose_covariance, "pose_covariance"),
+                  "twist_covariance": _covariance(twist_covariance, "twist_covariance")}
+        key = (ODOMETRY, frame_id, child_frame_id)
+        template = self._templates.get(key)
+        if template is None:
+            s = {name: _sentinel(i, arr.size) for i, (name, arr) in enumerate(arrays.items())}
+            pose = self._pose(position=self._point(x=s["position"][0], y=s["position"][1], z=s["position"][2]),
+                              orientation=self._quaternion(x=0.0, y=0.0, z=0.0, w=1.0))
+            twist = self._twist(linear=self._vector3(x=s["linear"][0], y=s["linear"][1], z=s["linear"][2]),
+                                angular=self._vector3(x=s["angular"][0], y=s["angular"][1], z=s["angular"][2]))
+            msg = self._odometry(header=self._stamp_template(frame_id), child_frame_id=child_frame_id,
+                                 pose=self._pose_cov(pose=pose, covariance=s["pose_covariance"]),
+                                 twist=self._twist_cov(twist=twist, covariance=s["twist_covariance"]))
+            template = self._templates[key] = _Template(self._store, ODOMETRY, msg,
+                                                        {name: i for i, name in enumerate(arrays)}).bind(
+                {name: arr.size for name, arr in arrays.items()})
+        self._write_raw(topic, ODOMETRY, t_ns, template.render(t_ns, arrays))
 
     def marker_pose(self, t_s: float, position: Any, quaternion_xyzw: Any = (0.0, 0.0, 0.0, 1.0),
                     frame_id: str = "world", *, log_time_s: float | None = None) -> None:
@@ -292,15 +377,21 @@ class BagWriter:
         """
         t_ns = _to_ns(t_s)
         log_ns = t_ns if log_time_s is None else _to_ns(log_time_s, "log_time_s")
-        px, py, pz = _vector(position, 3, "position")
         quat = _vector(quaternion_xyzw, 4, "quaternion_xyzw")
         if not abs(np.linalg.norm(quat) - 1.0) < 1e-6:
             raise BagError(f"quaternion_xyzw: must be a unit quaternion, got norm {np.linalg.norm(quat)}")
-        qx, qy, qz, qw = quat
-        pose = self._pose(position=self._point(x=px, y=py, z=pz),
-                          orientation=self._quaternion(x=qx, y=qy, z=qz, w=qw))
-        self._write(TOPIC_MARKER_POSE, POSE_STAMPED, log_ns,
-                    self._pose_stamped(header=self._header_at(t_ns, frame_id), pose=pose))
+        arrays = {"position": _vector(position, 3, "position"), "orientation": quat}
+        key = (POSE_STAMPED, frame_id)
+        template = self._templates.get(key)
+        if template is None:
+            p, q = _sentinel(0, 3), _sentinel(1, 4)
+            pose = self._pose(position=self._point(x=p[0], y=p[1], z=p[2]),
+                              orientation=self._quaternion(x=q[0], y=q[1], z=q[2], w=q[3]))
+            msg = self._pose_stamped(header=self._stamp_template(frame_id), pose=pose)
+            template = self._templates[key] = _Template(self._store, POSE_STAMPED, msg,
+                                                        {"position": 0, "orientation": 1}).bind(
+                {"position": 3, "orientation": 4})
+        self._write_raw(TOPIC_MARKER_POSE, POSE_STAMPED, log_ns, template.render(t_ns, arrays))
 
     def write_serialized(self, topic: str, msgtype: str, t_ns: int, rawdata: bytes | memoryview, *,
                          offered_qos_profiles: Sequence[Qos] | None = None, msgdef: str | None = None,

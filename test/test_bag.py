@@ -200,3 +200,67 @@ def test_reading_60k_joint_states_is_fast(tmp_path):
     assert js["position"].shape == (n, 7)
     np.testing.assert_array_equal(js["position"][:, 3], q)
     assert elapsed < 10.0, f"reading {n} joint states took {elapsed:.1f} s"
+
+
+def test_patched_templates_serialise_exactly_like_rosbags(tmp_path):
+    """The fast writer patches numbers into a serialised template: the bytes must equal rosbags' own."""
+    from flexbase_control.bag import (
+        FLOAT64_MULTI_ARRAY,
+        JOINT_STATE,
+        ODOMETRY,
+        POSE_STAMPED,
+        TOPIC_EFFORT_COMMANDS,
+        TOPIC_JOINT_STATES,
+        TOPIC_MARKER_POSE,
+        BagWriter,
+        jazzy_typestore,
+    )
+
+    store = jazzy_typestore()
+    types = store.types
+    rng = np.random.default_rng(3)
+    captured = []
+    with BagWriter(tmp_path / "bag") as writer:
+        writer._write_raw = lambda topic, msgtype, t_ns, data: captured.append((topic, msgtype, t_ns, data))
+        for _ in range(20):
+            t = float(rng.uniform(0, 5e4))
+            q, dq, tau = rng.normal(size=(3, 7))
+            writer.joint_state(t, [f"joint{i}" for i in range(1, 8)], q, dq, tau)
+            writer.effort_command(t, tau)
+            cov = rng.normal(size=(6, 6))
+            writer.odometry("/flexbase/base_state", t, q[:3], dq[:3], angular=tau[:3], pose_covariance=cov,
+                            twist_covariance=cov.T, frame_id="world", child_frame_id="base")
+            quat = rng.normal(size=4)
+            writer.marker_pose(t, q[3:6], quat / np.linalg.norm(quat), log_time_s=t + 0.001)
+            t_ns = round(t * 1e9)
+            stamp = types["builtin_interfaces/msg/Time"](sec=t_ns // 10**9, nanosec=t_ns % 10**9)
+            header = lambda frame, stamp=stamp: types["std_msgs/msg/Header"](stamp=stamp, frame_id=frame)  # noqa: E731
+            expected = [
+                (TOPIC_JOINT_STATES, JOINT_STATE, types[JOINT_STATE](
+                    header=header(""), name=[f"joint{i}" for i in range(1, 8)], position=q, velocity=dq, effort=tau)),
+                (TOPIC_EFFORT_COMMANDS, FLOAT64_MULTI_ARRAY, types[FLOAT64_MULTI_ARRAY](
+                    layout=types["std_msgs/msg/MultiArrayLayout"](dim=[], data_offset=0), data=tau)),
+            ]
+            point = types["geometry_msgs/msg/Point"]
+            vec = types["geometry_msgs/msg/Vector3"]
+            quat_t = types["geometry_msgs/msg/Quaternion"]
+            odom = types[ODOMETRY](
+                header=header("world"), child_frame_id="base",
+                pose=types["geometry_msgs/msg/PoseWithCovariance"](
+                    pose=types["geometry_msgs/msg/Pose"](position=point(x=q[0], y=q[1], z=q[2]),
+                                                         orientation=quat_t(x=0.0, y=0.0, z=0.0, w=1.0)),
+                    covariance=cov.reshape(36)),
+                twist=types["geometry_msgs/msg/TwistWithCovariance"](
+                    twist=types["geometry_msgs/msg/Twist"](linear=vec(x=dq[0], y=dq[1], z=dq[2]),
+                                                           angular=vec(x=tau[0], y=tau[1], z=tau[2])),
+                    covariance=cov.T.reshape(36)))
+            expected.append(("/flexbase/base_state", ODOMETRY, odom))
+            qn = quat / np.linalg.norm(quat)
+            pose = types[POSE_STAMPED](header=header("world"), pose=types["geometry_msgs/msg/Pose"](
+                position=point(x=q[3], y=q[4], z=q[5]), orientation=quat_t(x=qn[0], y=qn[1], z=qn[2], w=qn[3])))
+            expected.append((TOPIC_MARKER_POSE, POSE_STAMPED, pose))
+            got = captured[-4:]
+            for (topic, msgtype, msg), (g_topic, g_type, _g_ns, g_data) in zip(expected, got, strict=True):
+                assert (g_topic, g_type) == (topic, msgtype)
+                assert g_data == bytes(store.serialize_cdr(msg, msgtype)), topic
+            assert got[-1][2] == round((t + 0.001) * 1e9)  # the marker is logged when it arrived
