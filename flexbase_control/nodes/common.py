@@ -137,7 +137,14 @@ class FaultLog:
 
 
 class RateStats:
-    """Cycle periods and compute times of a loop: achieved rate, percentiles, deadline misses."""
+    """Cycle periods and compute times of a loop: achieved rate, percentiles, deadline misses.
+
+    Keeps a window of recent cycles for the 1 Hz diagnostics and, for the whole run, a
+    histogram of the period error |period - nominal| in 1 us bins (up to 20 ms), so the
+    run's jitter percentile is exact without storing every cycle.
+    """
+
+    _HISTOGRAM_BINS = 20_000
 
     def __init__(self, period_s: float, window: int = 4096):
         self.period_s = period_s
@@ -148,14 +155,23 @@ class RateStats:
         self.misses = 0
         self.total_cycles = 0
         self._last_start: float | None = None
+        self._first_start: float | None = None
         self._window_start: float | None = None
         self._window_cycles = 0
+        self._jitter_histogram = np.zeros(self._HISTOGRAM_BINS + 1, dtype=np.int64)
+        self._period_us_nominal = period_s * 1e6
 
     def record(self, start_s: float, compute_s: float, missed: bool) -> None:
         """One cycle that started at start_s (monotonic) and computed for compute_s."""
         i = self.count % self.window
         self.compute_us[i] = compute_s * 1e6
-        self.period_us[i] = 0.0 if self._last_start is None else (start_s - self._last_start) * 1e6
+        if self._last_start is None:
+            self.period_us[i] = 0.0
+            self._first_start = start_s
+        else:
+            period = (start_s - self._last_start) * 1e6
+            self.period_us[i] = period
+            self._jitter_histogram[min(int(abs(period - self._period_us_nominal)), self._HISTOGRAM_BINS)] += 1
         self._last_start = start_s
         if self._window_start is None:
             self._window_start = start_s
@@ -165,7 +181,10 @@ class RateStats:
         self.misses += int(missed)
 
     def summary(self, now_s: float) -> dict[str, float]:
-        """Rate since the last summary and compute-time/jitter percentiles over the window; resets the rate."""
+        """Rate since the last summary and compute-time/jitter percentiles over the window; resets the rate.
+
+        The ``*_run`` entries cover every cycle since the start.
+        """
         filled = min(self.count, self.window)
         compute = self.compute_us[:filled]
         periods = self.period_us[:filled][self.period_us[:filled] > 0]
@@ -179,6 +198,18 @@ class RateStats:
         if periods.size:
             jitter = np.abs(periods - self.period_s * 1e6)
             out.update(period_jitter_p99_us=float(np.percentile(jitter, 99)))
+        out.update(self.run_summary())
+        return out
+
+    def run_summary(self) -> dict[str, float]:
+        """Whole-run figures: mean rate, period-error p99 (us, 1 us resolution) and the missed fraction."""
+        out: dict[str, float] = {}
+        if self.total_cycles > 1 and self._last_start is not None and self._first_start is not None:
+            span = self._last_start - self._first_start
+            out["rate_hz_run"] = (self.total_cycles - 1) / span if span > 0 else 0.0
+            cumulative = np.cumsum(self._jitter_histogram)
+            out["period_jitter_p99_us_run"] = float(np.searchsorted(cumulative, 0.99 * cumulative[-1]))
+            out["missed_ratio_run"] = self.misses / self.total_cycles
         return out
 
 
