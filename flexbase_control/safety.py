@@ -7,6 +7,7 @@ the previous output) hold for every law, every mode and every transport.
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass
 
 import numpy as np
@@ -66,6 +67,8 @@ class TorqueGuard:
         self.max_step = config.max_effort_rate_nm_per_s * dt_s
         self.previous = np.zeros_like(self.limits)
         self._out = np.zeros_like(self.limits)
+        self._step = np.zeros_like(self.limits)
+        self._lower = -self.limits
         self.rejected = 0
         self.clamped = 0
         self.rate_limited = 0
@@ -76,18 +79,20 @@ class TorqueGuard:
 
     def apply(self, tau: np.ndarray) -> np.ndarray:
         """The safe torque for this cycle (a new array); the guard remembers it as the previous one."""
-        out = self._out
-        if tau.shape != self.previous.shape or not np.all(np.isfinite(tau)):
+        out, previous = self._out, self.previous
+        # the sum is finite exactly when every entry is (or the entries are huge: then check one by one)
+        if tau.shape != previous.shape or not (math.isfinite(tau.sum()) or np.isfinite(tau).all()):
             self.rejected += 1
-            out[:] = self.previous
+            out[:] = previous
         else:
-            np.clip(tau, -self.limits, self.limits, out=out)
-            if not np.array_equal(out, tau):
+            np.clip(tau, self._lower, self.limits, out=out)
+            if not (out == tau).all():
                 self.clamped += 1
-        step = out - self.previous
-        if np.abs(step).max() > self.max_step:
+        step = self._step
+        np.subtract(out, previous, out=step)
+        if step.max() > self.max_step or step.min() < -self.max_step:
             self.rate_limited += 1
             np.clip(step, -self.max_step, self.max_step, out=step)
-            out[:] = self.previous + step
-        self.previous[:] = out
+            np.add(previous, step, out=out)
+        previous[:] = out
         return out.copy()
