@@ -43,6 +43,7 @@ CONSOLE_SCRIPTS = [
     "controller = flexbase_control.nodes.controller:main",
     "estimator = flexbase_control.nodes.estimator:main",
     "recorder = flexbase_control.nodes.recorder:main",
+    "flexbase-recover-bag = flexbase_control.nodes.recorder:recover_main",
     "sim_bridge = sim_bridge.node:main",
 ]
 

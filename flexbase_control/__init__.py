@@ -5,4 +5,12 @@ Python over numpy and pinocchio and knows nothing of ROS; ``flexbase_control.nod
 holds the thin rclpy adapters.
 """
 
+import os
+
+# OpenBLAS worker threads spin between the many tiny matrix products of a kHz control loop: on a
+# small machine they double a node's CPU use for no speed-up. Set before numpy loads; an explicit
+# setting in the environment wins.
+os.environ.setdefault("OPENBLAS_NUM_THREADS", "1")
+
+
 __version__ = "0.1.0"

@@ -94,8 +94,8 @@ HEALTH_UNINITIALISED = "uninitialised"
 #: discretisation is exact for any step).
 _MAX_NONLINEAR_STEP_S = 2e-3
 #: the discretisation of a linear model is cached per step length quantised to this.
-_DT_QUANTUM_S = 1e-9
-_DT_CACHE_SIZE = 256
+_DT_QUANTUM_S = 1e-6
+_DT_CACHE_SIZE = 4096
 #: finite-difference step for the third derivative of psi in the p-ddot covariance.
 _HESSIAN_FD_STEP_M = 1e-6
 

@@ -213,6 +213,41 @@ class RateStats:
         return out
 
 
+def ignore_message(_msg: object) -> None:
+    """Callback of the subscriptions a loop takes from directly (never spun by an executor)."""
+
+
+def take_latest(subscription, msg_type):
+    """The newest message waiting on ``subscription`` (older ones discarded), or None."""
+    latest = None
+    while True:
+        taken = subscription.handle.take_message(msg_type, False)
+        if taken is None:
+            return latest
+        latest = taken[0]
+
+
+def take_all(subscription, msg_type) -> list:
+    """Every message waiting on ``subscription``, oldest first."""
+    taken = []
+    while True:
+        item = subscription.handle.take_message(msg_type, False)
+        if item is None:
+            return taken
+        taken.append(item[0])
+
+
+def drop_clock_subscription(node: Node) -> None:
+    """Remove rclpy's own /clock subscription of a node under use_sim_time.
+
+    It would run a callback per simulation step (3 kHz) on the executor thread; the nodes'
+    loops read /clock themselves and set the node's clock where a stamp needs it.
+    """
+    for subscription in list(node.subscriptions):
+        if subscription.topic_name == TOPIC_CLOCK:
+            node.destroy_subscription(subscription)
+
+
 def run_node(factory: Callable[[], Node], args: Sequence[str] | None = None,
              spin: Callable[[Node], None] | None = None) -> int:
     """main() of a node: init, build, spin until SIGINT/SIGTERM, clean up; exit code 2 if it cannot start."""

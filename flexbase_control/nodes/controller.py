@@ -70,9 +70,12 @@ from flexbase_control.nodes.common import (
     RateStats,
     declare,
     diagnostic_array,
+    drop_clock_subscription,
+    ignore_message,
     run_node,
     stamp_to_s,
     status,
+    take_latest,
 )
 from flexbase_control.safety import SafetyConfig, SafetyConfigError
 from flexbase_control.stiffness import StiffnessError, stiffness_from_config
@@ -178,15 +181,18 @@ class ControllerNode(Node):
                                     parameter_overrides=io_overrides, enable_rosout=False)
         triggered = values["loop.mode"] == "triggered"
         self.sub_joints = self.io.create_subscription(
-            JointState, TOPIC_JOINT_STATES, self._on_joint_state_triggered if triggered else _ignore, QOS_HIGH_RATE)
-        self.sub_base = self.io.create_subscription(Odometry, TOPIC_BASE_STATE, _ignore, QOS_HIGH_RATE)
-        self.sub_momentum = self.io.create_subscription(Odometry, TOPIC_MOMENTUM, _ignore, QOS_HIGH_RATE)
-        self.sub_clock = self.io.create_subscription(Clock, TOPIC_CLOCK, _ignore, QOS_HIGH_RATE) \
+            JointState, TOPIC_JOINT_STATES, self._on_joint_state_triggered if triggered else ignore_message,
+            QOS_HIGH_RATE)
+        self.sub_base = self.io.create_subscription(Odometry, TOPIC_BASE_STATE, ignore_message, QOS_HIGH_RATE)
+        self.sub_momentum = self.io.create_subscription(Odometry, TOPIC_MOMENTUM, ignore_message, QOS_HIGH_RATE)
+        self.sub_clock = self.io.create_subscription(Clock, TOPIC_CLOCK, ignore_message, QOS_HIGH_RATE) \
             if self.use_sim_time else None
         self.pub_command = self.io.create_publisher(Float64MultiArray, TOPIC_EFFORT_COMMANDS, QOS_HIGH_RATE)
         self.command = Float64MultiArray()
         self.command.layout.dim = [MultiArrayDimension(label="joints", size=self.robot.n, stride=self.robot.n)]
         self.pub_diagnostics = self.create_publisher(DiagnosticArray, TOPIC_DIAGNOSTICS, QOS_RELIABLE)
+        if self.use_sim_time:
+            drop_clock_subscription(self)
         self.add_on_set_parameters_callback(self._on_set_parameters)
         self.create_timer(values["diagnostics_period_s"], self._publish_diagnostics)
         self._thread: threading.Thread | None = None
@@ -289,7 +295,7 @@ class ControllerNode(Node):
     def _now_s(self) -> float | None:
         """ROS time: the newest /clock under use_sim_time (None before the first), else the system clock."""
         if self.sub_clock is not None:
-            taken = _take_latest(self.sub_clock, Clock)
+            taken = take_latest(self.sub_clock, Clock)
             if taken is not None:
                 self.clock_s = stamp_to_s(taken.clock)
             return self.clock_s
@@ -299,13 +305,13 @@ class ControllerNode(Node):
         now = self._now_s()
         if now is None:
             return  # simulation time has not started
-        msg = joint_msg if joint_msg is not None else _take_latest(self.sub_joints, JointState)
+        msg = joint_msg if joint_msg is not None else take_latest(self.sub_joints, JointState)
         if msg is not None:
             self._read_joint_state(msg, now)
-        base_msg = _take_latest(self.sub_base, Odometry)
+        base_msg = take_latest(self.sub_base, Odometry)
         if base_msg is not None:
             self._read_base_state(base_msg, now)
-        momentum_msg = _take_latest(self.sub_momentum, Odometry)
+        momentum_msg = take_latest(self.sub_momentum, Odometry)
         if momentum_msg is not None:
             self._read_momentum(momentum_msg, now)
         joint_age = now - self.joint_stamp_s
@@ -371,7 +377,11 @@ class ControllerNode(Node):
                 "run": f"running {self.core.law_name}"}[mode]
         if self.core.last_failure and mode == "safe":
             text += f" (last failure: {self.core.last_failure})"
-        (logger.info if mode == MODE_RUN or mode == "hold" else logger.warning)(text)
+        # rclpy ties a severity to each call site: one call per severity
+        if mode in (MODE_RUN, "hold"):
+            logger.info(text)
+        else:
+            logger.warning(text)
 
     # ------------------------------------------------------------------ diagnostics
     def _publish_diagnostics(self) -> None:
@@ -393,20 +403,6 @@ class ControllerNode(Node):
         if self._thread is not None:
             self._thread.join(timeout=2.0)
         self.io.destroy_node()
-
-
-def _ignore(_msg: object) -> None:
-    """Callback of the subscriptions the loop takes from directly (never spun)."""
-
-
-def _take_latest(subscription, msg_type):
-    """The newest message waiting on ``subscription`` (older ones discarded), or None."""
-    latest = None
-    while True:
-        taken = subscription.handle.take_message(msg_type, False)
-        if taken is None:
-            return latest
-        latest = taken[0]
 
 
 def main(args: Sequence[str] | None = None) -> int:

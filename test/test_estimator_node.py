@@ -1,0 +1,630 @@
+"""The estimator node as a process over DDS: tracking, health over a marker gap, bad input, clock jumps, refusals.
+
+A harness node in this process publishes what a camera and a still arm would: a base oscillating
+at the natural frequency of its spring (an exact solution of m b-ddot = w - k b, so the truth is
+a closed form), seen by the marker at 1 kHz with N(0, 0.5 mm) noise and stamped 1 ms before it
+is sent, and /joint_states at 3 kHz. It reads /flexbase/base_state, /flexbase/momentum and
+/diagnostics back by taking from its subscriptions (no executor in the 3 kHz loop). The marker's
+rest position comes from MuJoCo, independently of the pinocchio model the node uses.
+
+Run with ``-s`` to see the measured rates, errors, latency and cost.
+"""
+
+from __future__ import annotations
+
+import math
+import re
+import struct
+import subprocess
+import sys
+import time
+from dataclasses import dataclass, field, fields
+from pathlib import Path
+
+import mujoco
+import numpy as np
+import pytest
+import rclpy
+from diagnostic_msgs.msg import DiagnosticArray
+from geometry_msgs.msg import PoseStamped
+from nav_msgs.msg import Odometry
+from rclpy.qos import HistoryPolicy, QoSProfile, ReliabilityPolicy
+from rclpy.serialization import deserialize_message, serialize_message
+from rosgraph_msgs.msg import Clock
+from rosutil import fresh_domain_id, node_process, ros_env
+from rosutil import test_context as ros_context
+from sensor_msgs.msg import JointState
+
+from flexbase_control.bag import TOPIC_BASE_STATE, TOPIC_JOINT_STATES, TOPIC_MARKER_POSE, TOPIC_MOMENTUM
+from flexbase_control.estimation import MEASUREMENT_OUTCOMES, EstimatorConfig
+from flexbase_control.model import RobotModel
+from flexbase_control.nodes.common import QOS_HIGH_RATE, QOS_RELIABLE, TOPIC_CLOCK, TOPIC_DIAGNOSTICS, s_to_stamp
+from flexbase_control.nodes.estimator import (
+    PARAMETERS,
+    EstimatorNode,
+    OdometryMessage,
+    OdometryWire,
+    estimator_config,
+    marker_origin_from_model,
+)
+
+pytestmark = pytest.mark.ros
+
+K_SPRING = 2260.0
+SIGMA_M = 0.5e-3
+LATENCY_S = 1e-3
+MARKER_EVERY = 3  # joint-state ticks per marker: 3 kHz joints, 1 kHz markers
+JOINT_WINDOW_S = 0.04  # each kind of bad joint state is sent this long (its stamps stay within history_s)
+TICK_S = 1.0 / 3000.0
+DIAGNOSTICS_PERIOD_S = 0.05
+Q_ARM = [0.0, 0.6, 0.0, 1.6, 0.0, 0.9, 0.0]
+PYTHON = Path(sys.executable).name
+NODE = ["-m", "flexbase_control.nodes.estimator", "--ros-args"]
+#: RMS bounds: a few times what the core reaches offline (0.12 mm, a few mm/s) at 1 kHz, 0.5 mm noise
+B_RMS_BOUND_M = 0.4e-3
+B_DOT_RMS_BOUND_M_S = 12e-3
+#: load-tolerant floors, against a node that stops using or publishing markers, not performance targets
+#: (near 1 on an idle machine, 0.4-0.9 for publications on the shared 2-core one; -s prints them):
+#: markers that must arrive through best-effort DDS, and markers that must get a publication of their own
+MIN_ARRIVED_SHARE = 0.5
+MIN_PUBLISHED_SHARE = 0.1
+_CONFIG = EstimatorConfig()
+
+
+def _report(text: str) -> None:
+    print(text)
+
+
+def mujoco_marker_origin(model_file: str) -> np.ndarray:
+    """World position of the base body at base qpos = 0, computed by MuJoCo (not pinocchio)."""
+    robot = RobotModel(model_file)
+    model = mujoco.MjModel.from_xml_path(str(robot.path))
+    data = mujoco.MjData(model)
+    data.qpos[:] = 0.0  # b = 0 (the arm's joints do not move the base body)
+    mujoco.mj_kinematics(model, data)
+    return data.xpos[mujoco.mj_name2id(model, mujoco.mjtObj.mjOBJ_BODY, robot.base_body_name)].copy()
+
+
+class Oscillation:
+    """b = b_d + A sin(omega (t - t_ref) + phase) per axis, omega = sqrt(k/m): exact with the arm still."""
+
+    def __init__(self, robot: RobotModel, t_ref: float):
+        self.m = robot.m
+        self.omega = math.sqrt(K_SPRING / robot.m)
+        self.b_d = robot.base_axes.T @ (robot.m * robot.gravity) / K_SPRING
+        self.amplitude = np.array([0.03, 0.02, 0.07]) if robot.nb == 3 else np.array([0.07])
+        self.phase = np.array([0.0, 0.5 * math.pi, 0.0])[:robot.nb]
+        self.t_ref = t_ref
+
+    def b(self, t: np.ndarray) -> np.ndarray:
+        return self.b_d + self.amplitude * np.sin(self.omega * (np.asarray(t)[..., None] - self.t_ref) + self.phase)
+
+    def b_dot(self, t: np.ndarray) -> np.ndarray:
+        return self.amplitude * self.omega * np.cos(self.omega * (np.asarray(t)[..., None] - self.t_ref)
+                                                    + self.phase)
+
+
+@dataclass
+class Received:
+    """What the harness read back, one row per message."""
+
+    # recv, stamp, S b (3), S b-dot (3), pose covariance[0], then the diagonals (xx, yy, zz) of the
+    # pose and twist covariances
+    base: list[tuple] = field(default_factory=list)
+    momentum: list[tuple] = field(default_factory=list)   # stamp, p(3), p_dot(3), p_ddot(3), cov0
+    diagnostics: list[tuple[float, dict[str, str]]] = field(default_factory=list)
+
+    def base_array(self, since: float = -math.inf, until: float = math.inf) -> np.ndarray:
+        rows = np.array(self.base, dtype=float).reshape(-1, 15)
+        return rows[(rows[:, 1] >= since) & (rows[:, 1] < until)]
+
+    def momentum_array(self) -> np.ndarray:
+        return np.array(self.momentum, dtype=float).reshape(-1, 11)
+
+    def latest_diagnostics(self) -> dict[str, str]:
+        return self.diagnostics[-1][1] if self.diagnostics else {}
+
+
+class Harness:
+    """Camera, arm and clock stand-ins on one node, and the reader of the node's outputs."""
+
+    def __init__(self, context, robot: RobotModel, origin: np.ndarray, sim_time_s: float | None = None,
+                 seed: int = 1):
+        self.robot = robot
+        self.origin = origin
+        self.node = rclpy.create_node("estimator_test_harness", context=context, start_parameter_services=False,
+                                      enable_rosout=False)
+        self.pub_marker = self.node.create_publisher(PoseStamped, TOPIC_MARKER_POSE, QOS_HIGH_RATE)
+        self.pub_joints = self.node.create_publisher(JointState, TOPIC_JOINT_STATES, QOS_HIGH_RATE)
+        self.pub_clock = self.node.create_publisher(Clock, TOPIC_CLOCK, QOS_HIGH_RATE)
+        deep = QoSProfile(depth=100, history=HistoryPolicy.KEEP_LAST, reliability=ReliabilityPolicy.BEST_EFFORT)
+        self.sub_base = self.node.create_subscription(Odometry, TOPIC_BASE_STATE, lambda _m: None, deep)
+        self.sub_momentum = self.node.create_subscription(Odometry, TOPIC_MOMENTUM, lambda _m: None, deep)
+        self.sub_diagnostics = self.node.create_subscription(DiagnosticArray, TOPIC_DIAGNOSTICS, lambda _m: None,
+                                                             QOS_RELIABLE)
+        self.sim = sim_time_s is not None
+        self._sim_offset = (sim_time_s - time.monotonic()) if self.sim else 0.0
+        self.truth = Oscillation(robot, self.now())
+        self.rng = np.random.default_rng(seed)
+        self.received = Received()
+        self.markers_sent: list[float] = []  # stamps of the good markers
+        self.ticks = 0
+        # the arm is still: the good joint state and the clock are sent pre-serialised, only their stamps
+        # patched (the first field of both; little-endian CDR after a 4-byte header), to spare the CPU
+        self._joint_raw = bytearray(serialize_message(self.joint_state(0.0)))
+        self._clock_raw = bytearray(serialize_message(Clock()))
+        assert self._joint_raw[1] == 1 and self._clock_raw[1] == 1
+
+    def now(self) -> float:
+        """The clock the node runs on: the system clock, or the simulated one this harness publishes."""
+        return self._sim_offset + time.monotonic() if self.sim else time.time()
+
+    def jump_clock_to(self, sim_time_s: float) -> None:
+        self._sim_offset = sim_time_s - time.monotonic()
+        self.truth = Oscillation(self.robot, self.now())  # a restarted simulation
+
+    def marker(self, stamp: float, *, offset_m: np.ndarray | float = 0.0, frame_id: str = "world") -> PoseStamped:
+        msg = PoseStamped()
+        msg.header.stamp = s_to_stamp(stamp)
+        msg.header.frame_id = frame_id
+        position = (self.origin + self.robot.base_axes @ self.truth.b(stamp) + self.rng.normal(0.0, SIGMA_M, 3)
+                    + offset_m)
+        msg.pose.position.x, msg.pose.position.y, msg.pose.position.z = (float(v) for v in position)
+        msg.pose.orientation.w = 1.0
+        return msg
+
+    def joint_state(self, stamp: float, names=None, position=None, velocity=None) -> JointState:
+        msg = JointState()
+        msg.header.stamp = s_to_stamp(stamp)
+        msg.name = list(self.robot.arm_joint_names if names is None else names)
+        msg.position = [float(v) for v in (Q_ARM if position is None else position)]
+        msg.velocity = [0.0] * len(msg.position) if velocity is None else [float(v) for v in velocity]
+        return msg
+
+    def run(self, duration_s: float, *, markers: bool = True, marker_hook=None, joint_hook=None) -> None:
+        """Publish for duration_s; hooks return the messages to send instead of (or besides) the good one."""
+        deadline = time.monotonic()
+        end = deadline + duration_s
+        while deadline < end:
+            now = self.now()
+            stamp_now = s_to_stamp(now)
+            if self.sim:
+                struct.pack_into("<iI", self._clock_raw, 4, stamp_now.sec, stamp_now.nanosec)
+                self.pub_clock.publish(bytes(self._clock_raw))
+            if joint_hook is None:
+                struct.pack_into("<iI", self._joint_raw, 4, stamp_now.sec, stamp_now.nanosec)
+                self.pub_joints.publish(bytes(self._joint_raw))
+            else:
+                for msg in joint_hook(self, now):
+                    self.pub_joints.publish(msg)
+            if self.ticks % MARKER_EVERY == 0:
+                if markers:
+                    stamp = now - LATENCY_S
+                    good = self.marker(stamp)
+                    self.markers_sent.append(stamp)
+                    for msg in (marker_hook(self, good, now) if marker_hook else [good]):
+                        self.pub_marker.publish(msg)
+                self.drain()
+            self.ticks += 1
+            deadline += TICK_S
+            delay = deadline - time.monotonic()
+            if delay > 0:
+                time.sleep(delay)
+            elif delay < -0.01:
+                deadline = time.monotonic()  # a stall: no burst to catch up
+        self.drain()
+
+    def drain(self) -> None:
+        base = _take_all(self.sub_base, Odometry)
+        momentum = _take_all(self.sub_momentum, Odometry)
+        diagnostics = _take_all(self.sub_diagnostics, DiagnosticArray)
+        recv = self.now()  # after the takes: every message taken was sent before it
+        for msg in base:
+            p, v, c, tc = msg.pose.pose.position, msg.twist.twist.linear, msg.pose.covariance, msg.twist.covariance
+            self.received.base.append((recv, _stamp(msg), p.x, p.y, p.z, v.x, v.y, v.z, c[0], c[0], c[7], c[14],
+                                       tc[0], tc[7], tc[14]))
+        for msg in momentum:
+            p, dp, ddp = msg.pose.pose.position, msg.twist.twist.linear, msg.twist.twist.angular
+            self.received.momentum.append((_stamp(msg), p.x, p.y, p.z, dp.x, dp.y, dp.z, ddp.x, ddp.y, ddp.z,
+                                           msg.pose.covariance[0]))
+        for msg in diagnostics:
+            for st in msg.status:
+                if st.name.endswith("base estimator"):
+                    self.received.diagnostics.append((recv, {kv.key: kv.value for kv in st.values}))
+
+    def wait_for_diagnostics(self, condition, timeout_s: float = 3.0, **run_kwargs) -> dict[str, str]:
+        """Keep publishing until the newest diagnostics satisfy condition; that status."""
+        deadline = time.monotonic() + timeout_s
+        seen = len(self.received.diagnostics)
+        while time.monotonic() < deadline:
+            self.run(0.02, **run_kwargs)
+            if len(self.received.diagnostics) > seen and condition(self.received.latest_diagnostics()):
+                return self.received.latest_diagnostics()
+        raise AssertionError(f"diagnostics never satisfied the condition; last: {self.received.latest_diagnostics()}")
+
+
+def _stamp(msg) -> float:
+    return msg.header.stamp.sec + 1e-9 * msg.header.stamp.nanosec
+
+
+def _take_all(subscription, msg_type) -> list:
+    taken = []
+    while (item := subscription.handle.take_message(msg_type, False)) is not None:
+        taken.append(item[0])
+    return taken
+
+
+def _count(diag: dict[str, str], key: str) -> int:
+    return int(float(diag.get(key, "0")))
+
+
+def _deltas(before: dict[str, str], after: dict[str, str]) -> dict[str, int]:
+    """Growth of every counter on /diagnostics between two statuses (a counter absent before counts from 0)."""
+    return {key: _count(after, key) - _count(before, key) for key, value in after.items()
+            if re.fullmatch(r"[0-9]+", value)}
+
+
+def _rms(x: np.ndarray) -> np.ndarray:
+    return np.sqrt(np.mean(np.square(x), axis=0))
+
+
+def _tracking_errors(h: Harness, since: float, until: float = math.inf) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """RMS errors of b and b-dot per base coordinate against the truth at each estimate's stamp; the rows."""
+    rows = h.received.base_array(since, until)
+    rows = rows[rows[:, 8] >= 0]
+    S = h.robot.base_axes
+    b = rows[:, 2:5] @ S
+    b_dot = rows[:, 5:8] @ S
+    return _rms(b - h.truth.b(rows[:, 1])), _rms(b_dot - h.truth.b_dot(rows[:, 1])), rows
+
+
+def _start(tmp_path: Path, name: str, robot_file: str, domain: int, *extra: str):
+    args = [*NODE, "-p", f"model_file:={robot_file}", "-p", f"diagnostics_period_s:={DIAGNOSTICS_PERIOD_S}", *extra]
+    return node_process(PYTHON, args, domain, tmp_path / f"{name}.log")
+
+
+def _log(tmp_path: Path, name: str) -> str:
+    return (tmp_path / f"{name}.log").read_text()
+
+
+# ---------------------------------------------------------------------------- without DDS
+
+
+@pytest.mark.parametrize("model_file", ["miro_flexbase_3d.xml", "miro_linear_guide.xml"])
+def test_marker_origin_is_where_mujoco_puts_the_base_body(model_file):
+    np.testing.assert_allclose(marker_origin_from_model(RobotModel(model_file)), mujoco_marker_origin(model_file),
+                               atol=1e-12)
+
+
+def test_every_filter_setting_is_a_parameter_of_the_same_name_and_default():
+    specs = {spec.name: spec for spec in PARAMETERS}
+    defaults = {}
+    for name in (f.name for f in fields(EstimatorConfig)):
+        value = getattr(_CONFIG, name)
+        assert name in specs, f"EstimatorConfig.{name} is not a parameter of the node"
+        default = specs[name].default
+        assert (value is None and isinstance(default, rclpy.parameter.Parameter.Type)) or default == value, name
+        defaults[name] = None if value is None else default
+    assert estimator_config(defaults) == _CONFIG
+    unitless = {"kind", "gate_probability", "gate_chi2", "model_file", "stiffness.type", "base_frame_id",
+                "marker_frame_id"}
+    for spec in PARAMETERS:  # every other setting carries its SI unit in its name
+        assert spec.name in unitless or re.search(r"_(s|m|n|n_per_m|per_m2|sqrt_s|m_per_s|m_per_s2)$", spec.name), \
+            spec.name
+
+
+def test_odometry_wire_reads_back_as_the_plain_message():
+    rng = np.random.default_rng(3)
+    for child in ("base", "momentum"):
+        wire, plain = OdometryWire("world", child), OdometryMessage("world", child)
+        for _ in range(20):
+            args = (float(rng.uniform(0, 2e9)), *rng.normal(size=(3, 3)), rng.normal(size=36), rng.normal(size=36))
+            got = deserialize_message(wire.write(*args), Odometry)
+            assert got == deserialize_message(serialize_message(plain.write(*args)), Odometry)
+            assert got.header.frame_id == "world" and got.child_frame_id == child
+            assert _stamp(got) == pytest.approx(args[0], abs=1e-9)
+            np.testing.assert_array_equal(got.twist.covariance, args[5])
+
+
+def test_marker_origin_parameter_replaces_the_models():
+    with ros_context(fresh_domain_id()) as context:
+        for override, expected in (([0.1, -0.2, 0.7], [0.1, -0.2, 0.7]),
+                                   (None, mujoco_marker_origin("miro_flexbase_3d.xml"))):
+            params = [] if override is None else [rclpy.parameter.Parameter("marker_origin_m", value=override)]
+            node = EstimatorNode(context=context, parameter_overrides=params)
+            try:
+                np.testing.assert_allclose(node.marker_origin, expected, atol=1e-12)
+            finally:
+                node.close()
+                node.destroy_node()
+
+
+# ---------------------------------------------------------------------------- start-up refusal
+
+
+@pytest.mark.parametrize(("override", "name"), [
+    ("measurement_std_m:=-0.001", "measurement_std_m"),
+    ("kind:=particle", "kind"),
+    ("marker_origin_m:=[0.0, 0.6]", "marker_origin_m"),
+])
+def test_a_bad_parameter_refuses_to_start_naming_it(override, name):
+    proc = subprocess.run([sys.executable, *NODE, "-p", override], env=ros_env(fresh_domain_id()),
+                          capture_output=True, text=True, timeout=60)
+    assert proc.returncode == 2, proc.stdout + proc.stderr
+    assert re.search(rf"cannot start: .*{re.escape(name)}", proc.stderr), proc.stderr
+
+
+# ---------------------------------------------------------------------------- simulation time (before the
+# module-scoped wall-clock node starts: the two would share the CPU)
+
+
+def test_a_sim_clock_jumping_back_resets_the_filter(tmp_path):
+    domain = fresh_domain_id()
+    model = "miro_linear_guide.xml"
+    robot = RobotModel(model)
+    with ros_context(domain) as context, _start(tmp_path, "sim", model, domain, "-p", "use_sim_time:=true") as proc:
+        h = Harness(context, robot, mujoco_marker_origin(model), sim_time_s=100.0, seed=2)
+        h.wait_for_diagnostics(lambda d: d.get("health") == "ok" and _count(d, "accepted") > 100, timeout_s=20.0)
+        t0 = h.now()
+        h.run(1.0)
+        err_b, err_b_dot, rows = _tracking_errors(h, t0 + 0.2, h.now())
+        assert np.all(err_b <= B_RMS_BOUND_M) and np.all(err_b_dot <= B_DOT_RMS_BOUND_M_S)
+        assert np.all(np.abs(rows[:, 0] - rows[:, 1]) < 1.0)  # stamped with simulation time
+        before = h.received.latest_diagnostics()
+        h.jump_clock_to(20.0)
+        t_jump = h.now()
+        h.run(1.0)
+        after = h.wait_for_diagnostics(lambda d: d["health"] == "ok")
+        assert proc.poll() is None
+        err_b, err_b_dot, rows = _tracking_errors(h, t_jump + 0.3, h.now())
+        _report(f"sim time, clock jumped back 80 s: clock_resets {after['clock_resets']}; afterwards RMS b "
+                f"{1e3 * err_b} mm, b-dot {1e3 * err_b_dot} mm/s")
+        assert _count(after, "clock_resets") - _count(before, "clock_resets") == 1
+        assert np.all(err_b <= B_RMS_BOUND_M) and np.all(err_b_dot <= B_DOT_RMS_BOUND_M_S)
+        assert len(rows) >= 50, len(rows)
+        delta = _deltas(before, after)
+        assert delta["published"] - delta["published_idle"] >= MIN_PUBLISHED_SHARE * delta["accepted"], delta
+        # what arrived after the jump is stamped on the new timeline, increasing again
+        later = h.received.base_array()
+        later = later[(later[:, 0] >= t_jump + 0.05) & (later[:, 0] < t_jump + 10.0)]
+        assert len(later) >= 50, len(later)
+        assert np.all(np.abs(later[:, 1] - later[:, 0]) < 1.0)
+        assert np.all(np.diff(later[:, 1]) > 0)
+        # the accepted count is kept across the reset (it only grows)
+        assert _count(after, "accepted") > _count(before, "accepted")
+        h.node.destroy_node()
+    assert "the clock jumped back from" in _log(tmp_path, "sim")
+
+
+# ---------------------------------------------------------------------------- the running node
+
+
+@pytest.fixture(scope="module")
+def running(tmp_path_factory):
+    """The node on the 3-DoF base (wall clock) and a harness that has it tracking."""
+    tmp = tmp_path_factory.mktemp("estimator")
+    domain = fresh_domain_id()
+    robot = RobotModel("miro_flexbase_3d.xml")
+    with ros_context(domain) as context, _start(tmp, "wall", "miro_flexbase_3d.xml", domain) as proc:
+        harness = Harness(context, robot, mujoco_marker_origin("miro_flexbase_3d.xml"))
+        harness.wait_for_diagnostics(lambda d: d.get("health") == "ok" and _count(d, "accepted") > 100,
+                                     timeout_s=20.0)
+        yield harness, proc, tmp
+        harness.node.destroy_node()
+
+
+def test_tracks_an_oscillating_base_at_the_marker_rate(running):
+    h, proc, _ = running
+    n_markers = len(h.markers_sent)
+    before = h.wait_for_diagnostics(lambda d: True)
+    start = h.now()
+    h.run(3.0)
+    duration = h.now() - start
+    after = h.wait_for_diagnostics(lambda d: True)
+    sent = len(h.markers_sent) - n_markers
+    err_b, err_b_dot, rows = _tracking_errors(h, start + 0.2, start + duration)
+    mom = h.received.momentum_array()
+    mom = mom[(mom[:, 0] >= start + 0.2) & (mom[:, 0] < start + duration)]
+    S = h.robot.base_axes
+    var_b = rows[:, 9:12] @ (S * S)
+    nees = np.mean((rows[:, 2:5] @ S - h.truth.b(rows[:, 1])) ** 2 / var_b, axis=0)
+    _report(f"tracking (3-DoF base, wall clock): {sent / duration:.0f} markers/s sent, "
+            f"{len(rows) / (duration - 0.2):.0f} estimates/s received; RMS error b {1e3 * err_b} mm, "
+            f"b-dot {1e3 * err_b_dot} mm/s, NEES of b {nees}; latency p50/p99 {after['latency_p50_ms']}/"
+            f"{after['latency_p99_ms']} ms; update p50/p99 {after['update_p50_us']}/{after['update_p99_us']} us, "
+            f"cycle p50/p99 {after['cycle_p50_us']}/{after['cycle_p99_us']} us")
+    assert proc.poll() is None
+    assert after["health"] == "ok" and after["kind"] == "model" and after["filter"] == "KalmanFilter"
+    delta = _deltas(before, after)
+    # every marker that arrived reached the filter and was accepted, none gated; where the machine held
+    # the node up for longer than the filter's timeouts, a few were used late (at their own stamps)
+    # or, beyond history_s, refused as stale
+    stale = delta.get(f"fault {TOPIC_MARKER_POSE} stale_stamp", 0)
+    assert delta["markers_received"] == sum(delta.get(k, 0) for k in MEASUREMENT_OUTCOMES) + stale
+    assert delta["faults_total"] == stale and delta.get("gated", 0) == 0
+    assert MIN_ARRIVED_SHARE * sent <= delta["accepted"] <= sent + 3
+    # at most one publication per marker; a node that falls behind takes the waiting markers together
+    # and publishes once for them, so on a loaded machine fewer (the rate is reported above)
+    published_for_markers = delta["published"] - delta["published_idle"]
+    assert MIN_PUBLISHED_SHARE * delta["accepted"] <= published_for_markers <= delta["accepted"] + 3
+    assert len(rows) >= MIN_PUBLISHED_SHARE * len([t for t in h.markers_sent if start + 0.2 <= t < start + duration])
+    assert np.all(err_b <= B_RMS_BOUND_M) and np.all(err_b_dot <= B_DOT_RMS_BOUND_M_S)
+    # stamped with the node's time when publishing (up to the query grid ahead): increasing, never
+    # later than their arrival here, and later than the markers' capture by the camera's latency
+    assert np.all(np.diff(rows[:, 1]) > 0) and np.all(rows[:, 1] <= rows[:, 0] + 1e-4 + 1e-6)
+    assert float(after["latency_p50_ms"]) >= 1e3 * LATENCY_S
+    # covariances: positive, and honest about the error (normalised squared error near 1)
+    assert np.all(rows[:, 9:15] > 0)
+    assert np.all((nees > 0.2) & (nees < 5.0)), nees
+    # momentum with the arm still: p = m b-dot, p-dot = -k (b - b_d) (+ f_ext), p-ddot = -k b-dot
+    base_by_stamp = {row[1]: row for row in rows}
+    paired = np.array([(*base_by_stamp[m[0]][2:8], *m[1:10]) for m in mom if m[0] in base_by_stamp])
+    assert len(paired) >= 0.95 * len(rows)
+    b_dot_w, p_w, p_dot_w, p_ddot_w = (paired[:, i:i + 3] for i in range(3, 15, 3))
+    np.testing.assert_allclose(p_w, h.robot.m * b_dot_w, rtol=1e-9, atol=1e-12)
+    np.testing.assert_allclose(p_ddot_w, -K_SPRING * b_dot_w, rtol=1e-9, atol=1e-9)
+    stamps = np.array([m[0] for m in mom if m[0] in base_by_stamp])
+    p_dot_err = _rms(p_dot_w @ S - (-K_SPRING * (h.truth.b(stamps) - h.truth.b_d)))
+    assert np.all(p_dot_err <= K_SPRING * B_RMS_BOUND_M + 2.0), p_dot_err
+    assert np.all(_rms(p_w @ S - h.robot.m * h.truth.b_dot(stamps)) <= h.robot.m * B_DOT_RMS_BOUND_M_S)
+
+
+# bad markers, each sent right after a good one (which stays the only one the filter may use)
+def _bad_marker(kind: str):
+    def hook(h: Harness, good: PoseStamped, now: float) -> list[PoseStamped]:
+        stamp = now - LATENCY_S
+        bad = {
+            "nan": lambda: _with_position(h.marker(stamp + 1e-4), math.nan),
+            "inf": lambda: _with_position(h.marker(stamp + 1e-4), math.inf),
+            "wrong_frame": lambda: h.marker(stamp + 1e-4, frame_id="camera"),
+            "future": lambda: h.marker(now + 1.0),
+            "backwards": lambda: h.marker(stamp - 0.0105, offset_m=0.05),
+            "duplicate": lambda: h.marker(stamp, offset_m=0.05),
+            "huge": lambda: h.marker(stamp + 1e-4, offset_m=1e4),
+            "stale": lambda: h.marker(now - 5.0),
+        }[kind]()
+        return [good, bad]
+    return hook
+
+
+def _with_position(msg: PoseStamped, value: float) -> PoseStamped:
+    msg.pose.position.y = value
+    return msg
+
+
+MARKER_FAULTS = {"nan": "non_finite", "inf": "non_finite", "wrong_frame": "wrong_frame", "future": "future_stamp",
+                 "backwards": "stamp_backwards", "duplicate": "duplicate", "huge": "huge_values",
+                 "stale": "stale_stamp"}
+
+
+def _bad_joints(kind: str):
+    def hook(h: Harness, now: float) -> list[JointState]:
+        names = list(h.robot.arm_joint_names)
+        bad = {
+            "missing": lambda: h.joint_state(now, names[:-1], Q_ARM[:-1]),
+            "extra": lambda: h.joint_state(now, [*names, "gripper"], [*Q_ARM, 0.0]),
+            "renamed": lambda: h.joint_state(now, [*names[:-1], "joint_x"]),
+            "empty": lambda: h.joint_state(now, [], []),
+            "wrong_length": lambda: h.joint_state(now, names, Q_ARM, [0.0] * 6),
+            "nan": lambda: h.joint_state(now, names, [math.nan, *Q_ARM[1:]]),
+            "huge": lambda: h.joint_state(now, names, [1e3, *Q_ARM[1:]]),
+            "future": lambda: h.joint_state(now + 1.0),
+            # from 1 ms ahead of the window's start (accepted once), then slowly back in time
+            "backwards": lambda: h.joint_state(h.window_start + 1e-3 - 0.2 * (now - h.window_start)),
+            "duplicate": lambda: h.joint_state(h.window_start + 1e-3),  # accepted once, then repeated
+        }[kind]()
+        return [bad]
+    return hook
+
+
+JOINT_FAULTS = {"missing": "missing_joints", "extra": "extra_joints", "renamed": "missing_joints", "empty": "empty",
+                "wrong_length": "wrong_length", "nan": "non_finite", "huge": "huge_values", "future": "future_stamp",
+                "backwards": "stamp_backwards", "duplicate": "duplicate"}
+
+
+def _reordered(h: Harness, now: float) -> list[JointState]:
+    order = [6, 0, 5, 1, 4, 2, 3]
+    return [h.joint_state(now, [h.robot.arm_joint_names[i] for i in order], [Q_ARM[i] for i in order])]
+
+
+def test_bad_inputs_change_nothing_and_are_counted(running):
+    h, proc, tmp = running
+    h.run(0.3)
+    n_markers = len(h.markers_sent)
+    before = h.wait_for_diagnostics(lambda d: True)
+    start = h.now()
+    per_kind = 20
+    for kind in MARKER_FAULTS:
+        h.run(per_kind * MARKER_EVERY * TICK_S, marker_hook=_bad_marker(kind))
+    h.run(0.1)
+    reordered_from = h.wait_for_diagnostics(lambda d: True)
+    h.run(0.1, joint_hook=_reordered)  # a valid message in another order: used, not a fault
+    joints_from = h.wait_for_diagnostics(lambda d: True)
+    for kind in JOINT_FAULTS:
+        h.window_start = h.now()
+        h.run(JOINT_WINDOW_S, joint_hook=_bad_joints(kind))
+    h.run(0.1)
+    until = h.now()
+    after = h.wait_for_diagnostics(lambda d: True)
+    good_sent = len(h.markers_sent) - n_markers
+    assert proc.poll() is None, "the node died"
+    err_b, err_b_dot, _ = _tracking_errors(h, start, until)
+    _report(f"under bad input: RMS error b {1e3 * err_b} mm, b-dot {1e3 * err_b_dot} mm/s; faults "
+            f"{ {k: v for k, v in after.items() if k.startswith('fault ')} }")
+    assert np.all(err_b <= B_RMS_BOUND_M) and np.all(err_b_dot <= B_DOT_RMS_BOUND_M_S)
+    # nothing bad reached the filter: each marker that arrived was refused before it, or reached it
+    # and was not found wrong there (a bad one that did would be gated, NaN, duplicate or future)
+    delta = _deltas(before, after)
+    marker_faults = {fault: delta.get(f"fault {TOPIC_MARKER_POSE} {fault}", 0) for fault in MARKER_FAULTS.values()}
+    assert delta["markers_received"] == sum(delta.get(k, 0) for k in MEASUREMENT_OUTCOMES) + sum(
+        marker_faults.values())
+    for key in ("gated", "duplicate", "future", "non_finite", "bad_shape", "reinitialised", "internal_errors",
+                "clock_resets", "arm_out_of_order", "arm_non_finite", "arm_bad_shape"):
+        assert delta.get(key, 0) == 0, key
+    assert MIN_ARRIVED_SHARE * good_sent <= delta["accepted"] <= good_sent + 3
+    assert after["health"] == "ok"
+    # a refused marker publishes nothing: one publication per accepted marker at most
+    assert delta["published"] - delta["published_idle"] <= delta["accepted"] + 3
+    expected = {}
+    for fault in MARKER_FAULTS.values():
+        expected[fault] = expected.get(fault, 0) + per_kind
+    for fault, count in expected.items():
+        # good markers held up beyond history_s by a loaded machine are refused as stale too
+        most = math.inf if fault == "stale_stamp" else count
+        assert MIN_ARRIVED_SHARE * count <= marker_faults[fault] <= most, (fault, marker_faults[fault], count)
+    # joint states: the newest is examined once per marker; reordered ones are used, each bad kind counted
+    assert _count(joints_from, "faults_total") == _count(reordered_from, "faults_total")
+    assert _count(joints_from, "arm_accepted") > _count(reordered_from, "arm_accepted")
+    joint_faults = {fault: _count(after, f"fault {TOPIC_JOINT_STATES} {fault}") for fault in JOINT_FAULTS.values()}
+    assert all(count >= 1 for count in joint_faults.values()), joint_faults
+    seen = {key.split()[-1] for key in after if key.startswith(f"fault {TOPIC_JOINT_STATES}")}
+    assert seen - set(joint_faults) <= {"stale_stamp"}  # (a good one, where the machine held us up)
+    # one clear, throttled line per topic and fault
+    log = _log(tmp, "wall")
+    for topic, faults in ((TOPIC_MARKER_POSE, MARKER_FAULTS.values()), (TOPIC_JOINT_STATES, JOINT_FAULTS.values())):
+        for fault in set(faults):
+            lines = re.findall(rf"{re.escape(topic)}: refused input \({fault}\)", log)
+            assert 1 <= len(lines) <= 3, (topic, fault, len(lines))
+
+
+def test_a_marker_gap_degrades_then_loses_the_estimate_and_resumes(running):
+    h, proc, _ = running
+    h.run(0.3)
+    before = h.wait_for_diagnostics(lambda d: True)
+    last_marker = h.markers_sent[-1]
+    seen_from = len(h.received.diagnostics)
+    h.run(0.6, markers=False)
+    gap_end = h.now()
+    gap_diagnostics = [d["health"] for _, d in h.received.diagnostics[seen_from:]]
+    gap = h.received.base_array(last_marker, gap_end)
+    mom = h.received.momentum_array()
+    mom = mom[(mom[:, 0] > last_marker) & (mom[:, 0] < gap_end)]
+    resume = h.now()
+    h.run(0.6)
+    after = h.wait_for_diagnostics(lambda d: d["health"] == "ok")
+    assert proc.poll() is None
+    # still published through the gap (every idle_publish_period_s = 5 ms on an idle machine)
+    assert len(gap) >= 20
+    # marked lost exactly when the estimate's stamp is lost_timeout_s past the last accepted marker
+    # (the last one sent, unless the last one or two were lost in transport)
+    age = gap[:, 1] - last_marker
+    lost = gap[:, 8] < 0
+    timeout = _CONFIG.lost_timeout_s
+    assert not lost[age < timeout - 0.002].any()
+    assert lost[age > timeout].all() and lost.any()
+    first_lost = age[lost].min()
+    assert first_lost <= timeout + 0.1
+    lost_at = dict(zip(gap[:, 1], lost, strict=True))
+    assert all((m[10] < 0) == lost_at[m[0]] for m in mom if m[0] in lost_at)  # the momentum says so too
+    # predicting only: the variance of b grows through the gap
+    var_z = gap[:, 11]
+    assert var_z[-1] > 10 * var_z[0]
+    # health on /diagnostics: degraded, then lost, then ok again with one re-initialisation
+    assert "degraded" in gap_diagnostics and "lost" in gap_diagnostics
+    assert gap_diagnostics.index("degraded") < gap_diagnostics.index("lost")
+    assert _count(after, "reinitialised") - _count(before, "reinitialised") == 1
+    assert _count(after, "entered_lost") - _count(before, "entered_lost") == 1
+    err_b, err_b_dot, _ = _tracking_errors(h, resume + 0.3, h.now())
+    _report(f"gap: first lost {1e3 * first_lost:.1f} ms after the last marker (lost_timeout_s {timeout}); "
+            f"after resuming: RMS b {1e3 * err_b} mm, b-dot {1e3 * err_b_dot} mm/s")
+    assert np.all(err_b <= B_RMS_BOUND_M) and np.all(err_b_dot <= B_DOT_RMS_BOUND_M_S)
