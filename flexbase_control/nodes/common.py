@@ -217,11 +217,11 @@ def ignore_message(_msg: object) -> None:
     """Callback of the subscriptions a loop takes from directly (never spun by an executor)."""
 
 
-def take_latest(subscription, msg_type):
-    """The newest message waiting on ``subscription`` (older ones discarded), or None."""
+def take_latest(subscription, msg_type, raw: bool = False):
+    """The newest message waiting on ``subscription`` (older ones discarded), or None; its bytes if ``raw``."""
     latest = None
     while True:
-        taken = subscription.handle.take_message(msg_type, False)
+        taken = subscription.handle.take_message(msg_type, raw)
         if taken is None:
             return latest
         latest = taken[0]

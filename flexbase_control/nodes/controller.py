@@ -43,7 +43,7 @@ from rclpy.node import Node
 from rclpy.parameter import Parameter
 from rosgraph_msgs.msg import Clock
 from sensor_msgs.msg import JointState
-from std_msgs.msg import Float64MultiArray, MultiArrayDimension
+from std_msgs.msg import Float64MultiArray
 
 from flexbase_control.bag import TOPIC_BASE_STATE, TOPIC_EFFORT_COMMANDS, TOPIC_JOINT_STATES, TOPIC_MOMENTUM
 from flexbase_control.controller import (
@@ -73,9 +73,15 @@ from flexbase_control.nodes.common import (
     drop_clock_subscription,
     ignore_message,
     run_node,
-    stamp_to_s,
     status,
     take_latest,
+)
+from flexbase_control.nodes.wire import (
+    Float64ArrayWriter,
+    JointStateWire,
+    WireError,
+    read_clock,
+    read_odometry,
 )
 from flexbase_control.safety import SafetyConfig, SafetyConfigError
 from flexbase_control.stiffness import StiffnessError, stiffness_from_config
@@ -182,14 +188,14 @@ class ControllerNode(Node):
         triggered = values["loop.mode"] == "triggered"
         self.sub_joints = self.io.create_subscription(
             JointState, TOPIC_JOINT_STATES, self._on_joint_state_triggered if triggered else ignore_message,
-            QOS_HIGH_RATE)
+            QOS_HIGH_RATE, raw=True)
         self.sub_base = self.io.create_subscription(Odometry, TOPIC_BASE_STATE, ignore_message, QOS_HIGH_RATE)
         self.sub_momentum = self.io.create_subscription(Odometry, TOPIC_MOMENTUM, ignore_message, QOS_HIGH_RATE)
         self.sub_clock = self.io.create_subscription(Clock, TOPIC_CLOCK, ignore_message, QOS_HIGH_RATE) \
             if self.use_sim_time else None
         self.pub_command = self.io.create_publisher(Float64MultiArray, TOPIC_EFFORT_COMMANDS, QOS_HIGH_RATE)
-        self.command = Float64MultiArray()
-        self.command.layout.dim = [MultiArrayDimension(label="joints", size=self.robot.n, stride=self.robot.n)]
+        self.command = Float64ArrayWriter(self.robot.n, "joints")
+        self.joint_wire = JointStateWire()
         self.pub_diagnostics = self.create_publisher(DiagnosticArray, TOPIC_DIAGNOSTICS, QOS_RELIABLE)
         if self.use_sim_time:
             drop_clock_subscription(self)
@@ -269,7 +275,7 @@ class ControllerNode(Node):
             executor.spin_once(timeout_sec=0.05)
         executor.remove_node(self.io)
 
-    def _on_joint_state_triggered(self, msg: JointState) -> None:
+    def _on_joint_state_triggered(self, msg: bytes) -> None:
         start = time.monotonic()
         self._cycle(msg)
         end = time.monotonic()
@@ -295,23 +301,26 @@ class ControllerNode(Node):
     def _now_s(self) -> float | None:
         """ROS time: the newest /clock under use_sim_time (None before the first), else the system clock."""
         if self.sub_clock is not None:
-            taken = take_latest(self.sub_clock, Clock)
+            taken = take_latest(self.sub_clock, Clock, raw=True)
             if taken is not None:
-                self.clock_s = stamp_to_s(taken.clock)
+                try:
+                    self.clock_s = read_clock(taken)
+                except WireError as exc:
+                    self.faults.report(TOPIC_CLOCK, "malformed", str(exc))
             return self.clock_s
         return time.time()
 
-    def _cycle(self, joint_msg: JointState | None = None) -> None:
+    def _cycle(self, joint_msg: bytes | None = None) -> None:
         now = self._now_s()
         if now is None:
             return  # simulation time has not started
-        msg = joint_msg if joint_msg is not None else take_latest(self.sub_joints, JointState)
+        msg = joint_msg if joint_msg is not None else take_latest(self.sub_joints, JointState, raw=True)
         if msg is not None:
             self._read_joint_state(msg, now)
-        base_msg = take_latest(self.sub_base, Odometry)
+        base_msg = take_latest(self.sub_base, Odometry, raw=True)
         if base_msg is not None:
             self._read_base_state(base_msg, now)
-        momentum_msg = take_latest(self.sub_momentum, Odometry)
+        momentum_msg = take_latest(self.sub_momentum, Odometry, raw=True)
         if momentum_msg is not None:
             self._read_momentum(momentum_msg, now)
         joint_age = now - self.joint_stamp_s
@@ -319,53 +328,64 @@ class ControllerNode(Node):
         if self.joint_stamp_s == -math.inf:
             return  # nothing to act on yet: publish nothing rather than a guess
         tau = self.core.step(now, self.q_m, self.dq_m, self.base if self.have_base else None, joint_age, base_age)
-        self.command.data = tau[self._command_order].tolist()
-        self.pub_command.publish(self.command)
+        self.pub_command.publish(self.command.write(tau[self._command_order]))
         mode = self.core.mode
         if mode != self.last_mode:
             self._log_mode(mode)
             self.last_mode = mode
 
-    def _read_joint_state(self, msg: JointState, now: float) -> None:
+    def _read_joint_state(self, raw: bytes, now: float) -> None:
         try:
-            q, dq = self.reader.read(msg.name, msg.position, msg.velocity)
-            self.joint_stamps.check(stamp_to_s(msg.header.stamp), now)
+            stamp, names, position, velocity, _ = self.joint_wire.read(raw)
+            q, dq = self.reader.read(names, position, velocity)
+            self.joint_stamps.check(stamp, now)
+        except WireError as exc:
+            self.faults.report(TOPIC_JOINT_STATES, "malformed", str(exc))
+            return
         except InputFault as fault:
             self.faults.report(TOPIC_JOINT_STATES, fault.kind, fault.detail)
             return
         self.q_m, self.dq_m = q, dq
-        self.joint_stamp_s = stamp_to_s(msg.header.stamp)
+        self.joint_stamp_s = stamp
 
-    def _read_base_state(self, msg: Odometry, now: float) -> None:
+    def _read_base_state(self, raw: bytes, now: float) -> None:
         try:
-            if self.base_frame_id and msg.header.frame_id != self.base_frame_id:
-                raise InputFault("wrong_frame", f"frame_id {msg.header.frame_id!r}, expected {self.base_frame_id!r}")
-            position = msg.pose.pose.position
-            velocity = msg.twist.twist.linear
-            b = check_vector((position.x, position.y, position.z), HUGE_DISTANCE_M, "the base position")
-            db = check_vector((velocity.x, velocity.y, velocity.z), HUGE_DISTANCE_M, "the base velocity")
-            self.base_stamps.check(stamp_to_s(msg.header.stamp), now)
+            msg = read_odometry(raw)
+            if self.base_frame_id and msg.frame_id != self.base_frame_id:
+                raise InputFault("wrong_frame", f"frame_id {msg.frame_id!r}, expected {self.base_frame_id!r}")
+            b = check_vector(msg.position, HUGE_DISTANCE_M, "the base position")
+            db = check_vector(msg.linear, HUGE_DISTANCE_M, "the base velocity")
+            self.base_stamps.check(msg.stamp_s, now)
+        except WireError as exc:
+            self.faults.report(TOPIC_BASE_STATE, "malformed", str(exc))
+            return
         except InputFault as fault:
             self.faults.report(TOPIC_BASE_STATE, fault.kind, fault.detail)
             return
         self.base.b = self._S_T @ b
         self.base.db = self._S_T @ db
-        self.base.health = "lost" if msg.pose.covariance[0] < 0 else "ok"
-        self.base_stamp_s = stamp_to_s(msg.header.stamp)
+        self.base.health = "lost" if msg.pose_covariance[0] < 0 else "ok"
+        self.base_stamp_s = msg.stamp_s
 
-    def _read_momentum(self, msg: Odometry, now: float) -> None:
+    def _read_momentum(self, raw: bytes, now: float) -> None:
         try:
-            p, dp, ddp = msg.pose.pose.position, msg.twist.twist.linear, msg.twist.twist.angular
-            values = check_vector((p.x, p.y, p.z, dp.x, dp.y, dp.z, ddp.x, ddp.y, ddp.z), 1e7, "the momentum")
-            stamp = stamp_to_s(msg.header.stamp)
-            if stamp > now + self.base_stamps.max_future_s:
-                raise InputFault("future_stamp", f"stamp {stamp:.6f} s ahead of now {now:.6f} s")
+            msg = read_odometry(raw)
+            if self.base_frame_id and msg.frame_id != self.base_frame_id:
+                raise InputFault("wrong_frame", f"frame_id {msg.frame_id!r}, expected {self.base_frame_id!r}")
+            p = check_vector(msg.position, 1e7, "the momentum")
+            dp = check_vector(msg.linear, 1e7, "the momentum rate")
+            ddp = check_vector(msg.angular, 1e9, "the momentum acceleration")
+            if msg.stamp_s > now + self.base_stamps.max_future_s:
+                raise InputFault("future_stamp", f"stamp {msg.stamp_s:.6f} s ahead of now {now:.6f} s")
+        except WireError as exc:
+            self.faults.report(TOPIC_MOMENTUM, "malformed", str(exc))
+            return
         except InputFault as fault:
             self.faults.report(TOPIC_MOMENTUM, fault.kind, fault.detail)
             return
         S_T = self._S_T
-        self.base.p, self.base.dp, self.base.ddp = S_T @ values[:3], S_T @ values[3:6], S_T @ values[6:]
-        self.momentum_stamp_s = stamp
+        self.base.p, self.base.dp, self.base.ddp = S_T @ p, S_T @ dp, S_T @ ddp
+        self.momentum_stamp_s = msg.stamp_s
         self.have_base = True
 
     def _log_mode(self, mode: str) -> None:

@@ -1,0 +1,183 @@
+"""The contract messages read from, and written to, their CDR bytes directly.
+
+rclpy builds a Python object per message and per nested field: taking one nav_msgs/Odometry
+costs about 40 us, a 3 kHz loop's whole budget for a few messages. The nodes take their
+high-rate topics raw and decode only the numbers they need here (little-endian XCDR1, as
+every ROS 2 rmw on this platform writes it), and publish commands as bytes. The test suite
+checks every reader and writer against rclpy's own (de)serialisation.
+"""
+
+from __future__ import annotations
+
+import struct
+
+import numpy as np
+
+_HEADER = b"\x00\x01\x00\x00"  # CDR little endian
+_U32 = struct.Struct("<I")
+_STAMP = struct.Struct("<iI")
+
+
+class WireError(ValueError):
+    """Bytes that are not the expected message (truncated, big-endian, lengths that do not fit)."""
+
+
+def _check(raw: bytes) -> memoryview:
+    if len(raw) < 12 or raw[:4] != _HEADER:
+        raise WireError("not a little-endian CDR message")
+    return memoryview(raw)
+
+
+def _align(offset: int, size: int) -> int:
+    # alignment counts from the end of the 4-byte encapsulation header
+    rel = offset - 4
+    return offset + (-rel % size)
+
+
+def _string(buf: memoryview, offset: int) -> tuple[str, int]:
+    offset = _align(offset, 4)
+    (length,) = _U32.unpack_from(buf, offset)
+    start = offset + 4
+    end = start + length
+    if length == 0 or end > len(buf):
+        raise WireError("string does not fit in the message")
+    return bytes(buf[start:end - 1]).decode("utf-8", errors="replace"), end
+
+
+def _doubles(buf: memoryview, offset: int, count: int) -> tuple[np.ndarray, int]:
+    offset = _align(offset, 8)
+    end = offset + 8 * count
+    if end > len(buf):
+        raise WireError("array does not fit in the message")
+    return np.frombuffer(buf, dtype="<f8", count=count, offset=offset), end
+
+
+def _double_sequence(buf: memoryview, offset: int) -> tuple[np.ndarray, int]:
+    offset = _align(offset, 4)
+    (count,) = _U32.unpack_from(buf, offset)
+    if count == 0:
+        return np.empty(0), offset + 4
+    return _doubles(buf, offset + 4, count)
+
+
+def _header(buf: memoryview) -> tuple[float, str, int]:
+    sec, nanosec = _STAMP.unpack_from(buf, 4)
+    frame_id, offset = _string(buf, 12)
+    return sec + 1e-9 * nanosec, frame_id, offset
+
+
+class JointStateWire:
+    """Reads sensor_msgs/JointState bytes; the joint names are decoded once per distinct name list."""
+
+    def __init__(self) -> None:
+        self._names_bytes: bytes | None = None
+        self._names: list[str] = []
+
+    def read(self, raw: bytes) -> tuple[float, list[str], np.ndarray, np.ndarray, np.ndarray]:
+        """(stamp_s, names, position, velocity, effort); the arrays are read-only views of ``raw``."""
+        try:
+            buf = _check(raw)
+            stamp, _, offset = _header(buf)
+            start = _align(offset, 4)
+            (count,) = _U32.unpack_from(buf, start)
+            if count > 10_000:
+                raise WireError(f"{count} joint names")
+            offset = start + 4
+            for _ in range(count):
+                _, offset = _string(buf, offset)
+            names_bytes = bytes(buf[start:offset])
+            if names_bytes != self._names_bytes:
+                names, pos = [], start + 4
+                for _ in range(count):
+                    name, pos = _string(buf, pos)
+                    names.append(name)
+                self._names, self._names_bytes = names, names_bytes
+            position, offset = _double_sequence(buf, offset)
+            velocity, offset = _double_sequence(buf, offset)
+            effort, _ = _double_sequence(buf, offset)
+        except struct.error as exc:
+            raise WireError(f"truncated JointState ({exc})") from None
+        return stamp, self._names, position, velocity, effort
+
+
+class OdometryFields:
+    """The numbers of one nav_msgs/Odometry (views of the message's bytes)."""
+
+    __slots__ = ("angular", "child_frame_id", "frame_id", "linear", "orientation", "pose_covariance", "position",
+                 "stamp_s", "twist_covariance")
+
+    def __init__(self, raw: bytes):
+        try:
+            buf = _check(raw)
+            self.stamp_s, self.frame_id, offset = _header(buf)
+            self.child_frame_id, offset = _string(buf, offset)
+            pose, offset = _doubles(buf, offset, 7 + 36)
+            twist, _ = _doubles(buf, offset, 6 + 36)
+        except struct.error as exc:
+            raise WireError(f"truncated Odometry ({exc})") from None
+        self.position, self.orientation, self.pose_covariance = pose[:3], pose[3:7], pose[7:]
+        self.linear, self.angular, self.twist_covariance = twist[:3], twist[3:6], twist[6:]
+
+
+def read_odometry(raw: bytes) -> OdometryFields:
+    """The numbers of a nav_msgs/Odometry message."""
+    return OdometryFields(raw)
+
+
+def read_pose_stamped(raw: bytes) -> tuple[float, str, np.ndarray, np.ndarray]:
+    """(stamp_s, frame_id, position (3,), orientation xyzw (4,)) of a geometry_msgs/PoseStamped."""
+    try:
+        buf = _check(raw)
+        stamp, frame_id, offset = _header(buf)
+        pose, _ = _doubles(buf, offset, 7)
+    except struct.error as exc:
+        raise WireError(f"truncated PoseStamped ({exc})") from None
+    return stamp, frame_id, pose[:3], pose[3:]
+
+
+def read_clock(raw: bytes) -> float:
+    """The time of a rosgraph_msgs/Clock message, s."""
+    buf = _check(raw) if len(raw) >= 12 else None
+    if buf is None:
+        raise WireError("not a Clock message")
+    sec, nanosec = _STAMP.unpack_from(buf, 4)
+    return sec + 1e-9 * nanosec
+
+
+def read_float64_array(raw: bytes) -> np.ndarray:
+    """The data of a std_msgs/Float64MultiArray (its layout is skipped)."""
+    try:
+        buf = _check(raw)
+        (dims,) = _U32.unpack_from(buf, 4)
+        offset = 8
+        for _ in range(dims):
+            _, offset = _string(buf, offset)
+            offset = _align(offset, 4) + 8  # size, stride
+        offset = _align(offset, 4) + 4  # data_offset
+        data, _ = _double_sequence(buf, offset)
+    except struct.error as exc:
+        raise WireError(f"truncated Float64MultiArray ({exc})") from None
+    return data
+
+
+class Float64ArrayWriter:
+    """std_msgs/Float64MultiArray bytes of n values with a fixed layout (one dimension labelled ``label``)."""
+
+    def __init__(self, n: int, label: str = "joints"):
+        encoded = label.encode() + b"\x00"
+        body = bytearray(_HEADER)
+        body += _U32.pack(1)                               # dim: one MultiArrayDimension
+        body += _U32.pack(len(encoded)) + encoded          # label
+        body += b"\x00" * (-(len(body) - 4) % 4)
+        body += _U32.pack(n) + _U32.pack(n)                # size, stride
+        body += _U32.pack(0)                               # data_offset
+        body += _U32.pack(n)                               # data: n doubles
+        body += b"\x00" * (-(len(body) - 4) % 8)
+        self._offset = len(body)
+        self._buffer = body + bytearray(8 * n)
+        self._view = np.frombuffer(self._buffer, dtype="<f8", count=n, offset=self._offset)
+
+    def write(self, values: np.ndarray) -> bytes:
+        """The message's bytes with these values."""
+        self._view[:] = values
+        return bytes(self._buffer)

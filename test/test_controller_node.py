@@ -1,0 +1,255 @@
+"""The controller node as a process over DDS: its 3 kHz rate, run-time law changes, and the watchdog.
+
+A harness node in this process plays the robot and the estimator: it publishes /joint_states
+(the arm held a little off its task pose) at about 3 kHz and the base estimate at 1 kHz, stamped
+with the system clock, and reads the commands and /diagnostics back by taking from its
+subscriptions. The torques it expects are computed here with ControllerCore on the same inputs.
+"""
+
+from __future__ import annotations
+
+import math
+import time
+from pathlib import Path
+
+import numpy as np
+import pytest
+from diagnostic_msgs.msg import DiagnosticArray
+from nav_msgs.msg import Odometry
+from rcl_interfaces.msg import Parameter as ParameterMsg
+from rcl_interfaces.msg import ParameterType, ParameterValue
+from rcl_interfaces.srv import SetParameters
+from rclpy.qos import HistoryPolicy, QoSProfile, ReliabilityPolicy
+from rosutil import fresh_domain_id, node_process
+from rosutil import test_context as ros_context
+from sensor_msgs.msg import JointState
+from std_msgs.msg import Float64MultiArray
+
+from flexbase_control.controller import ControllerCore
+from flexbase_control.model import RobotModel
+from flexbase_control.nodes.common import QOS_HIGH_RATE, QOS_RELIABLE, s_to_stamp, take_all, take_latest
+from flexbase_control.stiffness import LinearStiffness
+
+pytestmark = pytest.mark.ros
+
+Q_TASK = np.array([0.0, 0.6, 0.0, 1.6, 0.0, 0.9, 0.0])
+Q_HELD = Q_TASK + np.array([0.05, -0.05, 0.05, 0.05, 0.0, 0.0, 0.0])
+JOINT_TIMEOUT_S = 0.005
+QOS_DEEP = QoSProfile(depth=5000, history=HistoryPolicy.KEEP_LAST, reliability=ReliabilityPolicy.BEST_EFFORT)
+
+
+class Harness:
+    """Publishes the robot's joints and the base estimate; collects commands and diagnostics."""
+
+    def __init__(self, context, robot: RobotModel, b_rest: float):
+        import rclpy
+
+        self.node = rclpy.create_node("controller_harness", context=context, enable_rosout=False)
+        self.robot = robot
+        self.b = b_rest - 0.02
+        self.pub_joints = self.node.create_publisher(JointState, "/joint_states", QOS_HIGH_RATE)
+        self.pub_base = self.node.create_publisher(Odometry, "/flexbase/base_state", QOS_HIGH_RATE)
+        self.pub_momentum = self.node.create_publisher(Odometry, "/flexbase/momentum", QOS_HIGH_RATE)
+        self.sub_commands = self.node.create_subscription(Float64MultiArray, "/effort_controller/commands",
+                                                          lambda m: None, QOS_DEEP)
+        self.sub_diagnostics = self.node.create_subscription(DiagnosticArray, "/diagnostics", lambda m: None,
+                                                             QOS_RELIABLE)
+        self.param_client = self.node.create_client(SetParameters, "/controller/set_parameters")
+        self.commands: list[tuple[float, np.ndarray]] = []
+        self.diagnostics: list[tuple[float, dict[str, str]]] = []
+        self.last_joint_stamp = -math.inf
+
+    def publish_joints(self, now: float) -> None:
+        msg = JointState(name=list(self.robot.arm_joint_names), position=Q_HELD.tolist(), velocity=[0.0] * 7,
+                         effort=[0.0] * 7)
+        msg.header.stamp = s_to_stamp(now)
+        self.pub_joints.publish(msg)
+        self.last_joint_stamp = now
+
+    def publish_base(self, now: float) -> None:
+        for pub, (position, linear, angular) in ((self.pub_base, ((0.0, 0.0, self.b), (0.0, 0.0, 0.05), (0, 0, 0))),
+                                                 (self.pub_momentum, ((0.0, 0.0, 0.9), (0.0, 0.0, 45.0),
+                                                                      (0.0, 0.0, -113.0)))):
+            msg = Odometry()
+            msg.header.stamp = s_to_stamp(now)
+            msg.header.frame_id = "world"
+            msg.pose.pose.position.x, msg.pose.pose.position.y, msg.pose.pose.position.z = position
+            msg.twist.twist.linear.x, msg.twist.twist.linear.y, msg.twist.twist.linear.z = linear
+            msg.twist.twist.angular.x, msg.twist.twist.angular.y, msg.twist.twist.angular.z = map(float, angular)
+            msg.pose.covariance[0] = 1e-8
+            pub.publish(msg)
+
+    def collect(self) -> None:
+        now = time.time()
+        for msg in take_all(self.sub_commands, Float64MultiArray):
+            self.commands.append((now, np.array(msg.data)))
+        diag = take_latest(self.sub_diagnostics, DiagnosticArray)
+        if diag is not None:
+            for st in diag.status:
+                if "control loop" in st.name:
+                    self.diagnostics.append((now, {kv.key: kv.value for kv in st.values}))
+
+    def run(self, duration_s: float, *, joints: bool = True, hook=None) -> None:
+        """Publish at 3 kHz (joints) and 1 kHz (base) for duration_s, collecting as it goes."""
+        period = 1.0 / 3000.0
+        start = time.monotonic()
+        k = 0
+        while time.monotonic() - start < duration_s:
+            now = time.time()
+            if joints:
+                self.publish_joints(now)
+            if k % 3 == 0:
+                self.publish_base(now)
+            self.collect()
+            if hook is not None:
+                hook(self, now)
+            k += 1
+            delay = start + k * period - time.monotonic()
+            if delay > 0:
+                time.sleep(delay)
+
+    def set_parameters(self, **values) -> list:
+        """Call /controller/set_parameters while keeping the robot alive; the results."""
+        request = SetParameters.Request()
+        for name, value in values.items():
+            if isinstance(value, str):
+                pv = ParameterValue(type=ParameterType.PARAMETER_STRING, string_value=value)
+            else:
+                pv = ParameterValue(type=ParameterType.PARAMETER_DOUBLE, double_value=float(value))
+            request.parameters.append(ParameterMsg(name=name.replace("__", "."), value=pv))
+        assert self.param_client.wait_for_service(timeout_sec=5.0)
+        future = self.param_client.call_async(request)
+        import rclpy
+
+        executor = rclpy.executors.SingleThreadedExecutor(context=self.node.context)
+        executor.add_node(self.node)
+        deadline = time.monotonic() + 5.0
+        while not future.done() and time.monotonic() < deadline:
+            self.run(0.002)
+            executor.spin_once(timeout_sec=0)
+        executor.remove_node(self.node)
+        assert future.done(), "no answer from /controller/set_parameters"
+        self.switch_time = time.time()
+        return future.result().results
+
+    def latest_diagnostics(self) -> dict[str, str]:
+        return self.diagnostics[-1][1] if self.diagnostics else {}
+
+
+def _controller_args(tmp_path: Path, law: str) -> list[str]:
+    params = tmp_path / "controller.yaml"
+    params.write_text(f"""
+controller:
+  ros__parameters:
+    law: {law}
+    model_file: miro_linear_guide.xml
+    diagnostics_period_s: 0.05
+    safety:
+      joint_state_timeout_s: {JOINT_TIMEOUT_S}
+    task:
+      q_desired_rad: {Q_TASK.tolist()}
+""")
+    from flexbase_control.paths import config_dir
+
+    return ["--ros-args", "--params-file", str(config_dir() / "gains_table2.yaml"), "--params-file", str(params)]
+
+
+def _expected_core(law: str) -> ControllerCore:
+    import yaml
+
+    from flexbase_control.laws.params import flatten
+    from flexbase_control.paths import config_dir
+
+    robot = RobotModel("miro_linear_guide.xml")
+    gains = flatten(yaml.safe_load((config_dir() / "gains_table2.yaml").read_text())["controller"]["ros__parameters"])
+    gains.update({"law": law, "task.q_desired_rad": Q_TASK, "safety.max_effort_rate_nm_per_s": 1e12})
+    return ControllerCore(robot, LinearStiffness(2260.0, 1), gains)
+
+
+@pytest.fixture(scope="module")
+def running(tmp_path_factory):
+    tmp = tmp_path_factory.mktemp("controller")
+    domain = fresh_domain_id()
+    robot = RobotModel("miro_linear_guide.xml")
+    b_rest = float(LinearStiffness(2260.0, 1).rest_point(robot.weight_on_base())[0])
+    with node_process("controller", _controller_args(tmp, "ci"), domain, tmp / "controller.log") as proc, \
+            ros_context(domain) as context:
+        harness = Harness(context, robot, b_rest)
+        deadline = time.monotonic() + 20
+        while not harness.commands and time.monotonic() < deadline:
+            harness.run(0.1)
+            assert proc.poll() is None, (tmp / "controller.log").read_text()
+        assert harness.commands, "the controller published nothing"
+        harness.run(1.0)
+        yield harness, proc, tmp
+        harness.node.destroy_node()
+
+
+def _torques_of(law: str, b: float) -> np.ndarray:
+    from flexbase_control.controller import BaseInput
+
+    core = _expected_core(law)
+    base = BaseInput(np.array([b]), np.array([0.05]), np.array([0.9]), np.array([45.0]), np.array([-113.0]))
+    return core.step(0.0, Q_HELD, np.zeros(7), base)
+
+
+def test_runs_at_3_khz_with_finite_torques_within_limits(running):
+    harness, _proc, _ = running
+    harness.commands.clear()
+    harness.run(2.0)
+    diag = harness.latest_diagnostics()
+    print(diag)
+    assert float(diag["rate_hz"]) >= 2900.0, diag
+    torques = np.array([tau for _, tau in harness.commands])
+    assert np.all(np.isfinite(torques))
+    assert np.all(np.abs(torques) <= harness.robot.effort_limits + 1e-9)
+    # the held arm gets CI's torque, as ControllerCore computes it on the same inputs
+    np.testing.assert_allclose(torques[-1], _torques_of("ci", harness.b), atol=1e-6)
+    print(f"\ncontroller: {diag['rate_hz']} Hz, compute p50 {diag.get('compute_p50_us')} us, "
+          f"p99 {diag.get('compute_p99_us')} us, period jitter p99 {diag.get('period_jitter_p99_us')} us; "
+          f"harness received {len(torques) / 2.0:.0f} commands/s")
+
+
+def test_law_switch_takes_effect_at_the_next_cycle_and_bad_values_are_refused(running):
+    harness, _proc, _ = running
+    ci, pa = _torques_of("ci", harness.b), _torques_of("pa", harness.b)
+    assert np.abs(pa - ci).max() > 0.05  # the two laws differ on these inputs
+    for bad in ({"law": "mpc"}, {"pa__kp_s_per_kg": -1.0}, {"pa__kr_n_per_m": math.nan}, {"rate_hz": 100.0}):
+        results = harness.set_parameters(**bad)
+        assert not results[0].successful and results[0].reason, bad
+        harness.run(0.1)
+        assert harness.latest_diagnostics()["law"] == "ci"
+        np.testing.assert_allclose(harness.commands[-1][1], ci, atol=1e-6)
+    harness.commands.clear()
+    results = harness.set_parameters(law="pa")
+    assert results[0].successful, results[0].reason
+    switch = harness.switch_time
+    harness.run(0.3)
+    after = [tau for t, tau in harness.commands if t >= switch]
+    assert after, "no command after the switch"
+    # rate-limited towards PA from the first cycles after the switch (allowing one command in flight)
+    moving = [np.abs(tau - ci).max() > 1e-3 for tau in after[:3]]
+    assert any(moving), "the law switch did not take effect"
+    np.testing.assert_allclose(after[-1], pa, atol=1e-6)
+    harness.run(0.1)
+    assert harness.latest_diagnostics()["law"] == "pa"
+
+
+def test_watchdog_enters_safe_mode_when_joint_states_stop_and_leaves_it_when_they_return(running):
+    harness, proc, tmp = running
+    harness.run(0.3)
+    assert harness.latest_diagnostics()["mode"] == "run"
+    before = harness.commands[-1][1]
+    harness.commands.clear()
+    last = harness.last_joint_stamp
+    harness.run(0.3, joints=False)
+    changed = [t for t, tau in harness.commands if np.abs(tau - before).max() > 1e-3]
+    assert changed, "the torque never changed after the joint states stopped"
+    delay = changed[0] - last
+    print(f"\nsafe mode seen {1e3 * delay:.2f} ms after the last joint state (timeout {1e3 * JOINT_TIMEOUT_S} ms)")
+    assert JOINT_TIMEOUT_S - 1e-3 <= delay <= JOINT_TIMEOUT_S + 0.005
+    assert harness.latest_diagnostics()["mode"] == "safe"
+    assert "SAFE MODE" in (tmp / "controller.log").read_text()
+    harness.run(0.3)
+    assert harness.latest_diagnostics()["mode"] == "run"
+    assert proc.poll() is None
