@@ -9,6 +9,7 @@ subscriptions. The torques it expects are computed here with ControllerCore on t
 from __future__ import annotations
 
 import math
+import struct
 import time
 from pathlib import Path
 
@@ -20,6 +21,7 @@ from rcl_interfaces.msg import Parameter as ParameterMsg
 from rcl_interfaces.msg import ParameterType, ParameterValue
 from rcl_interfaces.srv import SetParameters
 from rclpy.qos import HistoryPolicy, QoSProfile, ReliabilityPolicy
+from rclpy.serialization import serialize_message
 from rosutil import fresh_domain_id, node_process
 from rosutil import test_context as ros_context
 from sensor_msgs.msg import JointState
@@ -58,26 +60,37 @@ class Harness:
         self.commands: list[tuple[float, np.ndarray]] = []
         self.diagnostics: list[tuple[float, dict[str, str]]] = []
         self.last_joint_stamp = -math.inf
+        self._templates()
 
-    def publish_joints(self, now: float) -> None:
-        msg = JointState(name=list(self.robot.arm_joint_names), position=Q_HELD.tolist(), velocity=[0.0] * 7,
-                         effort=[0.0] * 7)
-        msg.header.stamp = s_to_stamp(now)
-        self.pub_joints.publish(msg)
-        self.last_joint_stamp = now
-
-    def publish_base(self, now: float) -> None:
-        for pub, (position, linear, angular) in ((self.pub_base, ((0.0, 0.0, self.b), (0.0, 0.0, 0.05), (0, 0, 0))),
-                                                 (self.pub_momentum, ((0.0, 0.0, 0.9), (0.0, 0.0, 45.0),
-                                                                      (0.0, 0.0, -113.0)))):
+    def _templates(self) -> None:
+        """Serialise the messages once; each publish patches the stamp (keeps the harness light at 3 kHz)."""
+        joints = JointState(name=list(self.robot.arm_joint_names), position=Q_HELD.tolist(), velocity=[0.0] * 7,
+                            effort=[0.0] * 7)
+        self.joint_bytes = bytearray(serialize_message(joints))
+        self.odometry_bytes = []
+        for position, linear, angular in (((0.0, 0.0, self.b), (0.0, 0.0, 0.05), (0.0, 0.0, 0.0)),
+                                          ((0.0, 0.0, 0.9), (0.0, 0.0, 45.0), (0.0, 0.0, -113.0))):
             msg = Odometry()
-            msg.header.stamp = s_to_stamp(now)
             msg.header.frame_id = "world"
             msg.pose.pose.position.x, msg.pose.pose.position.y, msg.pose.pose.position.z = position
             msg.twist.twist.linear.x, msg.twist.twist.linear.y, msg.twist.twist.linear.z = linear
-            msg.twist.twist.angular.x, msg.twist.twist.angular.y, msg.twist.twist.angular.z = map(float, angular)
+            msg.twist.twist.angular.x, msg.twist.twist.angular.y, msg.twist.twist.angular.z = angular
             msg.pose.covariance[0] = 1e-8
-            pub.publish(msg)
+            self.odometry_bytes.append(bytearray(serialize_message(msg)))
+
+    @staticmethod
+    def _stamped(template: bytearray, now: float) -> bytes:
+        stamp = s_to_stamp(now)
+        struct.pack_into("<iI", template, 4, stamp.sec, stamp.nanosec)  # the header stamp opens every message
+        return bytes(template)
+
+    def publish_joints(self, now: float) -> None:
+        self.pub_joints.publish(self._stamped(self.joint_bytes, now))
+        self.last_joint_stamp = now
+
+    def publish_base(self, now: float) -> None:
+        self.pub_base.publish(self._stamped(self.odometry_bytes[0], now))
+        self.pub_momentum.publish(self._stamped(self.odometry_bytes[1], now))
 
     def collect(self) -> None:
         now = time.time()
@@ -198,7 +211,6 @@ def test_runs_at_3_khz_with_finite_torques_within_limits(running):
     harness.commands.clear()
     harness.run(2.0)
     diag = harness.latest_diagnostics()
-    print(diag)
     assert float(diag["rate_hz"]) >= 2900.0, diag
     torques = np.array([tau for _, tau in harness.commands])
     assert np.all(np.isfinite(torques))
