@@ -13,10 +13,16 @@
 sim_bridge:
   ros__parameters:
     scenario: release
-    # Friction of the guide: not given in the paper.  Identified once, so that CI's settling time
-    # matches the paper's 2.5 s (see README, "Identifying the guide's friction"); the other laws'
-    # settling times are then predictions.
-    guide_viscous_ns_per_m: 8.0
+    # Friction of the guide: not given in the paper.  Identified once with `flexbase-reproduce
+    # identify-friction --write-config` (flexbase_control/reproduce.py).  One number cannot fix two
+    # parameters, so the stiction is fixed at 3 N: its stick zone F/k = 1.33 mm lies inside the 2 %
+    # settling band of 1.5 mm, so where the base sticks (and MuJoCo's soft frictionloss creep) does
+    # not decide the settling time.  The viscous friction was searched over [0, 120] N s/m (grid, then
+    # bisection to 0.5 N s/m) for the smallest value at which CI's release settling time (2 % band of
+    # the initial deflection, from the release, true state, Table II gains, 8 s runs) meets the
+    # paper's 2.5 s: 2.500 s at 31.30 N s/m (2.501 s at 31.11 N s/m).  Sensitivity and alternatives:
+    # docs/results.md.  The other laws' settling times are predictions, not fits.
+    guide_viscous_ns_per_m: 31.30
     guide_stiction_n: 3.0
     initial:
       q_m_rad: [0.0, 0.6, 0.0, 1.6, 0.0, 0.9, 0.0]

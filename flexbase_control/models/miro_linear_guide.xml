@@ -13,11 +13,13 @@
     <body name="base" pos="0 0 0.6">  <!-- assumption: carriage origin 0.6 m above the floor when the spring is unstretched -->
       <inertial mass="10.2" pos="0 0 0" diaginertia="0.085 0.085 0.153"/>  <!-- m_b = 10.2 kg (paper, Section VI-A: same as Table I); block inertia (assumption) -->
       <!-- Vertical linear guide (paper, Section VI-A).  Its friction is not given in the paper:
-           damping      = viscous friction of the guide, N s/m  (identified, see config/scenario_release.yaml)
-           frictionloss = stiction / Coulomb friction of the guide, N (identified, same place)
+           damping      = viscous friction of the guide, N s/m: 31.3, identified so that CI settles in the
+                          paper's 2.5 s (flexbase-reproduce identify-friction; config/scenario_release.yaml)
+           frictionloss = stiction / Coulomb friction of the guide, N: 3.0, fixed (assumption) before that
+                          identification, since one settling time cannot fix two parameters
            The simulator may override both from the scenario parameters
            guide_viscous_ns_per_m and guide_stiction_n. -->
-      <joint name="base_z" type="slide" axis="0 0 1" damping="8.0" frictionloss="3.0"/>
+      <joint name="base_z" type="slide" axis="0 0 1" damping="31.3" frictionloss="3.0"/>
       <geom type="box" size="0.15 0.15 0.05" rgba="0.3 0.3 0.35 1"/>
       <!-- ===== MIRO-like 7-DoF SRS arm (identical in every base variant) =====
            Axes z-y-z-y-z-y-z (design.md part 6).  Source of the numbers:
