@@ -140,6 +140,7 @@ class ControllerCore:
         self.law_failures = 0
         self.last_failure = ""
         self._pending: tuple[str, _LawSet] | None = None
+        self._primed = False
         self._lock = threading.Lock()
         zeros = np.zeros(robot.nb)
         self._hold_state = ControlState(0.0, np.zeros(robot.n), np.zeros(robot.n), self.b_rest.copy(),
@@ -219,6 +220,11 @@ class ControllerCore:
                 mode = MODE_SAFE
         if mode == MODE_SAFE:
             raw = self._safe_torque(q_m, dq_m)
+        if not self._primed:
+            # the first command holds the arm where it is (gravity compensation), as a robot's drives do when
+            # they take over from the brakes; the rate limit then governs every change from there
+            self._primed = True
+            self.guard.reset(self._safe_torque(q_m, np.zeros_like(dq_m)))
         self.mode = mode
         self.mode_counts[mode] += 1
         return self.guard.apply(raw)

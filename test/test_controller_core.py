@@ -146,7 +146,7 @@ def test_every_guarded_torque_is_safe(robot3d, law, gains, data):
     core = ControllerCore(robot3d, LinearStiffness(2260.0), {"task.q_desired_rad": Q_TASK, "law": law, **gains})
     limits = robot3d.effort_limits
     max_step = core.safety.max_effort_rate_nm_per_s * core.dt_s
-    previous = core.guard.previous.copy()
+    previous = None  # the first command starts from gravity compensation (checked below)
     lower, upper = robot3d.lower_limits, robot3d.upper_limits
     special = [np.zeros(7), upper - 1e-6, lower + 1e-6, np.array([0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0]),
                np.array([0.0, 0.6, 0.0, 0.0, 0.0, 0.0, 0.0])]  # stretched arm: singular CoM Jacobian
@@ -164,5 +164,21 @@ def test_every_guarded_torque_is_safe(robot3d, law, gains, data):
         tau = core.step(0.0, q_m, dq_m, base, joint_age_s=data.draw(st.sampled_from([0.0, 0.001, 1.0])))
         assert np.all(np.isfinite(tau))
         assert np.all(np.abs(tau) <= limits + 1e-9)
+        if previous is None:
+            gravity = pin.computeGeneralizedGravity(robot3d.model, robot3d.create_data(),
+                                                    robot3d.full_q(core.b_rest, q_m))[3:]
+            previous = np.clip(gravity, -limits, limits)
         assert np.all(np.abs(tau - previous) <= max_step + 1e-9)
         previous = tau
+
+
+def test_first_command_holds_the_arm_against_gravity(robot_guide):
+    """Taking over from the brakes: the first torque is the gravity torque, not a ramp from zero."""
+    core = _core(robot_guide, law="ci")
+    q = Q_TASK + 0.1
+    tau = core.step(0.0, q, np.zeros(7), None)
+    g = pin.computeGeneralizedGravity(robot_guide.model, robot_guide.create_data(),
+                                      robot_guide.full_q(core.b_rest, q))[1:]
+    ci = _core(robot_guide, law="ci", **{"safety.max_effort_rate_nm_per_s": 1e12}).step(0.0, q, np.zeros(7), None)
+    max_step = core.safety.max_effort_rate_nm_per_s * core.dt_s
+    np.testing.assert_allclose(tau, g + np.clip(ci - g, -max_step, max_step), atol=1e-9)
