@@ -111,34 +111,19 @@ class RunResult:
 
 
 def build_plant(scenario: Scenario):
-    """The MuJoCo plant of a scenario, reset to its initial state with its events scheduled."""
-    from sim_bridge.plant import EEForce, Plant
+    """The MuJoCo plant of a scenario, reset to its initial state with its events scheduled.
 
-    bridge = scenario.bridge
-    plant = Plant(scenario.model_file, scenario.stiffness_config,
-                  guide_viscous_ns_per_m=bridge.get("guide_viscous_ns_per_m"),
-                  guide_stiction_n=bridge.get("guide_stiction_n"),
-                  control_dt_s=1.0 / float(scenario.controller.get("rate_hz", 3000.0)))
-    q_m = bridge.get("initial.q_m_rad", scenario.controller.get("task.q_desired_rad"))
-    offset = np.asarray(bridge.get("initial.base_offset_m", [0.0] * plant.nb), dtype=float)
-    if offset.shape != (plant.nb,):
-        raise ExperimentError(f"initial.base_offset_m: expected {plant.nb} values, got {offset.tolist()}")
-    if scenario.name == "release":
-        plant.reset(q_m, b=plant.b_rest + offset, hold_base=True)
-        plant.schedule_release(scenario.start_s)
-    else:
-        plant.reset(q_m, b=plant.b_rest + offset)
-        omega = bridge.get("disturbance.omega_rad_s")
-        direction = tuple(bridge.get("disturbance.direction", (0.0, 0.0, 1.0)))
-        amplitude = float(bridge.get("disturbance.amplitude_n", 10.0))
-        if omega is None:
-            force = EEForce.paper_disturbance(plant.total_mass, start_s=scenario.start_s, amplitude_n=amplitude,
-                                              direction=direction)
-        else:
-            force = EEForce(start_s=scenario.start_s, amplitude_n=amplitude, omega_rad_s=float(omega),
-                            direction=direction)
-        plant.add_ee_force(force)
-    return plant
+    Built by sim_bridge.scenario from the bridge's own parameters, so both transports simulate
+    the same scenario.
+    """
+    from sim_bridge.scenario import ScenarioError, scenario_plant
+
+    params = {"initial.q_m_rad": scenario.controller.get("task.q_desired_rad"), **scenario.bridge,
+              "rate_hz": float(scenario.controller.get("rate_hz", 3000.0))}
+    try:
+        return scenario_plant(params)
+    except ScenarioError as exc:
+        raise ExperimentError(str(exc)) from None
 
 
 def build_estimator(scenario: Scenario, robot: RobotModel, stiffness):
@@ -197,7 +182,7 @@ class OfflineLoop:
 
     def __init__(self, scenario: Scenario, law: str, *, state_source: str = "estimated",
                  controller_params: dict[str, Any] | None = None):
-        from sim_bridge.camera import CameraConfig, CameraModel
+        from sim_bridge.scenario import scenario_camera
 
         if state_source not in ("estimated", "truth"):
             raise ExperimentError(f"--state: expected truth or estimated, got {state_source!r}")
@@ -211,7 +196,7 @@ class OfflineLoop:
         params = {**scenario.controller, **(controller_params or {}), "law": law}
         self.core = ControllerCore(robot, self.stiffness, params, rate_hz=self.rate_hz)
         self.estimator = build_estimator(scenario, robot, self.stiffness) if state_source == "estimated" else None
-        self.camera = CameraModel(CameraConfig.from_mapping(section(scenario.bridge, "camera")))
+        self.camera = scenario_camera(scenario.bridge)
         self.arm_com = ArmCom(robot)
         self.base: BaseInput | None = None
         self.base_stamp_s = -math.inf

@@ -16,6 +16,7 @@ os.environ.setdefault("OPENBLAS_NUM_THREADS", "1")
 
 from sim_bridge.camera import CameraConfig, CameraConfigError, CameraModel, MarkerMeasurement
 from sim_bridge.plant import EEForce, Plant, PlantError, plant_from_config
+from sim_bridge.scenario import ScenarioError, scenario_camera, scenario_plant
 
 __all__ = [
     "CameraConfig",
@@ -25,5 +26,8 @@ __all__ = [
     "MarkerMeasurement",
     "Plant",
     "PlantError",
+    "ScenarioError",
     "plant_from_config",
+    "scenario_camera",
+    "scenario_plant",
 ]

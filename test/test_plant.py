@@ -313,10 +313,14 @@ def test_bad_ee_force_is_refused(kwargs):
 # ----- (g) guide friction -------------------------------------------------------------------------
 
 def test_guide_friction_overrides_land_in_the_model():
+    import xml.etree.ElementTree as ET
+
     mjcf = Plant(MODEL_GUIDE, LinearStiffness(2260.0, nb=1))
     base, _ = _dofs(mjcf)
-    assert mjcf.model.dof_damping[base] == pytest.approx(8.0)  # the MJCF values when not overridden
-    assert mjcf.model.dof_frictionloss[base] == pytest.approx(3.0)
+    joint = next(j for j in ET.parse(mjcf.model_file).getroot().iter("joint") if j.get("name") == "base_z")
+    # the MJCF values when not overridden
+    assert mjcf.model.dof_damping[base] == pytest.approx(float(joint.get("damping")))
+    assert mjcf.model.dof_frictionloss[base] == pytest.approx(float(joint.get("frictionloss")))
     plant = Plant(MODEL_GUIDE, LinearStiffness(2260.0, nb=1), guide_viscous_ns_per_m=2.5, guide_stiction_n=0.7)
     assert plant.model.dof_damping[base] == pytest.approx(2.5)
     assert plant.model.dof_frictionloss[base] == pytest.approx(0.7)

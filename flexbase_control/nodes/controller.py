@@ -317,6 +317,10 @@ class ControllerNode(Node):
         msg = joint_msg if joint_msg is not None else take_latest(self.sub_joints, JointState, raw=True)
         if msg is not None:
             self._read_joint_state(msg, now)
+            if joint_msg is not None:
+                # triggered (lockstep): this cycle answers that joint state, so it is the time of the cycle even
+                # if its /clock has not arrived yet (the two topics need not arrive in order)
+                now = max(now, self.joint_stamp_s)
         base_msg = take_latest(self.sub_base, Odometry, raw=True)
         if base_msg is not None:
             self._read_base_state(base_msg, now)

@@ -1,0 +1,751 @@
+"""The ``sim_bridge`` ROS 2 node: the MuJoCo plant and camera model on the robot's topics.
+
+``ros2 run flexbase_control sim_bridge --ros-args --params-file config/scenario_release.yaml``
+(or ``python -m sim_bridge.node ...``). It stands in for the robot, the linear guide and the
+motion-capture camera (design.md parts 1 and 2):
+
+- publishes ``/joint_states`` (sensor_msgs/JointState: the arm joints in the order of the
+  ``joints`` parameter; effort = the torque actually applied over the period that led to this
+  state, after clamping and the command timeout) every step, i.e. at ``rate_hz`` (3 kHz);
+- publishes ``/base_marker/pose`` (geometry_msgs/PoseStamped, world frame) when the camera model
+  delivers a sample: header.stamp = capture time, published ``camera.latency_s`` later;
+- publishes ``/flexbase/sim/base_truth`` (nav_msgs/Odometry: pose.position = S b, twist.linear =
+  S b-dot, b from the unstretched spring) every ``rate_hz / base_truth_rate_hz`` steps;
+- publishes ``/clock`` every step when ``sim_time`` is true; all stamps are then simulation time
+  (the other nodes run with use_sim_time). With ``sim_time`` false the stamps are wall time
+  (simulation time plus the wall-clock time at which the run started);
+- subscribes to ``/effort_controller/commands`` (std_msgs/Float64MultiArray, torques in the order
+  of ``joints``) and holds the last valid command. A command older than ``command_timeout_s`` is
+  replaced by zero torque (the "brakes"); so is the torque before the first command. Refused
+  commands (empty, wrong length, NaN/Inf, |tau| > 1e5 N m) never reach the plant: they are counted
+  per fault on /diagnostics and logged, throttled, with the topic's name; valid ones are clamped
+  to the model's torque limits by the plant;
+- publishes ``/diagnostics`` (reliable) once per wall-clock second: real-time factor, steps,
+  achieved step rate and period jitter, commands received, command timeouts and whether the
+  brakes are on now, faults per kind, the pacing mode and the lockstep counters.
+
+The age of a command is measured in wall-clock time (time.monotonic) with ``pacing: realtime``,
+as the watchdog of a real robot does, so a bridge that itself falls behind does not blame the
+controller, and in simulation time with ``pacing: lockstep``, so that a run repeats exactly.
+
+Pacing. ``realtime``: a dedicated thread steps the plant against absolute wall-clock deadlines
+(time.monotonic, sleeping to each deadline with a 1 us timer slack where Linux allows it). At each
+deadline it publishes the state of step k, takes the latest command (Subscription.handle.take_message,
+no executor in the loop) and steps the physics; the command that acts over [t_k, t_k+1] is thus the
+latest that arrived by t_k, one period of delay as on hardware. A loop more than MAX_CATCH_UP_S late
+resynchronises its deadlines instead of bursting (counted as ``resyncs``). An executor in the main
+thread serves only the parameter services.
+
+``lockstep`` protocol (each step waits for its answers, so a run is repeatable and may run faster
+than real time; it needs ``sim_time: true``). Step k:
+
+1. take and discard whatever commands and base states are waiting (answers to earlier steps,
+   counted as ``stale_commands``);
+2. publish /clock = t_k, the base truth when due, and the marker samples the camera delivers at t_k;
+3. if a marker was published and ``lockstep.wait_for_estimator`` is true: wait (at most
+   ``lockstep.estimator_wait_s`` of wall time) for a message on /flexbase/base_state received after
+   that marker, i.e. the estimator's answer to it;
+4. publish /joint_states for t_k;
+5. wait (at most ``lockstep.command_wait_s`` of wall time) for the first valid command received
+   after that publish: it is the controller's answer to state k and acts over [t_k, t_k+1];
+6. step the physics to t_k+1.
+
+So the controller must answer every joint state it receives with one command, computed from that
+state and the latest base state (which, after step 3, is the estimator's answer to this step's
+marker); the estimator should answer every marker with one base state. Neither should stamp its
+output with its own node clock (/clock and the data travel on different topics and may arrive in
+either order): use the stamps of the messages they answer. Start-up: the bridge waits until
+/joint_states has a subscriber and /effort_controller/commands a publisher (and, with
+``wait_for_estimator``, /flexbase/base_state a publisher), lets discovery settle for
+STARTUP_SETTLE_S, publishes the state of t = 0 and waits for its answer as long as it takes,
+repeating the joint state every ``lockstep.command_wait_s``. When an answer or the estimator does
+not come in time the bridge counts it (``command_wait_timeouts``, ``estimator_wait_timeouts``),
+steps on with the held command (which the timeout, in simulation time, turns into zero torque after
+``command_timeout_s``) and stops waiting for that partner, pacing itself in real time, until it
+hears from it again; such a run is no longer repeatable.
+
+``start_on_command`` (default true) holds a realtime run at t = 0 too, repeating the initial
+state every 0.1 s, until the first valid command: the arm does not fall while the controller
+starts. A controller whose loop is a timer on simulation time never fires while /clock stands
+still; run such a controller with ``start_on_command: false``.
+
+``duration_s`` > 0 ends the run (and the process, exit code 0) after that much simulated time.
+Bad parameters stop the node at start with exit code 2 and a message naming the parameter.
+The module imports no control law, coordinate transformation or estimator.
+"""
+
+from __future__ import annotations
+
+import array
+import ctypes
+import math
+import sys
+import threading
+import time
+from collections.abc import Sequence
+from dataclasses import fields
+from typing import Any
+
+import numpy as np
+from diagnostic_msgs.msg import DiagnosticArray
+from geometry_msgs.msg import PoseStamped
+from nav_msgs.msg import Odometry
+from rcl_interfaces.msg import ParameterDescriptor
+from rclpy.callback_groups import CallbackGroup
+from rclpy.executors import SingleThreadedExecutor
+from rclpy.node import Node
+from rclpy.parameter import Parameter
+from rosgraph_msgs.msg import Clock
+from sensor_msgs.msg import JointState
+from std_msgs.msg import Float64MultiArray
+
+from flexbase_control.bag import (
+    TOPIC_BASE_STATE,
+    TOPIC_BASE_TRUTH,
+    TOPIC_EFFORT_COMMANDS,
+    TOPIC_JOINT_STATES,
+    TOPIC_MARKER_POSE,
+)
+from flexbase_control.inputs import InputFault, check_effort_command
+from flexbase_control.nodes.common import (
+    OK,
+    QOS_HIGH_RATE,
+    QOS_RELIABLE,
+    TOPIC_CLOCK,
+    TOPIC_DIAGNOSTICS,
+    WARN,
+    FaultLog,
+    NodeStartError,
+    ParamSpec,
+    RateStats,
+    run_node,
+    s_to_stamp,
+    status,
+)
+from sim_bridge.camera import CameraConfig
+from sim_bridge.scenario import DEFAULTS, SCENARIOS, ScenarioError, scenario_camera, scenario_plant
+
+NODE_NAME = "sim_bridge"
+PACING_MODES = ("realtime", "lockstep")
+#: a realtime loop later than this behind its deadline starts a new schedule rather than bursting
+MAX_CATCH_UP_S = 0.01
+#: lockstep start-up: time for discovery to finish on both sides once the partners are seen
+STARTUP_SETTLE_S = 0.2
+#: a realtime run held by start_on_command repeats the initial state this often (wall time)
+START_REPEAT_S = 0.1
+DIAGNOSTICS_PERIOD_S = 1.0
+#: timer slack asked of Linux for the loop thread (the default 50 us would be 15 % of a period)
+TIMER_SLACK_NS = 1000
+_PR_SET_TIMERSLACK = 29
+#: floating-point tolerance of time comparisons (ages, durations)
+_TIME_EPS_S = 1e-9
+
+
+def _camera_specs() -> list[ParamSpec]:
+    defaults = CameraConfig()
+    meanings = {
+        "rate_hz": "camera sampling rate, Hz", "noise_std_m": "white measurement noise per axis, m (std)",
+        "latency_s": "delay from capture to delivery, s", "dropout_rate_hz": "dropout burst onsets per second",
+        "dropout_burst_s": "length of a dropout burst, s", "outlier_probability": "probability of an outlier",
+        "outlier_magnitude_m": "displacement of an outlier, m", "seed": "seed of the camera's random streams",
+    }
+    specs = [ParamSpec(f"camera.{f.name}", getattr(defaults, f.name), meanings[f.name], read_only=True)
+             for f in fields(CameraConfig) if f.name in meanings]
+    specs.append(ParamSpec("camera.forced_dropouts", Parameter.Type.DOUBLE_ARRAY,
+                           "scripted dropout windows [start_s, end_s, start_s, end_s, ...] (simulated time)",
+                           read_only=True))
+    return specs
+
+
+def parameter_specs() -> list[ParamSpec]:
+    """The node's parameters, except the spring values of dynamic type (SPRING_SPECS) and `joints` (declared
+    once the model gives its default)."""
+    ro = {"read_only": True}
+    return [
+        ParamSpec("scenario", DEFAULTS["scenario"], f"scenario: {' | '.join(SCENARIOS)}", **ro),
+        ParamSpec("model_file", DEFAULTS["model_file"], "MJCF model: a path or a shipped model name", **ro),
+        ParamSpec("stiffness.type", DEFAULTS["stiffness.type"], "base spring: linear | cubic", **ro),
+        ParamSpec("guide_viscous_ns_per_m", Parameter.Type.DOUBLE,
+                  "viscous friction of each base joint, N s/m (unset: the model file's damping)", **ro),
+        ParamSpec("guide_stiction_n", Parameter.Type.DOUBLE,
+                  "stiction (Coulomb) friction of each base joint, N (unset: the model file's frictionloss)", **ro),
+        ParamSpec("initial.q_m_rad", DEFAULTS["initial.q_m_rad"], "initial arm joint positions, rad", **ro),
+        ParamSpec("initial.base_offset_m", Parameter.Type.DOUBLE_ARRAY,
+                  "initial base position relative to its rest point b_rest, m per base axis (unset: zeros)", **ro),
+        ParamSpec("release.time_s", DEFAULTS["release.time_s"], "release scenario: when the held base is let go, s",
+                  **ro),
+        ParamSpec("disturbance.start_s", DEFAULTS["disturbance.start_s"],
+                  "disturbance scenario: the end-effector force acts for t > start_s, s", **ro),
+        ParamSpec("disturbance.amplitude_n", DEFAULTS["disturbance.amplitude_n"], "force amplitude, N", **ro),
+        ParamSpec("disturbance.direction", DEFAULTS["disturbance.direction"], "force direction (normalised)", **ro),
+        ParamSpec("disturbance.omega_rad_s", Parameter.Type.DOUBLE,
+                  "force frequency, rad/s (unset: sqrt(2260 N/m / m) as in Eq. (26))", **ro),
+        ParamSpec("disturbance.frame", DEFAULTS["disturbance.frame"], "frame of direction: world | ee", **ro),
+        *_camera_specs(),
+        ParamSpec("rate_hz", DEFAULTS["rate_hz"], "physics and /joint_states rate, Hz (torque interface)", **ro),
+        ParamSpec("substeps", DEFAULTS["substeps"], "physics steps per control period", **ro),
+        ParamSpec("pacing", "realtime", "realtime (wall-clock deadlines) | lockstep (wait for the answers)", **ro),
+        ParamSpec("command_timeout_s", 0.005, "a command older than this is replaced by zero torque, s "
+                  "(wall time when realtime, simulated time when lockstep)", **ro),
+        ParamSpec("sim_time", True, "publish /clock and stamp everything with simulation time", **ro),
+        ParamSpec("base_truth_rate_hz", 1000.0, "rate of /flexbase/sim/base_truth, Hz (at least; a divisor "
+                  "of rate_hz is exact)", **ro),
+        ParamSpec("duration_s", 0.0, "stop and exit after this much simulated time, s (0: run until stopped)", **ro),
+        ParamSpec("start_on_command", True, "realtime: hold t = 0 until the first valid command "
+                  "(lockstep always does)", **ro),
+        ParamSpec("lockstep.command_wait_s", 1.0, "lockstep: wall time to wait for the answer to a joint state, s",
+                  **ro),
+        ParamSpec("lockstep.wait_for_estimator", True, "lockstep: wait for the estimator's answer to each marker",
+                  **ro),
+        ParamSpec("lockstep.estimator_wait_s", 1.0, "lockstep: wall time to wait for the estimator's answer, s",
+                  **ro),
+    ]
+
+
+#: declared once the model is loaded, with the model's arm joint order as its default
+JOINTS_DESCRIPTION = "joint order of the commands and of /joint_states (default: the model's arm joint order)"
+#: the spring's values may be a scalar or one value per base axis, so their type is dynamic
+SPRING_SPECS = (
+    ParamSpec("stiffness.k_n_per_m", DEFAULTS["stiffness.k_n_per_m"], "spring stiffness, N/m (scalar or per axis)",
+              read_only=True),
+    ParamSpec("stiffness.c_per_m2", None, "cubic spring: hardening coefficient, 1/m^2 (scalar or per axis)",
+              read_only=True),
+)
+
+
+def declare_with_dynamic(node: Node, specs: Sequence[ParamSpec], dynamic: Sequence[ParamSpec]) -> dict[str, Any]:
+    """nodes.common.declare for ``specs`` and ``dynamic``, the parameters whose type the file chooses.
+
+    Values back, NodeStartError naming a parameter of the wrong type, as declare; the check for
+    parameters the file sets that nothing declares is log_unused_parameters, once all are declared.
+    """
+    values = {}
+    for spec in dynamic:
+        descriptor = ParameterDescriptor(description=spec.description, read_only=spec.read_only,
+                                         dynamic_typing=True)
+        values[spec.name] = node.declare_parameter(spec.name, spec.default, descriptor).value
+    for spec in specs:
+        descriptor = ParameterDescriptor(description=spec.description, read_only=spec.read_only)
+        try:
+            values[spec.name] = node.declare_parameter(spec.name, spec.default, descriptor).value
+        except Exception as exc:  # wrong type in the file: rclpy raises InvalidParameterTypeException
+            raise NodeStartError(f"{spec.name}: {exc}") from None
+    return values
+
+
+def log_unused_parameters(node: Node) -> None:
+    """Log, once, the parameters the file sets for this node that it has not declared (typos)."""
+    overrides = set(getattr(node, "_parameter_overrides", {}))
+    ignored = sorted(name for name in overrides - {"use_sim_time"} if not node.has_parameter(name))
+    if ignored:
+        node.get_logger().info(f"parameters not used by this node (ignored): {', '.join(ignored)}")
+
+
+class _LoopOwned(CallbackGroup):
+    """Subscriptions read by the stepping loop itself with take_message: no executor ever waits on them."""
+
+    def can_execute(self, entity: Any) -> bool:
+        """Never: the loop thread takes these messages."""
+        return False
+
+    def beginning_execution(self, entity: Any) -> bool:
+        """Never."""
+        return False
+
+    def ending_execution(self, entity: Any) -> None:
+        """Nothing to release."""
+
+
+def _doubles(values: np.ndarray) -> array.array:
+    """A float64 array as the array('d') a message's sequence field takes without a per-element check."""
+    out = array.array("d")
+    out.frombytes(np.ascontiguousarray(values, dtype=np.float64).tobytes())
+    return out
+
+
+def tighten_timer_slack(slack_ns: int = TIMER_SLACK_NS) -> bool:
+    """Ask Linux for a small timer slack for the calling thread (prctl PR_SET_TIMERSLACK); False if refused."""
+    try:
+        libc = ctypes.CDLL(None, use_errno=True)
+        prctl = libc.prctl
+    except (OSError, AttributeError):
+        return False
+    prctl.argtypes = [ctypes.c_int, ctypes.c_ulong, ctypes.c_ulong, ctypes.c_ulong, ctypes.c_ulong]
+    prctl.restype = ctypes.c_int
+    return prctl(_PR_SET_TIMERSLACK, slack_ns, 0, 0, 0) == 0
+
+
+def _positive(values: dict[str, Any], name: str, *, allow_zero: bool = False) -> float:
+    value = float(values[name])
+    if not math.isfinite(value) or value < 0 or (value == 0 and not allow_zero):
+        raise NodeStartError(f"{name}: must be {'>= 0' if allow_zero else 'positive'} and finite, got {value}")
+    return value
+
+
+class SimBridge(Node):
+    """The simulation bridge node (see the module doc); start() runs the stepping loop in its own thread."""
+
+    def __init__(self, **node_kwargs: Any):
+        super().__init__(NODE_NAME, **node_kwargs)
+        values = declare_with_dynamic(self, parameter_specs(), SPRING_SPECS)
+        self._configure(values)
+        try:
+            self.plant = scenario_plant(values)
+            self.camera = scenario_camera(values)
+        except ScenarioError as exc:
+            raise NodeStartError(str(exc)) from None
+        try:
+            joints = self.declare_parameter("joints", list(self.plant.arm_joint_names), ParameterDescriptor(
+                description=JOINTS_DESCRIPTION, read_only=True)).value
+        except Exception as exc:  # not a list of strings
+            raise NodeStartError(f"joints: {exc}") from None
+        log_unused_parameters(self)
+        self._configure_joints(joints)
+        if self.get_parameter("use_sim_time").value:
+            # the bridge is the clock: following its own /clock would only load its executor
+            self.set_parameters([Parameter("use_sim_time", value=False)])
+            self.get_logger().info("use_sim_time ignored: the sim bridge publishes /clock itself")
+        self._create_interfaces()
+        self._init_loop_state()
+        self.get_logger().info(
+            f"{self.scenario} scenario on {self.plant.model_file.name}, {self.pacing} pacing at {self.rate_hz:g} Hz, "
+            f"sim_time {self.sim_time}, command timeout {self.command_timeout_s * 1e3:g} ms, joints {self.joints}")
+
+    # ----- configuration --------------------------------------------------------------------
+
+    def _configure(self, values: dict[str, Any]) -> None:
+        self.scenario = values["scenario"]
+        self.pacing = values["pacing"]
+        if self.pacing not in PACING_MODES:
+            raise NodeStartError(f"pacing: expected one of {', '.join(PACING_MODES)}, got {self.pacing!r}")
+        self.lockstep = self.pacing == "lockstep"
+        self.rate_hz = _positive(values, "rate_hz")
+        self.command_timeout_s = _positive(values, "command_timeout_s")
+        truth_rate = _positive(values, "base_truth_rate_hz")
+        if truth_rate > self.rate_hz * (1 + 1e-9):
+            raise NodeStartError(f"base_truth_rate_hz: {truth_rate:g} Hz exceeds rate_hz = {self.rate_hz:g} Hz")
+        self.truth_every = max(1, math.floor(self.rate_hz / truth_rate + 1e-9))
+        self.duration_s = _positive(values, "duration_s", allow_zero=True)
+        self.sim_time = bool(values["sim_time"])
+        if self.lockstep and not self.sim_time:
+            raise NodeStartError("sim_time: lockstep pacing runs at its own speed, so it needs sim_time true")
+        self.start_on_command = bool(values["start_on_command"]) or self.lockstep
+        self.command_wait_s = _positive(values, "lockstep.command_wait_s")
+        self.estimator_wait_s = _positive(values, "lockstep.estimator_wait_s")
+        self.wait_for_estimator = bool(values["lockstep.wait_for_estimator"])
+
+    def _configure_joints(self, joints: Sequence[str]) -> None:
+        model_order = list(self.plant.arm_joint_names)
+        self.joints = list(joints)
+        if sorted(self.joints) != sorted(model_order) or len(set(self.joints)) != len(self.joints):
+            raise NodeStartError(f"joints: expected the model's arm joints {model_order} in some order, "
+                                 f"got {self.joints}")
+        #: plant value i goes to message position i of the `joints` order: msg = plant[to_msg]
+        self._to_msg = np.array([model_order.index(name) for name in self.joints])
+        #: command position j acts on plant joint to_msg[j]: plant = cmd[to_plant]
+        self._to_plant = np.argsort(self._to_msg)
+
+    def _create_interfaces(self) -> None:
+        self._joint_pub = self.create_publisher(JointState, TOPIC_JOINT_STATES, QOS_HIGH_RATE)
+        self._marker_pub = self.create_publisher(PoseStamped, TOPIC_MARKER_POSE, QOS_HIGH_RATE)
+        self._truth_pub = self.create_publisher(Odometry, TOPIC_BASE_TRUTH, QOS_HIGH_RATE)
+        self._clock_pub = self.create_publisher(Clock, TOPIC_CLOCK, QOS_HIGH_RATE) if self.sim_time else None
+        self._diag_pub = self.create_publisher(DiagnosticArray, TOPIC_DIAGNOSTICS, QOS_RELIABLE)
+        loop_owned = _LoopOwned()
+        self._command_sub = self.create_subscription(Float64MultiArray, TOPIC_EFFORT_COMMANDS, lambda _msg: None,
+                                                     QOS_HIGH_RATE, callback_group=loop_owned)
+        self._base_state_sub = (self.create_subscription(Odometry, TOPIC_BASE_STATE, lambda _msg: None,
+                                                         QOS_HIGH_RATE, callback_group=loop_owned)
+                                if self.lockstep else None)
+        self._joint_msg = JointState(name=list(self.joints))
+        self._clock_msg = Clock()
+        self._truth_msg = Odometry(child_frame_id="base")
+        self._truth_msg.header.frame_id = "world"
+        self._truth_msg.pose.pose.orientation.w = 1.0
+        self._marker_msg = PoseStamped()
+        self._marker_msg.header.frame_id = "world"
+        self._marker_msg.pose.orientation.w = 1.0
+
+    def _init_loop_state(self) -> None:
+        plant = self.plant
+        self.faults = FaultLog(self)
+        self.stats = RateStats(1.0 / self.rate_hz)
+        self.step_index = 0
+        self._emitted_step = -1
+        self._answered = False
+        self._held = np.zeros(plant.n)
+        self._held_at: float | None = None
+        self._last_applied = plant.applied_torque
+        self._wall_offset_s = 0.0
+        self.brakes_on = True
+        self.commands_received = 0
+        self.command_timeouts = 0
+        self.stale_commands = 0
+        self.command_wait_timeouts = 0
+        self.estimator_wait_timeouts = 0
+        self.estimator_answers = 0
+        self.markers_published = 0
+        self.resyncs = 0
+        self.controller_present = False
+        self.estimator_present = False
+        self.state = "starting"
+        self.timer_slack_tightened = False
+        self._stop = threading.Event()
+        self._finished = threading.Event()
+        self._thread: threading.Thread | None = None
+        self._error: BaseException | None = None
+        self._next_diag_s = 0.0
+        self._diag_mark: tuple[float, float] | None = None
+        self._last_wait_log_s = -math.inf
+
+    # ----- life cycle -----------------------------------------------------------------------
+
+    def start(self) -> None:
+        """Start the stepping loop thread."""
+        if self._thread is None:
+            self._thread = threading.Thread(target=self._loop_main, name="sim_bridge_loop", daemon=True)
+            self._thread.start()
+
+    @property
+    def running(self) -> bool:
+        """Whether the stepping loop still runs."""
+        return self._thread is not None and not self._finished.is_set()
+
+    def close(self) -> None:
+        """Stop the loop thread (called by run_node before the node is destroyed)."""
+        self._stop.set()
+        if self._thread is not None:
+            self._thread.join(timeout=5.0)
+
+    def raise_loop_error(self) -> None:
+        """Re-raise, in the caller's thread, an exception that ended the loop."""
+        if self._error is not None:
+            raise RuntimeError(f"sim_bridge loop failed: {self._error!r}") from self._error
+
+    def _stopping(self) -> bool:
+        return self._stop.is_set() or not self.context.ok()
+
+    def _loop_main(self) -> None:
+        try:
+            self.timer_slack_tightened = tighten_timer_slack()
+            self._loop()
+            if not self._stopping():
+                self._publish_diagnostics(time.monotonic())
+        except Exception as exc:
+            if not self._stopping():  # errors while ROS shuts down are expected, not a failure
+                self._error = exc
+                self.get_logger().error(f"stepping loop failed: {exc!r}")
+        finally:
+            self._finished.set()
+
+    # ----- the loop -------------------------------------------------------------------------
+
+    def _loop(self) -> None:
+        dt = self.plant.control_dt_s
+        if self.start_on_command and not self._await_start():
+            return
+        self.state = "running"
+        self.controller_present = self._held_at is not None
+        self._anchor_wall_clock()
+        deadline = time.monotonic()
+        while not self._stopping():
+            in_lockstep = self.lockstep and self.controller_present
+            if not in_lockstep:
+                remaining = deadline - time.monotonic()
+                if remaining > 0:
+                    time.sleep(remaining)
+            start = time.monotonic()
+            if not in_lockstep and start - deadline > MAX_CATCH_UP_S:
+                self.resyncs += 1
+                if not self.sim_time:  # wall-clock stamps: simulated time now trails the wall clock more
+                    self._wall_offset_s += start - deadline
+                deadline = start
+            if self._emitted_step != self.step_index:
+                self._emit_state()
+            if self.duration_s > 0 and self.plant.time_s >= self.duration_s - _TIME_EPS_S:
+                return
+            if in_lockstep and not self._answered:
+                self._await_command(self.command_wait_s)
+            elif not in_lockstep:
+                self._take_commands()
+            self._advance()
+            deadline = time.monotonic() if in_lockstep else deadline + dt
+            end = time.monotonic()
+            self.stats.record(start, end - start, missed=not in_lockstep and end > deadline)
+            if end >= self._next_diag_s:
+                self._publish_diagnostics(end)
+
+    def _await_start(self) -> bool:
+        """Hold t = 0 until the first valid command (lockstep: once the partners are matched); False if stopped."""
+        if self.lockstep:
+            self.state = "waiting for partners"
+            while not self._partners_matched():
+                if self._stopping():
+                    return False
+                self._housekeeping_while_waiting()
+                time.sleep(0.01)
+            time.sleep(STARTUP_SETTLE_S)
+            self.estimator_present = self.wait_for_estimator
+        self.state = "waiting for the first command"
+        self._anchor_wall_clock()
+        self._emit_state()
+        repeat_s = self.command_wait_s if self.lockstep else START_REPEAT_S
+        while not self._stopping():
+            if self._await_command(repeat_s, counting=False):
+                return True
+            self._republish_initial_state()
+        return False
+
+    def _partners_matched(self) -> bool:
+        needed = self._missing_partners()
+        if needed and time.monotonic() - self._last_wait_log_s > 2.0:
+            self._last_wait_log_s = time.monotonic()
+            self.get_logger().info(f"lockstep: waiting for {', '.join(needed)}")
+        return not needed
+
+    def _missing_partners(self) -> list[str]:
+        missing = []
+        if self._joint_pub.get_subscription_count() < 1:
+            missing.append(f"a subscriber on {TOPIC_JOINT_STATES}")
+        if self._command_sub.get_publisher_count() < 1:
+            missing.append(f"a publisher on {TOPIC_EFFORT_COMMANDS}")
+        if self.wait_for_estimator and self._base_state_sub is not None:
+            if self._base_state_sub.get_publisher_count() < 1:
+                missing.append(f"a publisher on {TOPIC_BASE_STATE} (lockstep.wait_for_estimator is true)")
+            if self._marker_pub.get_subscription_count() < 1:
+                missing.append(f"a subscriber on {TOPIC_MARKER_POSE}")
+        return missing
+
+    def _republish_initial_state(self) -> None:
+        if self._clock_pub is not None:
+            self._clock_pub.publish(self._clock_msg)
+        self._joint_pub.publish(self._joint_msg)
+
+    def _anchor_wall_clock(self) -> None:
+        if not self.sim_time:
+            self._wall_offset_s = time.time() - self.plant.time_s
+
+    def _emit_state(self) -> None:
+        """Publish the state of the current step (lockstep: with the drains and the estimator wait)."""
+        plant = self.plant
+        t = plant.time_s
+        if self.lockstep:
+            self._drain_stale()
+        stamp = self._stamp(t)
+        if self._clock_pub is not None:
+            self._clock_msg.clock = stamp
+            self._clock_pub.publish(self._clock_msg)
+        if self.step_index % self.truth_every == 0:
+            self._publish_truth(stamp)
+        delivered = self.camera.observe(t, plant.marker_position())
+        for measurement in delivered:
+            msg = self._marker_msg
+            msg.header.stamp = self._stamp(measurement.stamp_s)
+            position = msg.pose.position
+            position.x, position.y, position.z = (float(x) for x in measurement.position)
+            self._marker_pub.publish(msg)
+            self.markers_published += 1
+        if delivered and self.lockstep and self.wait_for_estimator and self.estimator_present:
+            self._await_estimator()
+        joint = self._joint_msg
+        joint.header.stamp = stamp
+        joint.position = _doubles(plant.q_m[self._to_msg])
+        joint.velocity = _doubles(plant.dq_m[self._to_msg])
+        joint.effort = _doubles(self._last_applied[self._to_msg])
+        self._joint_pub.publish(joint)
+        self._emitted_step = self.step_index
+        self._answered = False
+
+    def _publish_truth(self, stamp: Any) -> None:
+        plant = self.plant
+        msg = self._truth_msg
+        msg.header.stamp = stamp
+        position, velocity = plant.base_axes @ plant.b, plant.base_axes @ plant.db
+        point, linear = msg.pose.pose.position, msg.twist.twist.linear
+        point.x, point.y, point.z = (float(x) for x in position)
+        linear.x, linear.y, linear.z = (float(x) for x in velocity)
+        self._truth_pub.publish(msg)
+
+    def _stamp(self, t_sim_s: float) -> Any:
+        return s_to_stamp(t_sim_s + self._wall_offset_s)
+
+    def _advance(self) -> None:
+        """Apply the held command (or zero torque once it is too old) and step the physics one period."""
+        now = self.plant.time_s if self.lockstep else time.monotonic()
+        fresh = self._held_at is not None and now - self._held_at <= self.command_timeout_s + _TIME_EPS_S
+        if fresh != (not self.brakes_on):
+            if not fresh and self._held_at is not None:
+                self.command_timeouts += 1
+                self.get_logger().warning(
+                    f"{TOPIC_EFFORT_COMMANDS}: no command for {self.command_timeout_s * 1e3:g} ms: zero torque "
+                    f"(brakes on) at t = {self.plant.time_s:.4f} s [{self.command_timeouts} timeouts so far]",
+                    throttle_duration_sec=1.0)
+            elif fresh:
+                self.get_logger().info(f"{TOPIC_EFFORT_COMMANDS}: commands flowing: brakes off at "
+                                       f"t = {self.plant.time_s:.4f} s", throttle_duration_sec=1.0)
+            self.brakes_on = not fresh
+        self._last_applied = self.plant.set_torque(self._held if fresh else np.zeros(self.plant.n))
+        self.plant.step()
+        self.step_index += 1
+
+    # ----- taking messages ------------------------------------------------------------------
+
+    def _take_command(self) -> bool | None:
+        """Take one command: None if none waits, False if refused (counted), True if now held."""
+        taken = self._command_sub.handle.take_message(Float64MultiArray, False)
+        return None if taken is None else self._accept(taken[0])
+
+    def _accept(self, msg: Float64MultiArray) -> bool:
+        """Hold a valid command (received now), or count and log its fault; whether it was held."""
+        try:
+            tau = check_effort_command(msg.data, self.plant.n)
+        except InputFault as fault:
+            self.faults.report(TOPIC_EFFORT_COMMANDS, fault.kind, fault.detail)
+            return False
+        self._held = tau[self._to_plant]
+        self._held_at = self.plant.time_s if self.lockstep else time.monotonic()
+        self.commands_received += 1
+        if self.lockstep and not self.controller_present and self.state == "running":
+            self.controller_present = True
+            self.get_logger().info("lockstep: commands are back, waiting for them again")
+        return True
+
+    def _take_commands(self) -> None:
+        while self._take_command() is not None:
+            pass
+
+    def _drain_stale(self) -> None:
+        """Lockstep: whatever waits now answers an earlier step, so it must not count as this step's answer.
+
+        While the controller is considered lost, a command is used as in realtime pacing instead
+        (and makes the bridge wait for the controller again from the next step on).
+        """
+        while (taken := self._command_sub.handle.take_message(Float64MultiArray, False)) is not None:
+            if self.state == "running" and not self.controller_present:
+                self._accept(taken[0])
+            else:
+                self.stale_commands += 1
+        while self._base_state_sub.handle.take_message(Odometry, False) is not None:
+            if not self.estimator_present and self.wait_for_estimator and self.state == "running":
+                self.estimator_present = True
+                self.get_logger().info("lockstep: the estimator is back, waiting for it again")
+
+    def _await_command(self, limit_s: float, *, counting: bool = True) -> bool:
+        """Wait up to limit_s (wall) for a valid command; on a timeout count it and stop waiting for them."""
+        started = time.monotonic()
+        while not self._stopping():
+            result = self._take_command()
+            if result:
+                self._answered = True
+                return True
+            waited = time.monotonic() - started
+            if waited >= limit_s:
+                break
+            if result is None:
+                self._poll_sleep(waited)
+            self._housekeeping_while_waiting()
+        if counting and not self._stopping():
+            self.command_wait_timeouts += 1
+            self.controller_present = False
+            self.get_logger().warning(
+                f"lockstep: no answer on {TOPIC_EFFORT_COMMANDS} within {limit_s:g} s at t = {self.plant.time_s:.4f} "
+                f"s: stepping on without waiting [{self.command_wait_timeouts} so far]", throttle_duration_sec=2.0)
+        return False
+
+    def _await_estimator(self) -> None:
+        started = time.monotonic()
+        while not self._stopping():
+            if self._base_state_sub.handle.take_message(Odometry, False) is not None:
+                self.estimator_answers += 1
+                return
+            waited = time.monotonic() - started
+            if waited >= self.estimator_wait_s:
+                break
+            self._poll_sleep(waited)
+            self._housekeeping_while_waiting()
+        if not self._stopping():
+            self.estimator_wait_timeouts += 1
+            self.estimator_present = False
+            self.get_logger().warning(
+                f"lockstep: no answer on {TOPIC_BASE_STATE} within {self.estimator_wait_s:g} s at "
+                f"t = {self.plant.time_s:.4f} s: going on without waiting [{self.estimator_wait_timeouts} so far]",
+                throttle_duration_sec=2.0)
+
+    @staticmethod
+    def _poll_sleep(waited_s: float) -> None:
+        # short sleeps while an answer is due any moment, longer ones when it is late (spare the CPU)
+        time.sleep(min(1e-3, 2e-5 + 0.05 * waited_s))
+
+    def _housekeeping_while_waiting(self) -> None:
+        now = time.monotonic()
+        if now >= self._next_diag_s:
+            self._publish_diagnostics(now)
+
+    # ----- diagnostics ----------------------------------------------------------------------
+
+    def diagnostics_values(self, now_mono_s: float) -> dict[str, Any]:
+        """The values of the /diagnostics status (also the real-time factor since the last call)."""
+        sim_now = self.plant.time_s
+        rtf = 0.0
+        if self._diag_mark is not None and now_mono_s > self._diag_mark[0]:
+            rtf = (sim_now - self._diag_mark[1]) / (now_mono_s - self._diag_mark[0])
+        self._diag_mark = (now_mono_s, sim_now)
+        values: dict[str, Any] = {
+            "pacing": self.pacing, "state": self.state, "real_time_factor": rtf, "sim_time_s": sim_now,
+            "steps": self.step_index,
+        }
+        values.update(self.stats.summary(now_mono_s))
+        values.update({
+            "resyncs": self.resyncs, "commands_received": self.commands_received,
+            "commands_refused": self.faults.total(), "command_timeouts": self.command_timeouts,
+            "brakes_on": self.brakes_on, "command_timeout_s": self.command_timeout_s,
+            "markers_published": self.markers_published, "camera_dropped": self.camera.dropped_count,
+            "camera_outliers": self.camera.outlier_count, "timer_slack_tightened": self.timer_slack_tightened,
+        })
+        if self.lockstep:
+            values.update({
+                "controller_present": self.controller_present, "command_wait_timeouts": self.command_wait_timeouts,
+                "stale_commands": self.stale_commands, "estimator_present": self.estimator_present,
+                "estimator_answers": self.estimator_answers, "estimator_wait_timeouts": self.estimator_wait_timeouts,
+            })
+        values.update(self.faults.as_values())
+        return values
+
+    def _publish_diagnostics(self, now_mono_s: float) -> None:
+        self._next_diag_s = now_mono_s + DIAGNOSTICS_PERIOD_S
+        values = self.diagnostics_values(now_mono_s)
+        problems = []
+        if self.state != "running":
+            problems.append(self.state)
+        elif self.brakes_on:
+            problems.append("brakes on (no fresh command)")
+        if self.pacing == "realtime" and self.state == "running" and 0 < values["real_time_factor"] < 0.95:
+            problems.append("slower than real time")
+        message = (f"{self.pacing} t = {values['sim_time_s']:.3f} s, real-time factor "
+                   f"{values['real_time_factor']:.3g}" + (f": {'; '.join(problems)}" if problems else ""))
+        msg = DiagnosticArray(status=[status(NODE_NAME, WARN if problems else OK, message, values,
+                                             hardware_id=self.plant.model_file.name)])
+        msg.header.stamp = self._stamp(self.plant.time_s)
+        self._diag_pub.publish(msg)
+
+
+def spin(node: SimBridge) -> None:
+    """Run the node: the loop thread steps, an executor in this thread serves the parameter services."""
+    executor = SingleThreadedExecutor(context=node.context)
+    executor.add_node(node)
+    node.start()
+    try:
+        while node.context.ok() and node.running:
+            executor.spin_once(timeout_sec=0.1)
+    finally:
+        executor.remove_node(node)
+    node.raise_loop_error()
+
+
+def main(args: Sequence[str] | None = None) -> int:
+    """Entry point of ``sim_bridge`` (``ros2 run flexbase_control sim_bridge``)."""
+    return run_node(SimBridge, args, spin=spin)
+
+
+if __name__ == "__main__":
+    sys.exit(main())
