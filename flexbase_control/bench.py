@@ -158,7 +158,8 @@ def _ros_system(duration_s: float, pacing: str, out: Path) -> dict[str, Any]:
 
     scenario = Scenario.load("release")
     run = {
-        "sim_bridge": {"ros__parameters": {"pacing": pacing, "duration_s": float(duration_s)}},
+        "sim_bridge": {"ros__parameters": {"pacing": pacing, "duration_s": float(duration_s),
+                                           "lockstep": {"joint_state_subscribers": 3}}},
         "controller": {"ros__parameters": {"use_sim_time": True, "law": "pa",
                                            "loop": {"mode": "triggered" if pacing == "lockstep" else "thread"},
                                            "diagnostics_period_s": 0.5}},

@@ -47,7 +47,8 @@ def _run_parameters(law: str, bag: Path, duration_s: float, pacing: str) -> dict
     """The per-run parameter file: what differs between the runs of one experiment."""
     sim = {"use_sim_time": True}
     return {
-        "sim_bridge": {"ros__parameters": {"pacing": pacing, "duration_s": float(duration_s), "sim_time": True}},
+        "sim_bridge": {"ros__parameters": {"pacing": pacing, "duration_s": float(duration_s), "sim_time": True,
+                                           "lockstep": {"joint_state_subscribers": 3}}},
         "controller": {"ros__parameters": {**sim, "law": law,
                                            "loop": {"mode": "triggered" if pacing == "lockstep" else "thread"}}},
         "estimator": {"ros__parameters": sim},

@@ -91,7 +91,6 @@ from diagnostic_msgs.msg import DiagnosticArray
 from geometry_msgs.msg import PoseStamped
 from nav_msgs.msg import Odometry
 from rcl_interfaces.msg import ParameterDescriptor
-from rclpy.callback_groups import CallbackGroup
 from rclpy.executors import SingleThreadedExecutor
 from rclpy.node import Node
 from rclpy.parameter import Parameter
@@ -115,6 +114,7 @@ from flexbase_control.nodes.common import (
     TOPIC_DIAGNOSTICS,
     WARN,
     FaultLog,
+    LoopOwnedGroup,
     NodeStartError,
     ParamSpec,
     RateStats,
@@ -195,6 +195,8 @@ def parameter_specs() -> list[ParamSpec]:
                   "(lockstep always does)", **ro),
         ParamSpec("lockstep.command_wait_s", 1.0, "lockstep: wall time to wait for the answer to a joint state, s",
                   **ro),
+        ParamSpec("lockstep.joint_state_subscribers", 2, "lockstep: start once this many nodes subscribe to "
+                  "/joint_states (controller and estimator; 3 with a recorder)", read_only=True),
         ParamSpec("lockstep.wait_for_estimator", True, "lockstep: wait for the estimator's answer to each marker",
                   **ro),
         ParamSpec("lockstep.estimator_wait_s", 1.0, "lockstep: wall time to wait for the estimator's answer, s",
@@ -241,19 +243,7 @@ def log_unused_parameters(node: Node) -> None:
         node.get_logger().info(f"parameters not used by this node (ignored): {', '.join(ignored)}")
 
 
-class _LoopOwned(CallbackGroup):
-    """Subscriptions read by the stepping loop itself with take_message: no executor ever waits on them."""
-
-    def can_execute(self, entity: Any) -> bool:
-        """Never: the loop thread takes these messages."""
-        return False
-
-    def beginning_execution(self, entity: Any) -> bool:
-        """Never."""
-        return False
-
-    def ending_execution(self, entity: Any) -> None:
-        """Nothing to release."""
+_LoopOwned = LoopOwnedGroup  # the subscriptions the stepping loop takes from itself
 
 
 def _doubles(values: np.ndarray) -> array.array:
@@ -333,6 +323,9 @@ class SimBridge(Node):
         self.command_wait_s = _positive(values, "lockstep.command_wait_s")
         self.estimator_wait_s = _positive(values, "lockstep.estimator_wait_s")
         self.wait_for_estimator = bool(values["lockstep.wait_for_estimator"])
+        self.joint_state_subscribers = int(values["lockstep.joint_state_subscribers"])
+        if self.joint_state_subscribers < 1:
+            raise NodeStartError(f"lockstep.joint_state_subscribers: must be >= 1, got {self.joint_state_subscribers}")
 
     def _configure_joints(self, joints: Sequence[str]) -> None:
         model_order = list(self.plant.arm_joint_names)
@@ -505,8 +498,11 @@ class SimBridge(Node):
 
     def _missing_partners(self) -> list[str]:
         missing = []
-        if self._joint_pub.get_subscription_count() < 1:
-            missing.append(f"a subscriber on {TOPIC_JOINT_STATES}")
+        # every reader of the joint states must be matched before t = 0, or a late match would change
+        # what it saw of the first steps (the estimator's arm CoM input): a run would not repeat
+        subscribers = self._joint_pub.get_subscription_count()
+        if subscribers < self.joint_state_subscribers:
+            missing.append(f"{self.joint_state_subscribers - subscribers} more subscriber(s) on {TOPIC_JOINT_STATES}")
         if self._command_sub.get_publisher_count() < 1:
             missing.append(f"a publisher on {TOPIC_EFFORT_COMMANDS}")
         if self.wait_for_estimator and self._base_state_sub is not None:

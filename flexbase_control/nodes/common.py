@@ -17,6 +17,7 @@ import rclpy
 from builtin_interfaces.msg import Time as TimeMsg
 from diagnostic_msgs.msg import DiagnosticArray, DiagnosticStatus, KeyValue
 from rcl_interfaces.msg import ParameterDescriptor
+from rclpy.callback_groups import CallbackGroup
 from rclpy.executors import ExternalShutdownException
 from rclpy.node import Node
 from rclpy.qos import DurabilityPolicy, HistoryPolicy, QoSProfile, ReliabilityPolicy
@@ -211,6 +212,21 @@ class RateStats:
             out["period_jitter_p99_us_run"] = float(np.searchsorted(cumulative, 0.99 * cumulative[-1]))
             out["missed_ratio_run"] = self.misses / self.total_cycles
         return out
+
+
+class LoopOwnedGroup(CallbackGroup):
+    """Callback group of subscriptions a loop takes from itself: no executor ever runs (or takes) them."""
+
+    def can_execute(self, entity: Any) -> bool:
+        """Never: the loop thread takes these messages."""
+        return False
+
+    def beginning_execution(self, entity: Any) -> bool:
+        """Never."""
+        return False
+
+    def ending_execution(self, entity: Any) -> None:
+        """Nothing to release."""
 
 
 def ignore_message(_msg: object) -> None:

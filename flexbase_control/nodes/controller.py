@@ -38,7 +38,7 @@ import rclpy
 from diagnostic_msgs.msg import DiagnosticArray
 from nav_msgs.msg import Odometry
 from rcl_interfaces.msg import SetParametersResult
-from rclpy.executors import SingleThreadedExecutor
+from rclpy.executors import ExternalShutdownException, SingleThreadedExecutor
 from rclpy.node import Node
 from rclpy.parameter import Parameter
 from rosgraph_msgs.msg import Clock
@@ -65,6 +65,7 @@ from flexbase_control.nodes.common import (
     TOPIC_DIAGNOSTICS,
     WARN,
     FaultLog,
+    LoopOwnedGroup,
     NodeStartError,
     ParamSpec,
     RateStats,
@@ -189,10 +190,15 @@ class ControllerNode(Node):
         self.sub_joints = self.io.create_subscription(
             JointState, TOPIC_JOINT_STATES, self._on_joint_state_triggered if triggered else ignore_message,
             QOS_HIGH_RATE, raw=True)
-        self.sub_base = self.io.create_subscription(Odometry, TOPIC_BASE_STATE, ignore_message, QOS_HIGH_RATE)
-        self.sub_momentum = self.io.create_subscription(Odometry, TOPIC_MOMENTUM, ignore_message, QOS_HIGH_RATE)
-        self.sub_clock = self.io.create_subscription(Clock, TOPIC_CLOCK, ignore_message, QOS_HIGH_RATE) \
-            if self.use_sim_time else None
+        # in triggered mode an executor spins the I/O node for the joint states: the loop's other
+        # subscriptions must stay out of its reach, or it would take their messages first
+        owned = LoopOwnedGroup()
+        self.sub_base = self.io.create_subscription(Odometry, TOPIC_BASE_STATE, ignore_message, QOS_HIGH_RATE,
+                                                    callback_group=owned)
+        self.sub_momentum = self.io.create_subscription(Odometry, TOPIC_MOMENTUM, ignore_message, QOS_HIGH_RATE,
+                                                        callback_group=owned)
+        self.sub_clock = self.io.create_subscription(Clock, TOPIC_CLOCK, ignore_message, QOS_HIGH_RATE,
+                                                     callback_group=owned) if self.use_sim_time else None
         self.pub_command = self.io.create_publisher(Float64MultiArray, TOPIC_EFFORT_COMMANDS, QOS_HIGH_RATE)
         self.command = Float64ArrayWriter(self.robot.n, "joints")
         self.joint_wire = JointStateWire()
@@ -271,9 +277,13 @@ class ControllerNode(Node):
         self._tune_thread()
         executor = SingleThreadedExecutor(context=self.context)
         executor.add_node(self.io)
-        while not self._stop.is_set() and self.context.ok():
-            executor.spin_once(timeout_sec=0.05)
-        executor.remove_node(self.io)
+        try:
+            while not self._stop.is_set() and self.context.ok():
+                executor.spin_once(timeout_sec=0.05)
+        except ExternalShutdownException:
+            pass  # SIGINT/SIGTERM shut the context down under the wait
+        finally:
+            executor.remove_node(self.io)
 
     def _on_joint_state_triggered(self, msg: bytes) -> None:
         start = time.monotonic()

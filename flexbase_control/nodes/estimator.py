@@ -499,6 +499,11 @@ class EstimatorNode(Node):
         # the clock is read after the inputs are taken: none of them can be newer than "now"
         joint_msg = take_latest(self.sub_joints, JointState)
         now = self._now_s()
+        if idle and not markers and now is not None and self.use_sim_time \
+                and now - self._last_published_stamp < self.idle_period_s:
+            # under simulation time "no marker for a while" is simulated time: a lockstep bridge runs slower
+            # than the wall clock, and a prediction between its markers would answer a marker not yet filtered
+            return None
         if now is None:
             for _ in markers:
                 self.faults.report(TOPIC_MARKER_POSE, "no_clock", "no /clock received yet under use_sim_time")
@@ -512,6 +517,9 @@ class EstimatorNode(Node):
             self.markers_received += 1
             try:
                 stamp, b = self._read_marker(msg, now)
+                if self.joint_states_used == 0:
+                    # b = c - (m_r/m) r: without the arm's CoM r the filter would start off by up to m_r/m |r|
+                    raise InputFault("no_joint_state", "no usable /joint_states yet: the arm's CoM is unknown")
             except InputFault as fault:
                 self.faults.report(TOPIC_MARKER_POSE, fault.kind, fault.detail)
                 continue
