@@ -479,7 +479,8 @@ def _lockstep_run(tmp_path: Path, name: str, params: dict[str, Any], stop_answer
     q0 = np.array(DEFAULTS["initial.q_m_rad"])
     domain = fresh_domain_id()
     joints, markers, events, answers = [], [], [], {}
-    with probe_on(domain) as probe, bridge(tmp_path, domain, {"pacing": "lockstep", **params},
+    with probe_on(domain) as probe, bridge(tmp_path, domain, {"pacing": "lockstep",
+                                                               "lockstep.joint_state_subscribers": 1, **params},
                                            scenario="release", name=name) as proc:
         deadline = time.monotonic() + 60.0
         first = last = None
