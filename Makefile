@@ -5,7 +5,7 @@ BIN    := $(VENV)/bin
 STAMP  := $(VENV)/.installed
 OUT    ?= out
 
-.PHONY: setup test lint experiment clean
+.PHONY: setup test lint experiment bench reproduce clean
 
 setup: $(STAMP)
 
@@ -21,6 +21,18 @@ lint: setup
 
 test: setup lint
 	$(BIN)/python -m pytest
+
+# The main job: the release scenario (Section VI) for the four laws over ROS in simulation.
+experiment: setup
+	$(BIN)/flexbase-experiment --scenario release --laws pa,lvd,ivd,ci --transport ros --out $(OUT)/experiment
+
+# Performance figures of this machine (README, "Performance").
+bench: setup
+	$(BIN)/flexbase-bench
+
+# The paper's comparison, claims and gain sweeps, offline; regenerates docs/results.md.
+reproduce: setup
+	$(BIN)/flexbase-reproduce --out $(OUT)/reproduce --jobs 2
 
 clean:
 	rm -rf $(VENV) build install log *.egg-info .pytest_cache .ruff_cache

@@ -42,6 +42,7 @@ CONSOLE_SCRIPTS = [
     "flexbase-experiment = flexbase_control.experiment:main",
     "flexbase-sweep = flexbase_control.sweep:main",
     "flexbase-reproduce = flexbase_control.reproduce:main",
+    "flexbase-bench = flexbase_control.bench:main",
     "controller = flexbase_control.nodes.controller:main",
     "estimator = flexbase_control.nodes.estimator:main",
     "recorder = flexbase_control.nodes.recorder:main",
