@@ -76,7 +76,6 @@ The module imports no control law, coordinate transformation or estimator.
 
 from __future__ import annotations
 
-import array
 import ctypes
 import math
 import sys
@@ -122,6 +121,7 @@ from flexbase_control.nodes.common import (
     s_to_stamp,
     status,
 )
+from flexbase_control.nodes.wire import PatchedMessage, sentinels
 from sim_bridge.camera import CameraConfig
 from sim_bridge.scenario import DEFAULTS, SCENARIOS, ScenarioError, scenario_camera, scenario_plant
 
@@ -246,13 +246,6 @@ def log_unused_parameters(node: Node) -> None:
 _LoopOwned = LoopOwnedGroup  # the subscriptions the stepping loop takes from itself
 
 
-def _doubles(values: np.ndarray) -> array.array:
-    """A float64 array as the array('d') a message's sequence field takes without a per-element check."""
-    out = array.array("d")
-    out.frombytes(np.ascontiguousarray(values, dtype=np.float64).tobytes())
-    return out
-
-
 def tighten_timer_slack(slack_ns: int = TIMER_SLACK_NS) -> bool:
     """Ask Linux for a small timer slack for the calling thread (prctl PR_SET_TIMERSLACK); False if refused."""
     try:
@@ -350,14 +343,28 @@ class SimBridge(Node):
         self._base_state_sub = (self.create_subscription(Odometry, TOPIC_BASE_STATE, lambda _msg: None,
                                                          QOS_HIGH_RATE, callback_group=loop_owned)
                                 if self.lockstep else None)
-        self._joint_msg = JointState(name=list(self.joints))
-        self._clock_msg = Clock()
-        self._truth_msg = Odometry(child_frame_id="base")
-        self._truth_msg.header.frame_id = "world"
-        self._truth_msg.pose.pose.orientation.w = 1.0
-        self._marker_msg = PoseStamped()
-        self._marker_msg.header.frame_id = "world"
-        self._marker_msg.pose.orientation.w = 1.0
+        self._last_clock_bytes: bytes | None = None
+        self._last_joint_bytes: bytes | None = None
+        # the 3 kHz messages go out as bytes patched into a serialised template (rclpy's conversion of a
+        # Python message costs tens of microseconds per publish)
+        n = len(self.joints)
+        self._joint_wire = PatchedMessage(
+            JointState(name=list(self.joints), position=sentinels("position", n).tolist(),
+                       velocity=sentinels("velocity", n).tolist(), effort=sentinels("effort", n).tolist()),
+            {"position": n, "velocity": n, "effort": n})
+        self._clock_wire = PatchedMessage(Clock(), {})
+        truth = Odometry(child_frame_id="base")
+        truth.header.frame_id = "world"
+        truth.pose.pose.orientation.w = 1.0
+        p, v = sentinels("position", 3), sentinels("linear", 3)
+        truth.pose.pose.position.x, truth.pose.pose.position.y, truth.pose.pose.position.z = p
+        truth.twist.twist.linear.x, truth.twist.twist.linear.y, truth.twist.twist.linear.z = v
+        self._truth_wire = PatchedMessage(truth, {"position": 3, "linear": 3})
+        marker = PoseStamped()
+        marker.header.frame_id = "world"
+        marker.pose.orientation.w = 1.0
+        marker.pose.position.x, marker.pose.position.y, marker.pose.position.z = p
+        self._marker_wire = PatchedMessage(marker, {"position": 3})
 
     def _init_loop_state(self) -> None:
         plant = self.plant
@@ -513,9 +520,10 @@ class SimBridge(Node):
         return missing
 
     def _republish_initial_state(self) -> None:
-        if self._clock_pub is not None:
-            self._clock_pub.publish(self._clock_msg)
-        self._joint_pub.publish(self._joint_msg)
+        if self._last_clock_bytes is not None and self._clock_pub is not None:
+            self._clock_pub.publish(self._last_clock_bytes)
+        if self._last_joint_bytes is not None:
+            self._joint_pub.publish(self._last_joint_bytes)
 
     def _anchor_wall_clock(self) -> None:
         if not self.sim_time:
@@ -527,40 +535,30 @@ class SimBridge(Node):
         t = plant.time_s
         if self.lockstep:
             self._drain_stale()
-        stamp = self._stamp(t)
+        stamp = t + self._wall_offset_s
         if self._clock_pub is not None:
-            self._clock_msg.clock = stamp
-            self._clock_pub.publish(self._clock_msg)
+            self._last_clock_bytes = self._clock_wire.render(stamp)
+            self._clock_pub.publish(self._last_clock_bytes)
         if self.step_index % self.truth_every == 0:
             self._publish_truth(stamp)
         delivered = self.camera.observe(t, plant.marker_position())
         for measurement in delivered:
-            msg = self._marker_msg
-            msg.header.stamp = self._stamp(measurement.stamp_s)
-            position = msg.pose.position
-            position.x, position.y, position.z = (float(x) for x in measurement.position)
-            self._marker_pub.publish(msg)
+            self._marker_pub.publish(self._marker_wire.render(measurement.stamp_s + self._wall_offset_s,
+                                                              position=measurement.position))
             self.markers_published += 1
         if delivered and self.lockstep and self.wait_for_estimator and self.estimator_present:
             self._await_estimator()
-        joint = self._joint_msg
-        joint.header.stamp = stamp
-        joint.position = _doubles(plant.q_m[self._to_msg])
-        joint.velocity = _doubles(plant.dq_m[self._to_msg])
-        joint.effort = _doubles(self._last_applied[self._to_msg])
-        self._joint_pub.publish(joint)
+        order = self._to_msg
+        self._last_joint_bytes = self._joint_wire.render(stamp, position=plant.q_m[order], velocity=plant.dq_m[order],
+                                                         effort=self._last_applied[order])
+        self._joint_pub.publish(self._last_joint_bytes)
         self._emitted_step = self.step_index
         self._answered = False
 
-    def _publish_truth(self, stamp: Any) -> None:
+    def _publish_truth(self, stamp_s: float) -> None:
         plant = self.plant
-        msg = self._truth_msg
-        msg.header.stamp = stamp
-        position, velocity = plant.base_axes @ plant.b, plant.base_axes @ plant.db
-        point, linear = msg.pose.pose.position, msg.twist.twist.linear
-        point.x, point.y, point.z = (float(x) for x in position)
-        linear.x, linear.y, linear.z = (float(x) for x in velocity)
-        self._truth_pub.publish(msg)
+        self._truth_pub.publish(self._truth_wire.render(stamp_s, position=plant.base_axes @ plant.b,
+                                                        linear=plant.base_axes @ plant.db))
 
     def _stamp(self, t_sim_s: float) -> Any:
         return s_to_stamp(t_sim_s + self._wall_offset_s)

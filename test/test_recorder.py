@@ -356,7 +356,9 @@ def _joint_state_cdr(k: int) -> bytes:
 
 
 def _subscription_callback(node: Node, topic: str):
-    return next(s.callback for s in node.subscriptions if s.topic_name == topic)
+    """What the recording loop does with one message of ``topic`` taken now."""
+    write = node._topics[topic].write
+    return lambda raw: write(raw, node.get_clock().now().nanoseconds)
 
 
 @pytest.mark.ros

@@ -115,3 +115,32 @@ def test_truncated_messages_are_refused():
         except WireError:
             continue
         raise AssertionError(f"a message cut at {cut} bytes was read")
+
+
+def test_patched_messages_serialise_like_rclpy():
+    from flexbase_control.nodes.wire import PatchedMessage, sentinels
+
+    names = [f"joint{i}" for i in range(1, 8)]
+    template = JointState(name=names, position=sentinels("position", 7).tolist(),
+                          velocity=sentinels("velocity", 7).tolist(), effort=sentinels("effort", 7).tolist())
+    patched = PatchedMessage(template, {"position": 7, "velocity": 7, "effort": 7})
+    odom_template = Odometry()
+    odom_template.header.frame_id, odom_template.child_frame_id = "world", "base"
+    p = sentinels("position", 3)
+    odom_template.pose.pose.position.x, odom_template.pose.pose.position.y, odom_template.pose.pose.position.z = p
+    v = sentinels("linear", 3)
+    odom_template.twist.twist.linear.x, odom_template.twist.twist.linear.y, odom_template.twist.twist.linear.z = v
+    odom = PatchedMessage(odom_template, {"position": 3, "linear": 3})
+    for _ in range(10):
+        t = float(RNG.uniform(0, 1e5))
+        q, dq, tau = RNG.normal(size=(3, 7))
+        expected = JointState(name=names, position=q.tolist(), velocity=dq.tolist(), effort=tau.tolist())
+        expected.header.stamp = s_to_stamp(t)
+        # (compared as messages: rclpy leaves the alignment padding of its own output uninitialised)
+        assert deserialize_message(patched.render(t, position=q, velocity=dq, effort=tau), JointState) == expected
+        msg = Odometry()
+        msg.header.stamp = s_to_stamp(t)
+        msg.header.frame_id, msg.child_frame_id = "world", "base"
+        msg.pose.pose.position.x, msg.pose.pose.position.y, msg.pose.pose.position.z = q[:3]
+        msg.twist.twist.linear.x, msg.twist.twist.linear.y, msg.twist.twist.linear.z = dq[:3]
+        assert deserialize_message(odom.render(t, position=q[:3], linear=dq[:3]), Odometry) == msg

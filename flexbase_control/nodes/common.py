@@ -18,6 +18,8 @@ from builtin_interfaces.msg import Time as TimeMsg
 from diagnostic_msgs.msg import DiagnosticArray, DiagnosticStatus, KeyValue
 from rcl_interfaces.msg import ParameterDescriptor
 from rclpy.callback_groups import CallbackGroup
+from rclpy.clock import Clock as RosClock
+from rclpy.clock import ClockType
 from rclpy.executors import ExternalShutdownException
 from rclpy.node import Node
 from rclpy.qos import DurabilityPolicy, HistoryPolicy, QoSProfile, ReliabilityPolicy
@@ -102,11 +104,16 @@ def _fmt(value: Any) -> str:
     return str(value)
 
 
-def diagnostic_array(node: Node, statuses: Sequence[DiagnosticStatus]) -> DiagnosticArray:
-    """A DiagnosticArray stamped with the node's clock."""
+def diagnostic_array(node: Node, statuses: Sequence[DiagnosticStatus], stamp_s: float | None = None) -> DiagnosticArray:
+    """A DiagnosticArray stamped at ``stamp_s`` (a node's own notion of now), else with the node's clock."""
     msg = DiagnosticArray(status=list(statuses))
-    msg.header.stamp = node.get_clock().now().to_msg()
+    msg.header.stamp = s_to_stamp(stamp_s) if stamp_s is not None else node.get_clock().now().to_msg()
     return msg
+
+
+def steady_clock() -> RosClock:
+    """The monotonic clock, for timers that must run whatever simulation time does (diagnostics, control)."""
+    return RosClock(clock_type=ClockType.STEADY_TIME)
 
 
 class FaultLog:

@@ -75,6 +75,7 @@ from flexbase_control.nodes.common import (
     ignore_message,
     run_node,
     status,
+    steady_clock,
     take_latest,
 )
 from flexbase_control.nodes.wire import (
@@ -206,13 +207,14 @@ class ControllerNode(Node):
         if self.use_sim_time:
             drop_clock_subscription(self)
         self.add_on_set_parameters_callback(self._on_set_parameters)
-        self.create_timer(values["diagnostics_period_s"], self._publish_diagnostics)
+        # steady timers: under use_sim_time the node's own clock is not fed (the loop reads /clock itself)
+        self.create_timer(values["diagnostics_period_s"], self._publish_diagnostics, clock=steady_clock())
         self._thread: threading.Thread | None = None
         if values["loop.mode"] == "thread":
             self._thread = threading.Thread(target=self._run_thread, name="control-loop", daemon=True)
             self._thread.start()
         elif values["loop.mode"] == "timer":
-            self.create_timer(self.period_s, self._timer_cycle)
+            self.create_timer(self.period_s, self._timer_cycle, clock=steady_clock())
         else:
             self._thread = threading.Thread(target=self._run_triggered, name="control-loop", daemon=True)
             self._thread.start()
@@ -428,8 +430,9 @@ class ControllerNode(Node):
                   "torques_rejected": core.guard.rejected, "faults_total": self.faults.total(),
                   **{f"cycles_in_{m}": c for m, c in core.mode_counts.items()}, **self.faults.as_values()}
         message = f"{core.law_name} {mode} at {summary['rate_hz']:.0f} Hz"
+        stamp = self.clock_s if self.use_sim_time else None
         self.pub_diagnostics.publish(diagnostic_array(self, [status(f"{self.get_name()}: control loop", level,
-                                                                      message, values)]))
+                                                                      message, values)], stamp))
 
     def close(self) -> None:
         """Stop the loop thread and release the I/O node."""

@@ -86,7 +86,7 @@ import rclpy.signals
 import yaml
 from diagnostic_msgs.msg import DiagnosticArray
 from rclpy.event_handler import SubscriptionEventCallbacks
-from rclpy.experimental import EventsExecutor
+from rclpy.executors import SingleThreadedExecutor
 from rclpy.node import Node
 from rclpy.parameter import Parameter
 from rclpy.qos import DurabilityPolicy, HistoryPolicy, QoSProfile, ReliabilityPolicy
@@ -127,10 +127,12 @@ from flexbase_control.nodes.common import (
     QOS_RELIABLE,
     TOPIC_DIAGNOSTICS,
     WARN,
+    LoopOwnedGroup,
     NodeStartError,
     ParamSpec,
     declare,
     diagnostic_array,
+    ignore_message,
     run_node,
     status,
 )
@@ -159,6 +161,9 @@ _log = logging.getLogger(__name__)
 _NS_PER_S = 1_000_000_000
 #: stop draining once no message arrived for this long
 _DRAIN_IDLE_S = 0.02
+#: how long the recording loop waits for timers and events between two takes when nothing came:
+#: a 3 kHz topic then brings one or two messages per take
+_POLL_S = 0.0005
 
 
 # ---------------------------------------------------------------------------------------------
@@ -703,6 +708,8 @@ class _Topic:
     lost: int = 0
     problem: str = ""
     skipped: bool = False
+    msg_class: Any = None
+    write: Any = None
 
 
 def _parse_custom_data(entries: Sequence[str]) -> dict[str, str]:
@@ -751,6 +758,7 @@ class Recorder(Node):
         self._cpu_mark = (time.process_time(), 0)
         self._cpu_per_message_us = math.nan
         self._topics: dict[str, _Topic] = {}
+        self._loop_owned = LoopOwnedGroup()
         self.bag = LiveBag(self.output_dir, custom_data={**self.custom_data, DDS_LOST_KEY: "{}"})
         self._open_bag()
         try:
@@ -856,21 +864,27 @@ class Recorder(Node):
         def on_lost(info: Any) -> None:
             topic.lost = int(info.total_count)
 
+        # the loop takes the messages itself (take_message, no executor callback per message: a third of
+        # the cost); the lost-message event goes to the executor, which serves the timers too
+        topic.subscription = self.create_subscription(msg_class, topic.name, ignore_message, qos, raw=True,
+                                                      callback_group=self._loop_owned)
+        topic.msg_class = msg_class
+        topic.write = self._callback(topic)
         events = SubscriptionEventCallbacks(message_lost=on_lost)
-        topic.subscription = self.create_subscription(msg_class, topic.name, self._callback(topic), qos,
-                                                      event_callbacks=events, raw=True)
+        for handler in events.create_event_handlers(self.default_callback_group, topic.subscription.handle,
+                                                    topic.name):
+            self.default_callback_group.add_entity(handler)
+            self.add_waitable(handler)
 
     def _skip(self, topic: _Topic, reason: str) -> None:
         topic.skipped, topic.problem = True, reason
         self.get_logger().warning(f"{topic.name}: not recorded: {reason}")
 
-    def _callback(self, topic: _Topic) -> Callable[[bytes], None]:
-        """The subscription callback of one topic: stamp with the node clock, write, count."""
-        now = self.get_clock().now
+    def _callback(self, topic: _Topic) -> Callable[[bytes, int], None]:
+        """What to do with one message of one topic: write it at log time t_ns, count it."""
         bag = self.bag
 
-        def on_message(raw: bytes) -> None:
-            t_ns = now().nanoseconds
+        def on_message(raw: bytes, t_ns: int) -> None:
             if not self._recording:
                 self.dropped += 1
                 return
@@ -987,6 +1001,26 @@ class Recorder(Node):
                                                                  hardware_id=str(self.bag.path))]))
 
     # -- stop ----------------------------------------------------------------------------------
+    def drain(self) -> int:
+        """Take and write every message waiting on the subscriptions; how many there were.
+
+        One clock reading stamps the batch (the log time is the receive time, as ros2 bag record's).
+        """
+        now_ns = self.get_clock().now().nanoseconds
+        count = 0
+        for topic in self._topics.values():
+            subscription = topic.subscription
+            if subscription is None:
+                continue
+            take, msg_class, write = subscription.handle.take_message, topic.msg_class, topic.write
+            while True:
+                taken = take(msg_class, True)
+                if taken is None:
+                    break
+                write(taken[0], now_ns)
+                count += 1
+        return count
+
     def message_count(self) -> int:
         """Messages written so far."""
         return sum(t.messages for t in self._topics.values())
@@ -1016,7 +1050,9 @@ def spin_recorder(node: Recorder) -> None:
     replaced), so messages queued before the signal are still written; a second signal ends the drain.
     The flag-only handlers stay installed afterwards, so no signal can interrupt closing the bag.
     """
-    executor = EventsExecutor(context=node.context)
+    # the executor serves the timers, the lost-message events and the parameter services; the messages
+    # themselves are taken by this loop (Recorder.drain), which polls every _POLL_S at most
+    executor = SingleThreadedExecutor(context=node.context)
     executor.add_node(node)
     signals_seen: list[str] = []
 
@@ -1033,7 +1069,8 @@ def spin_recorder(node: Recorder) -> None:
     gc.freeze()
     try:
         while node.context.ok() and not node.stop_requested and not node.failed:
-            executor.spin_once(timeout_sec=0.1)
+            taken = node.drain()
+            executor.spin_once(timeout_sec=0.0 if taken else _POLL_S)
         if node.stop_requested and not node.failed:
             deadline = time.monotonic() + node.stop_drain_s
             count, last_change = node.message_count(), time.monotonic()
@@ -1041,7 +1078,8 @@ def spin_recorder(node: Recorder) -> None:
                 now = time.monotonic()
                 if now >= deadline or now - last_change >= _DRAIN_IDLE_S:
                     break
-                executor.spin_once(timeout_sec=0.005)
+                node.drain()
+                executor.spin_once(timeout_sec=0.002)
                 if node.message_count() != count:
                     count, last_change = node.message_count(), time.monotonic()
             node.get_logger().info(f"{node.stop_requested}: stopping")

@@ -181,3 +181,43 @@ class Float64ArrayWriter:
         """The message's bytes with these values."""
         self._view[:] = values
         return bytes(self._buffer)
+
+
+class PatchedMessage:
+    """A message of fixed layout published as bytes: serialised once, then its stamp and doubles patched.
+
+    Build it from a message whose patched fields hold the sentinels of :func:`sentinels` (one
+    distinct block per field); ``render(stamp_s, field=values, ...)`` then costs a few
+    microseconds instead of rclpy's per-publish conversion of the Python message.
+    """
+
+    def __init__(self, msg: object, fields: dict[str, int], *, stamped: bool = True):
+        from rclpy.serialization import serialize_message
+
+        data = bytes(serialize_message(msg))
+        if data[:4] != _HEADER:
+            raise WireError("expected a little-endian CDR message")
+        self._buffer = bytearray(data)
+        self._stamped = stamped
+        self._views = {}
+        for name, count in fields.items():
+            pattern = np.asarray(sentinels(name, count), dtype="<f8").tobytes()
+            offset = data.find(pattern)
+            if offset < 0 or data.find(pattern, offset + 1) >= 0:
+                raise WireError(f"{name}: cannot locate the field in the serialised message")
+            self._views[name] = np.frombuffer(self._buffer, dtype="<f8", count=count, offset=offset)
+
+    def render(self, stamp_s: float | None = None, **values: np.ndarray) -> bytes:
+        """The message's bytes with this header stamp (at the start of every stamped message) and values."""
+        if self._stamped and stamp_s is not None:
+            sec = int(stamp_s // 1)
+            _STAMP.pack_into(self._buffer, 4, sec, min(999_999_999, round((stamp_s - sec) * 1e9)))
+        for name, value in values.items():
+            self._views[name][:] = value
+        return bytes(self._buffer)
+
+
+def sentinels(name: str, count: int) -> np.ndarray:
+    """Distinct, recognisable doubles that mark field ``name`` in a template message."""
+    base = sum(ord(c) for c in name) * 1000
+    return 1.0e-300 * (1 + base + np.arange(count)) + 0.987654321e-301
