@@ -149,7 +149,7 @@ def _cpu_seconds(pid: int) -> float:
     return (int(fields[11]) + int(fields[12])) / os.sysconf("SC_CLK_TCK")
 
 
-def _ros_system(duration_s: float, pacing: str, out: Path) -> dict[str, Any]:
+def _ros_system(duration_s: float, pacing: str, out: Path, controller_params: dict | None = None) -> dict[str, Any]:
     """Run the four nodes on the release scenario; the controller's whole-run loop figures and CPU use."""
     import yaml
 
@@ -162,7 +162,7 @@ def _ros_system(duration_s: float, pacing: str, out: Path) -> dict[str, Any]:
                                            "lockstep": {"joint_state_subscribers": 3}}},
         "controller": {"ros__parameters": {"use_sim_time": True, "law": "pa",
                                            "loop": {"mode": "triggered" if pacing == "lockstep" else "thread"},
-                                           "diagnostics_period_s": 0.5}},
+                                           "diagnostics_period_s": 0.5, **(controller_params or {})}},
         "estimator": {"ros__parameters": {"use_sim_time": True}},
         "recorder": {"ros__parameters": {"use_sim_time": True, "output_dir": str(out / "bag")}},
     }
@@ -186,15 +186,17 @@ def _ros_system(duration_s: float, pacing: str, out: Path) -> dict[str, Any]:
         listener = _DiagnosticsListener(env)
         cpu0 = {name: _cpu_seconds(p.pid) for name, p in procs.items()}
         wall0 = time.monotonic()
+        cpu_seconds = dict(cpu0)
+        cpu_wall = dict.fromkeys(procs, wall0)
         while procs["sim_bridge"].poll() is None and time.monotonic() - wall0 < 60 + 40 * duration_s:
             listener.spin(0.2, diagnostics)
+            for name, p in procs.items():  # sampled while they run: a process that ended takes its figures along
+                try:
+                    cpu_seconds[name], cpu_wall[name] = _cpu_seconds(p.pid), time.monotonic()
+                except (FileNotFoundError, ProcessLookupError):
+                    pass
         wall = time.monotonic() - wall0
-        cpu = {}
-        for name, p in procs.items():
-            try:
-                cpu[name] = 100.0 * (_cpu_seconds(p.pid) - cpu0[name]) / wall
-            except (FileNotFoundError, ProcessLookupError):
-                cpu[name] = float("nan")  # it ended: its last CPU reading is gone with it
+        cpu = {name: 100.0 * (cpu_seconds[name] - cpu0[name]) / max(cpu_wall[name] - wall0, 1e-9) for name in procs}
         listener.spin(0.6, diagnostics)
         listener.close()
     finally:

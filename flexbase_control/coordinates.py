@@ -71,6 +71,7 @@ class Coordinates:
         self._eye_k = np.eye(self.k)
         self._minus_weight = -robot.m * robot.gravity
         self._inputs = np.zeros(nv)
+        self._inv_m = 1.0 / robot.m
         self._lambda: np.ndarray | None = None
         # (m_b / m_r) times the base CoM offset from the base origin, fixed since the base only translates
         data = self.data
@@ -90,9 +91,9 @@ class Coordinates:
         """Compute every term of this cycle at (q, dq); the transform only if asked."""
         model, data, robot = self.model, self.data, self.robot
         nb = self.nb
-        self.q[:] = q
-        self.dq[:] = dq
-        pin.computeAllTerms(model, data, self.q, self.dq)
+        # the caller's arrays are used as they are (no copy): they must not change until the next update
+        self.q, self.dq = q, dq
+        pin.computeAllTerms(model, data, q, dq)
         pin.updateFramePlacements(model, data)
         self.M = data.M
         self.Jc = data.Jcom
@@ -205,7 +206,7 @@ class Coordinates:
         """
         nb = self.nb
         inputs = self._inputs
-        inputs[:nb] = F / self.robot.m
+        inputs[:nb] = F * self._inv_m
         inputs[nb:2 * nb] = f
         inputs[2 * nb:] = u
         return inputs @ self.T[:, nb:] + self.g[nb:]

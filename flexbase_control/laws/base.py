@@ -67,22 +67,26 @@ class Task:
         self.elbow_desired = q_desired[robot.elbow_index]
         self.r_desired = coords.r.copy()  # r_c: the arm CoM at the task configuration
         self._jacobian = np.zeros((7, robot.n))
+        self._jacobian[6, robot.elbow_index] = 1.0
         self._error = np.zeros(7)
+        self._base_aligned = bool(np.array_equal(self.rotation_base, np.eye(3)))
 
     def error_and_jacobian(self, coords: Coordinates, q_m: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """(e, J_x) at the configuration coords was updated with (arrays reused between calls)."""
         nb = self.robot.nb
         e, J = self._error, self._jacobian
-        R_b = self.rotation_base
-        e[:3] = R_b.T @ (coords.ee_position - coords.base_position) - self.position_desired
-        R_rel = R_b.T @ coords.ee_rotation
-        e[3:6] = pin.log3(self.rotation_desired.T @ R_rel)
-        e[6] = q_m[self.robot.elbow_index] - self.elbow_desired
         J_local = coords.J_ee_local
-        J[:3] = R_b.T @ coords.ee_rotation @ J_local[:3, nb:]
-        J[3:6] = J_local[3:, nb:]
-        J[6] = 0.0
-        J[6, self.robot.elbow_index] = 1.0
+        if self._base_aligned:  # the usual base frame: world-aligned, so R_b^T drops out
+            e[:3] = coords.ee_position - coords.base_position - self.position_desired
+            e[3:6] = pin.log3(self.rotation_desired.T @ coords.ee_rotation)
+            J[:3] = coords.ee_rotation @ J_local[:3, nb:]
+        else:
+            R_b = self.rotation_base
+            e[:3] = R_b.T @ (coords.ee_position - coords.base_position) - self.position_desired
+            e[3:6] = pin.log3(self.rotation_desired.T @ (R_b.T @ coords.ee_rotation))
+            J[:3] = R_b.T @ coords.ee_rotation @ J_local[:3, nb:]
+        e[6] = q_m[self.robot.elbow_index] - self.elbow_desired
+        J[3:6] = J_local[3:, nb:]  # row 6 (the elbow) is constant
         return e, J
 
 
@@ -110,8 +114,9 @@ class Law(ABC):
         self.task = task if task is not None else Task(robot, q_desired)
         self.b_rest = stiffness.rest_point(robot.weight_on_base())
         g = self.gains
-        self.K_x = np.diag([g["task.k_pos_n_per_m"]] * 3 + [g["task.k_orient_nm_per_rad"]] * 3
-                           + [g["task.k_elbow_nm_per_rad"]])
+        self.k_x = np.array([g["task.k_pos_n_per_m"]] * 3 + [g["task.k_orient_nm_per_rad"]] * 3
+                            + [g["task.k_elbow_nm_per_rad"]])
+        self.K_x = np.diag(self.k_x)
         self._q = np.zeros(robot.nv)
         self._dq = np.zeros(robot.nv)
         self.configure()

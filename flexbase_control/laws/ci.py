@@ -21,13 +21,14 @@ class CartesianImpedance(Law):
     def configure(self) -> None:
         """D_x = diag(D_pos I3, D_orient I3, D_elbow)."""
         g = self.gains
-        self.D_x = np.diag([g["impedance.d_pos_ns_per_m"]] * 3 + [g["impedance.d_orient_nms_per_rad"]] * 3
-                           + [g["impedance.d_elbow_nms_per_rad"]])
+        self.d_x = np.array([g["impedance.d_pos_ns_per_m"]] * 3 + [g["impedance.d_orient_nms_per_rad"]] * 3
+                            + [g["impedance.d_elbow_nms_per_rad"]])
+        self.D_x = np.diag(self.d_x)
 
     def impedance_torque(self, state: ControlState) -> np.ndarray:
         """tau_imp of (23) at the configuration the coordinates were last updated with."""
         e, J_x = self.task.error_and_jacobian(self.coords, state.q_m)
-        wrench = self.K_x @ e + self.D_x @ (J_x @ state.dq_m)
+        wrench = self.k_x * e + self.d_x * (J_x @ state.dq_m)
         return self.coords.g[self.robot.nb:] - J_x.T @ wrench
 
     def compute(self, state: ControlState) -> np.ndarray:

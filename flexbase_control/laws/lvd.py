@@ -20,10 +20,11 @@ class LinearVibrationDamper(Law):
     def configure(self) -> None:
         """K_r, D_r, K_b, D_v from the gains."""
         g, nb, k = self.gains, self.robot.nb, self.robot.n - self.robot.nb
-        self.K_r = g["lvd.kr_n_per_m"] * np.eye(nb)
-        self.D_r = g["lvd.dr_ns_per_m"] * np.eye(nb)
-        self.K_b = g["lvd.kb_n_per_m"] * np.eye(nb)
-        self.D_v = g["lvd.dn_nms_per_rad"] * np.eye(k)
+        # the paper's gains are isotropic: scalars (the matrices are kept for reading)
+        self.k_r, self.d_r = g["lvd.kr_n_per_m"], g["lvd.dr_ns_per_m"]
+        self.k_b, self.d_v = g["lvd.kb_n_per_m"], g["lvd.dn_nms_per_rad"]
+        self.K_r, self.D_r = self.k_r * np.eye(nb), self.d_r * np.eye(nb)
+        self.K_b, self.D_v = self.k_b * np.eye(nb), self.d_v * np.eye(k)
         self._xi_u = np.zeros(self.robot.nv)
 
     def compute(self, state: ControlState) -> np.ndarray:
@@ -32,10 +33,10 @@ class LinearVibrationDamper(Law):
         c, nb = self.coords, self.robot.nb
         xi = c.xi
         r_dot, v = xi[nb:2 * nb], xi[2 * nb:]
-        f_r = -self.K_r @ (c.r - self.task.r_desired) - self.D_r @ r_dot + self.K_b @ (state.b - self.b_rest)
-        f = c.Gamma_r @ xi + c.Lambda_r @ f_r / self.robot.m_r
+        f_r = -self.k_r * (c.r - self.task.r_desired) - self.d_r * r_dot + self.k_b * (state.b - self.b_rest)
+        f = c.Gamma_r @ xi + c.Lambda_r @ (f_r / self.robot.m_r)
         e, J_x = self.task.error_and_jacobian(c, state.q_m)
         xi_u = self._xi_u
         xi_u[: 2 * nb] = xi[: 2 * nb]
-        u = c.Gamma_v @ xi_u - c.Z @ (J_x.T @ (self.K_x @ e)) - self.D_v @ v
+        u = c.Gamma_v @ xi_u - c.Z @ (J_x.T @ (self.k_x * e)) - self.d_v * v
         return c.torque(c.force(state.b, self.stiffness), f, u)

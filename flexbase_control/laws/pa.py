@@ -22,16 +22,18 @@ class MomentumBasedApproach(Law):
     def configure(self) -> None:
         """K_r, D_r, D_v, K_p from the gains."""
         g, nb, k = self.gains, self.robot.nb, self.robot.n - self.robot.nb
-        self.K_r = g["pa.kr_n_per_m"] * np.eye(nb)
-        self.D_r = g["pa.dr_ns_per_m"] * np.eye(nb)
-        self.D_v = g["pa.dn_nms_per_rad"] * np.eye(k)
-        self.K_p = g["pa.kp_s_per_kg"] * np.eye(nb)
+        # the paper's gains are isotropic: scalars (the matrices are kept for reading)
+        self.k_r, self.d_r = g["pa.kr_n_per_m"], g["pa.dr_ns_per_m"]
+        self.d_v, self.k_p = g["pa.dn_nms_per_rad"], g["pa.kp_s_per_kg"]
+        self.K_r, self.D_r = self.k_r * np.eye(nb), self.d_r * np.eye(nb)
+        self.D_v, self.K_p = self.d_v * np.eye(k), self.k_p * np.eye(nb)
         self._xi_f = np.zeros(self.robot.nv)
         self._xi_u = np.zeros(self.robot.nv)
 
     def reference(self, state: ControlState) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         """(r_d, r_dot_d, r_ddot_d) of (13) and its derivatives, from the momentum estimate."""
-        return (self.task.r_desired - self.K_p @ state.p, -self.K_p @ state.dp, -self.K_p @ state.ddp)
+        k_p = self.k_p
+        return self.task.r_desired - k_p * state.p, -k_p * state.dp, -k_p * state.ddp
 
     def compute(self, state: ControlState) -> np.ndarray:
         """Joint torques of (14), (16) via (17)."""
@@ -43,10 +45,10 @@ class MomentumBasedApproach(Law):
         xi_f = self._xi_f
         xi_f[:] = xi
         xi_f[nb:2 * nb] = r_dot_d
-        f = (c.Gamma_r @ xi_f + c.Lambda_r @ r_ddot_d - self.K_r @ (c.r - r_d)
-             - self.D_r @ (r_dot - r_dot_d))
+        f = (c.Gamma_r @ xi_f + c.Lambda_r @ r_ddot_d - self.k_r * (c.r - r_d)
+             - self.d_r * (r_dot - r_dot_d))
         e, J_x = self.task.error_and_jacobian(c, state.q_m)
         xi_u = self._xi_u
         xi_u[: 2 * nb] = xi[: 2 * nb]
-        u = c.Gamma_v @ xi_u - c.Z @ (J_x.T @ (self.K_x @ e)) - self.D_v @ xi[2 * nb:]
+        u = c.Gamma_v @ xi_u - c.Z @ (J_x.T @ (self.k_x * e)) - self.d_v * xi[2 * nb:]
         return c.torque(c.force(state.b, self.stiffness), f, u)

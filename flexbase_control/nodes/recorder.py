@@ -161,9 +161,11 @@ _log = logging.getLogger(__name__)
 _NS_PER_S = 1_000_000_000
 #: stop draining once no message arrived for this long
 _DRAIN_IDLE_S = 0.02
-#: how long the recording loop waits for timers and events between two takes when nothing came:
-#: a 3 kHz topic then brings one or two messages per take
-_POLL_S = 0.0005
+#: the recording loop takes the waiting messages every _POLL_S (the readers hold up to queue_depth, so
+#: nothing is lost meanwhile; about ten messages per take at the contract rates) and serves the
+#: executor (timers, lost-message events, parameter services) every _SPIN_PERIOD_S
+_POLL_S = 0.001
+_SPIN_PERIOD_S = 0.005
 
 
 # ---------------------------------------------------------------------------------------------
@@ -1068,9 +1070,15 @@ def spin_recorder(node: Recorder) -> None:
     gc.collect()
     gc.freeze()
     try:
+        next_spin = 0.0
         while node.context.ok() and not node.stop_requested and not node.failed:
-            taken = node.drain()
-            executor.spin_once(timeout_sec=0.0 if taken else _POLL_S)
+            node.drain()
+            now = time.monotonic()
+            if now >= next_spin:
+                # an executor pass rebuilds its wait set (~100 us): every few ms is enough for the timers
+                executor.spin_once(timeout_sec=0.0)
+                next_spin = now + _SPIN_PERIOD_S
+            time.sleep(_POLL_S)
         if node.stop_requested and not node.failed:
             deadline = time.monotonic() + node.stop_drain_s
             count, last_change = node.message_count(), time.monotonic()
