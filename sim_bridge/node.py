@@ -271,6 +271,10 @@ class SimBridge(Node):
     def __init__(self, **node_kwargs: Any):
         super().__init__(NODE_NAME, **node_kwargs)
         values = declare_with_dynamic(self, parameter_specs(), SPRING_SPECS)
+        for spec in parameter_specs():
+            # `[]` in a parameter file arrives as "not set", which the scenario would silently read as its default
+            if isinstance(spec.default, list) and values[spec.name] is None:
+                raise NodeStartError(f"{spec.name}: expected {len(spec.default)} values, got an empty list")
         self._configure(values)
         try:
             self.plant = scenario_plant(values)
@@ -322,7 +326,7 @@ class SimBridge(Node):
 
     def _configure_joints(self, joints: Sequence[str]) -> None:
         model_order = list(self.plant.arm_joint_names)
-        self.joints = list(joints)
+        self.joints = list(joints or [])  # None: `joints: []` in a parameter file
         if sorted(self.joints) != sorted(model_order) or len(set(self.joints)) != len(self.joints):
             raise NodeStartError(f"joints: expected the model's arm joints {model_order} in some order, "
                                  f"got {self.joints}")

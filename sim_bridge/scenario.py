@@ -84,12 +84,26 @@ def _stiffness_mapping(params: Mapping[str, Any]) -> dict[str, Any]:
     return {key: value for key, value in spring.items() if value is not None}
 
 
+def _is_numbers(value: Any) -> bool:
+    """A number or an array of numbers (not bools, not strings)."""
+    try:
+        return np.asarray(value).dtype.kind in "iuf"
+    except ValueError:  # ragged nesting
+        return False
+
+
 def _load_plant(params: Mapping[str, Any]) -> Plant:
     rate_hz = _number(params, "rate_hz")
     if rate_hz <= 0:
         raise ScenarioError(f"rate_hz: must be positive, got {rate_hz}")
+    spring = _stiffness_mapping(params)
+    for key in ("k_n_per_m", "c_per_m2"):
+        # the spring's values are dynamically typed parameters: a string would reach numpy (a ValueError, not a
+        # refusal) and a bool would count as 1
+        if key in spring and not _is_numbers(spring[key]):
+            raise ScenarioError(f"stiffness.{key}: expected a number or one per base axis, got {spring[key]!r}")
     try:
-        return Plant(_get(params, "model_file"), _stiffness_mapping(params), control_dt_s=1.0 / rate_hz,
+        return Plant(_get(params, "model_file"), spring, control_dt_s=1.0 / rate_hz,
                      substeps=_get(params, "substeps"), guide_viscous_ns_per_m=params.get("guide_viscous_ns_per_m"),
                      guide_stiction_n=params.get("guide_stiction_n"))
     except (PlantError, StiffnessError) as exc:

@@ -127,6 +127,14 @@ PARAMETERS: tuple[ParamSpec, ...] = (
 )
 
 
+def _stiffness_message(exc: StiffnessError) -> str:
+    """The spring's error under the parameters' names (it says k_n_per_m where the node has stiffness.k_n_per_m)."""
+    text = str(exc)
+    if text.startswith("stiffness"):
+        return text
+    return f"stiffness.{text}" if text.startswith(("k_n_per_m", "c_per_m2")) else f"stiffness: {text}"
+
+
 def _set_timer_slack_ns(ns: int) -> bool:
     """Tighten the kernel's sleep slack for this thread (Linux prctl); False where not possible."""
     try:
@@ -145,6 +153,9 @@ class ControllerNode(Node):
         self.values = values
         try:
             self.robot = RobotModel(values["model_file"])
+        except ModelError as exc:  # its message names the file, not the parameter
+            raise NodeStartError(f"model_file: {exc}") from None
+        try:
             spring = {"type": values["stiffness.type"], "k_n_per_m": values["stiffness.k_n_per_m"]}
             if values["stiffness.type"] == "cubic":
                 spring["c_per_m2"] = values["stiffness.c_per_m2"]
@@ -152,12 +163,21 @@ class ControllerNode(Node):
             core_params = {name: value for name, value in values.items()
                            if name in RUNTIME_PARAMETERS or name.split(".")[0] in ("task", "enable", "safety")}
             self.core = ControllerCore(self.robot, self.stiffness, core_params, rate_hz=values["rate_hz"])
-        except (ModelError, StiffnessError, ControllerConfigError, LawParameterError, SafetyConfigError) as exc:
+        except StiffnessError as exc:
+            raise NodeStartError(_stiffness_message(exc)) from None
+        except (ControllerConfigError, LawParameterError, SafetyConfigError) as exc:
             raise NodeStartError(str(exc)) from None
         if values["loop.mode"] not in LOOP_MODES:
             raise NodeStartError(f"loop.mode: expected one of {LOOP_MODES}, got {values['loop.mode']!r}")
-        if values["diagnostics_period_s"] <= 0:
-            raise NodeStartError(f"diagnostics_period_s: must be > 0, got {values['diagnostics_period_s']}")
+        if not (math.isfinite(values["diagnostics_period_s"]) and values["diagnostics_period_s"] > 0):
+            raise NodeStartError(f"diagnostics_period_s: must be > 0 and finite, got {values['diagnostics_period_s']}")
+        # refused here rather than ignored (or warned about) by the loop thread once running
+        if values["loop.cpu"] < -1:
+            raise NodeStartError(f"loop.cpu: a CPU number, or -1 for no pinning, got {values['loop.cpu']}")
+        max_priority = os.sched_get_priority_max(os.SCHED_FIFO) if hasattr(os, "SCHED_FIFO") else 99
+        if not 0 <= values["loop.realtime_priority"] <= max_priority:
+            raise NodeStartError(f"loop.realtime_priority: must be 0 (normal) to {max_priority} (SCHED_FIFO), "
+                                 f"got {values['loop.realtime_priority']}")
         self._setup_joint_order(values["joints"])
         self.period_s = 1.0 / values["rate_hz"]
         self.use_sim_time = bool(self.get_parameter("use_sim_time").value)
@@ -166,6 +186,7 @@ class ControllerNode(Node):
         self.reader = JointStateReader(self.robot.arm_joint_names)
         self.joint_stamps = StampGuard()
         self.base_stamps = StampGuard()
+        self.momentum_stamps = StampGuard()  # issue 8 tests: momentum stamps were checked for the future only
         self.base_frame_id = values["base_frame_id"]
         S = self.robot.base_axes
         self._S_T = S.T
@@ -225,7 +246,7 @@ class ControllerNode(Node):
     # ------------------------------------------------------------------ configuration
     def _setup_joint_order(self, joints: Sequence[str]) -> None:
         names = self.robot.arm_joint_names
-        joints = [j for j in joints if j] or list(names)
+        joints = [j for j in joints or () if j] or list(names)  # None: `joints: []`, the model's order as [""]
         if sorted(joints) != sorted(names):
             raise NodeStartError(f"joints: must name the model's arm joints {names} once each, got {joints}")
         self.joint_names = joints
@@ -235,7 +256,8 @@ class ControllerNode(Node):
         changes = {}
         for param in params:
             if param.name == "use_sim_time":
-                continue
+                # the loop chose its clock at start (it reads /clock itself): a change would go unheeded
+                return SetParametersResult(successful=False, reason="use_sim_time: cannot change while running")
             if param.name not in RUNTIME_PARAMETERS:
                 return SetParametersResult(successful=False,
                                            reason=f"{param.name}: cannot change while running (read-only)")
@@ -258,7 +280,14 @@ class ControllerNode(Node):
         while not self._stop.is_set() and self.context.ok():
             deadline += period
             start = time.monotonic()
-            self._cycle()
+            try:
+                self._cycle()
+            except Exception:
+                # SIGINT/SIGTERM shut the context down under a publish: not a failure (issue 8 tests saw its
+                # traceback at shutdown); anything else still ends the loop loudly
+                if self._stop.is_set() or not self.context.ok():
+                    return
+                raise
             end = time.monotonic()
             missed = end > deadline
             self.stats.record(start, end - start, missed)
@@ -323,24 +352,32 @@ class ControllerNode(Node):
         return time.time()
 
     def _cycle(self, joint_msg: bytes | None = None) -> None:
+        # the inputs are taken before the clock is read, so none is newer than "now": read first, a thread
+        # preempted between the two (a loaded machine) refused good messages as future_stamp (issue 8 tests)
+        msg = joint_msg if joint_msg is not None else take_latest(self.sub_joints, JointState, raw=True)
+        base_msg = take_latest(self.sub_base, Odometry, raw=True)
+        momentum_msg = take_latest(self.sub_momentum, Odometry, raw=True)
         now = self._now_s()
         if now is None:
             return  # simulation time has not started
-        msg = joint_msg if joint_msg is not None else take_latest(self.sub_joints, JointState, raw=True)
         if msg is not None:
             self._read_joint_state(msg, now)
             if joint_msg is not None:
                 # triggered (lockstep): this cycle answers that joint state, so it is the time of the cycle even
                 # if its /clock has not arrived yet (the two topics need not arrive in order)
                 now = max(now, self.joint_stamp_s)
-        base_msg = take_latest(self.sub_base, Odometry, raw=True)
         if base_msg is not None:
             self._read_base_state(base_msg, now)
-        momentum_msg = take_latest(self.sub_momentum, Odometry, raw=True)
         if momentum_msg is not None:
             self._read_momentum(momentum_msg, now)
         joint_age = now - self.joint_stamp_s
         base_age = now - min(self.base_stamp_s, self.momentum_stamp_s)
+        # a stamp further ahead of now than the guards accept dates from before the clock jumped back (a restarted
+        # simulation): stale, not fresh (issue 8 tests: the old timeline's last joint state was used as fresh)
+        if joint_age < -self.joint_stamps.max_future_s:
+            joint_age = math.inf
+        if base_age < -self.base_stamps.max_future_s:
+            base_age = math.inf
         if self.joint_stamp_s == -math.inf:
             return  # nothing to act on yet: publish nothing rather than a guess
         tau = self.core.step(now, self.q_m, self.dq_m, self.base if self.have_base else None, joint_age, base_age)
@@ -391,8 +428,8 @@ class ControllerNode(Node):
             p = check_vector(msg.position, 1e7, "the momentum")
             dp = check_vector(msg.linear, 1e7, "the momentum rate")
             ddp = check_vector(msg.angular, 1e9, "the momentum acceleration")
-            if msg.stamp_s > now + self.base_stamps.max_future_s:
-                raise InputFault("future_stamp", f"stamp {msg.stamp_s:.6f} s ahead of now {now:.6f} s")
+            # last: it remembers the stamp it accepts; a repeated or backwards momentum was used (and not counted)
+            self.momentum_stamps.check(msg.stamp_s, now)
         except WireError as exc:
             self.faults.report(TOPIC_MOMENTUM, "malformed", str(exc))
             return

@@ -356,7 +356,10 @@ class EstimatorNode(Node):
         values = declare(self, PARAMETERS)
         self.values = values
         try:
-            self.robot = RobotModel(values["model_file"])
+            try:
+                self.robot = RobotModel(values["model_file"])
+            except ModelError as exc:  # its message names the file, not the parameter
+                raise ModelError(f"model_file: {exc}") from None
             spring = {"type": values["stiffness.type"], "k_n_per_m": values["stiffness.k_n_per_m"]}
             if values["stiffness.type"] == "cubic":
                 spring["c_per_m2"] = values["stiffness.c_per_m2"]

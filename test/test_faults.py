@@ -1,0 +1,547 @@
+"""Faults of the running system, one test each (issue 8, item 4), over DDS with the nodes as processes.
+
+- A simulation clock that jumps back by several seconds (controller and estimator under
+  ``use_sim_time``, a harness publishing /clock, joint states and markers): both survive, the
+  estimator resets its filter (``clock_resets``), the controller counts the joint state of the old
+  timeline as stale instead of fresh, then runs again on the new one.
+- The sim bridge killed and restarted mid-run (release scenario presets, realtime pacing, wall
+  clock): the controller goes to the safe mode, then holds the pose again with the new bridge.
+- Marker dropouts of 200 ms and 2 s under LVD, IVD and PA (the real estimator; a harness plays
+  the camera and the arm, and stops the markers): the controller falls back to CI holding the pose
+  once the estimate is ``lost`` and returns to the law when it is ``ok`` again.
+- The estimator killed: the controller falls back to CI and resumes with a new estimator.
+
+Throughout: the controller process lives and logs no traceback, and every command it publishes is
+finite, within the MJCF's torque limits and within the rate limit of the command before it (by
+DDS publication sequence number: one command per cycle; see test_bad_input.check_commands). The
+torque of CI holding the pose, and of the safe mode, is ControllerCore's on the same arm state,
+to 1e-6 N m. Not here, because the nodes' own tests have them: bad markers and joint states at
+the estimator (test_estimator_node.py), bad commands and the command timeout that zeroes the
+torque once the controller is gone (test_sim_bridge_node.py). Run with ``-s`` for the figures.
+"""
+
+from __future__ import annotations
+
+import math
+import re
+import signal
+import sys
+import time
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+import pytest
+from diagnostic_msgs.msg import DiagnosticArray
+from geometry_msgs.msg import PoseStamped
+from rcl_interfaces.msg import Parameter as ParameterMsg
+from rcl_interfaces.msg import ParameterType, ParameterValue
+from rcl_interfaces.srv import SetParameters
+from rosgraph_msgs.msg import Clock
+from rosutil import fresh_domain_id, node_process
+from rosutil import test_context as ros_context
+from sensor_msgs.msg import JointState
+from std_msgs.msg import Float64MultiArray
+from test_bad_input import (
+    FALLBACK,
+    Q_HELD,
+    Q_TASK,
+    QOS_DEEP,
+    RUN,
+    SAFE,
+    Commands,
+    check_commands,
+    mujoco_effort_limits,
+    reference_torques,
+)
+
+from flexbase_control.estimation import EstimatorConfig
+from flexbase_control.model import RobotModel
+from flexbase_control.nodes.common import QOS_HIGH_RATE, QOS_RELIABLE
+from flexbase_control.nodes.estimator import marker_origin_from_model
+from flexbase_control.nodes.wire import PatchedMessage, read_float64_array, sentinels
+from flexbase_control.paths import config_dir
+from flexbase_control.safety import SafetyConfig
+from flexbase_control.stiffness import LinearStiffness
+
+pytestmark = pytest.mark.ros
+
+MODEL = "miro_linear_guide.xml"
+PYTHON = Path(sys.executable).name
+TICK_S = 1e-3  # the harness: joint states and markers at 1 kHz (the controller's loop stays at 3 kHz)
+LATENCY_S = 1e-3  # markers are stamped this long before they are sent, as a camera's
+MARKER_NOISE_M = 2e-4
+#: watchdogs loose enough for a 1 kHz harness on a loaded machine; the dropouts are far longer
+JOINT_TIMEOUT_S = 0.02
+BASE_TIMEOUT_S = 0.05
+LOST_TIMEOUT_S = EstimatorConfig().lost_timeout_s
+DIAGNOSTICS_PERIOD_S = 0.05
+ATOL_NM = 1e-6
+MAX_STEP_NM = SafetyConfig().max_effort_rate_nm_per_s / 3000.0
+#: the arm position the harness reports after the simulation clock jumped back
+Q_AFTER = Q_HELD + np.array([0.04, -0.03, 0.02, 0.05, -0.04, 0.03, 0.0])
+LOG_LINE = re.compile(r"^\[(?P<level>\w+)\] \[(?P<t>[0-9.]+)\] \[(?P<node>\w+)\]: (?P<text>.*)$", re.MULTILINE)
+REPORT: list[str] = []
+
+
+def report(text: str) -> None:
+    """A measured figure: printed (run with -s) and kept for the summary printed by the last test."""
+    REPORT.append(text)
+    print(f"\n{text}")
+
+
+def log_times(path: Path, starts_with: str, after: float = -math.inf) -> list[float]:
+    """Wall times of the log lines whose text starts with ``starts_with``, after ``after``."""
+    text = path.read_text(errors="replace")
+    return [float(m["t"]) for m in LOG_LINE.finditer(text) if m["text"].startswith(starts_with)
+            and float(m["t"]) > after]
+
+
+def assert_clean(path: Path) -> None:
+    """No traceback, no numpy warning (a division by a negative or zero interval would print one)."""
+    text = path.read_text(errors="replace")
+    for bad in ("Traceback", "RuntimeWarning"):
+        assert bad not in text, f"{bad} in {path.name}:\n{text[-3000:]}"
+
+
+def counters(diag: dict[str, str], prefix: str) -> dict[str, int]:
+    return {key: int(value) for key, value in diag.items() if key.startswith(prefix)}
+
+
+# ---------------------------------------------------------------------------- harness
+
+
+class Harness:
+    """Arm and camera stand-in (joint states and markers at 1 kHz, optionally /clock) and reader of the outputs."""
+
+    def __init__(self, context, robot: RobotModel, b: float, sim_start_s: float | None = None, seed: int = 1):
+        import rclpy
+
+        self.node = rclpy.create_node("faults_harness", context=context, enable_rosout=False,
+                                      start_parameter_services=False)
+        self.robot = robot
+        n = robot.n
+        self.pub_joints = self.node.create_publisher(JointState, "/joint_states", QOS_HIGH_RATE)
+        self.pub_markers = self.node.create_publisher(PoseStamped, "/base_marker/pose", QOS_HIGH_RATE)
+        self.pub_clock = self.node.create_publisher(Clock, "/clock", QOS_HIGH_RATE)
+        self.sub_commands = self.node.create_subscription(Float64MultiArray, "/effort_controller/commands",
+                                                          lambda _m: None, QOS_DEEP, raw=True)
+        self.sub_diagnostics = self.node.create_subscription(DiagnosticArray, "/diagnostics", lambda _m: None,
+                                                             QOS_RELIABLE)
+        self.param_client = self.node.create_client(SetParameters, "/controller/set_parameters")
+        self.joint_wire = PatchedMessage(JointState(name=list(robot.arm_joint_names),
+                                                    position=sentinels("position", n).tolist(),
+                                                    velocity=[0.0] * n, effort=[0.0] * n), {"position": n})
+        marker = PoseStamped()
+        marker.header.frame_id = "world"
+        marker.pose.orientation.w = 1.0
+        marker.pose.position.x, marker.pose.position.y, marker.pose.position.z = sentinels("position", 3)
+        self.marker_wire = PatchedMessage(marker, {"position": 3})
+        self.clock_wire = PatchedMessage(Clock(), {})
+        self.marker_at_b = marker_origin_from_model(robot) + robot.base_axes @ np.array([b])
+        self.rng = np.random.default_rng(seed)
+        self.q = Q_HELD.copy()
+        self.sim = sim_start_s is not None
+        self._sim_offset = (sim_start_s - time.monotonic()) if self.sim else 0.0
+        self.commands = Commands()
+        self.controller: list[tuple[float, float, dict[str, str]]] = []  # (received wall, stamp, values)
+        self.estimator: list[tuple[float, float, dict[str, str]]] = []
+        self.markers_sent: list[float] = []  # wall times
+
+    def now(self) -> float:
+        """The nodes' clock: the system clock, or the simulated one this harness publishes."""
+        return self._sim_offset + time.monotonic() if self.sim else time.time()
+
+    def jump_clock_to(self, t_s: float) -> None:
+        self._sim_offset = t_s - time.monotonic()
+
+    def run(self, duration_s: float, *, markers: bool = True, joints: bool = True) -> None:
+        """Publish for duration_s: /clock (simulation time), the joint states and the markers, each tick."""
+        deadline = time.monotonic()
+        end = deadline + duration_s
+        while deadline < end:
+            now = self.now()
+            if self.sim:
+                self.pub_clock.publish(self.clock_wire.render(now))
+            if joints:
+                self.pub_joints.publish(self.joint_wire.render(now, position=self.q))
+            if markers:
+                position = self.marker_at_b + self.rng.normal(0.0, MARKER_NOISE_M, 3)
+                # noted before it goes out: whatever the nodes make of it is published later than this
+                self.markers_sent.append(time.time())
+                self.pub_markers.publish(self.marker_wire.render(now - LATENCY_S, position=position))
+            self.collect()
+            deadline += TICK_S
+            delay = deadline - time.monotonic()
+            if delay > 0:
+                time.sleep(delay)
+            elif delay < -0.01:
+                deadline = time.monotonic()
+
+    def collect(self) -> None:
+        c = self.commands
+        while (taken := self.sub_commands.handle.take_message(Float64MultiArray, True)) is not None:
+            raw, info = taken
+            c.seq.append(info["publication_sequence_number"])
+            c.sent_s.append(info["source_timestamp"] * 1e-9)
+            c.tau.append(read_float64_array(raw).copy())
+        while (taken := self.sub_diagnostics.handle.take_message(DiagnosticArray, False)) is not None:
+            msg = taken[0]
+            stamp = msg.header.stamp.sec + 1e-9 * msg.header.stamp.nanosec
+            for st in msg.status:
+                values = {kv.key: kv.value for kv in st.values}
+                if st.name.endswith("control loop"):
+                    self.controller.append((time.time(), stamp, values))
+                elif st.name.endswith("base estimator"):
+                    self.estimator.append((time.time(), stamp, values))
+
+    def listen(self, duration_s: float) -> None:
+        """Only read the outputs for duration_s."""
+        end = time.monotonic() + duration_s
+        while time.monotonic() < end:
+            self.collect()
+            time.sleep(0.002)
+
+    def wait_for(self, condition, timeout_s: float, kind: str = "controller", before_s: float = math.inf,
+                 **run_kwargs) -> dict[str, str]:
+        """Keep publishing until a status of that node received from now on, stamped before before_s (its
+        clock), satisfies condition; it."""
+        source = self.controller if kind == "controller" else self.estimator
+        seen = len(source)
+        deadline = time.monotonic() + timeout_s
+        while time.monotonic() < deadline:
+            self.run(0.02, **run_kwargs)
+            for _, stamp, values in source[seen:]:
+                if stamp < before_s and condition(values):
+                    return values
+            seen = len(source)
+        last = source[-1][2] if source else {}
+        raise AssertionError(f"the {kind}'s /diagnostics never satisfied the condition; last: {last}")
+
+    def latest(self, kind: str = "controller", timeout_s: float = 5.0) -> dict[str, str]:
+        """A status of that node received from now on (keeps publishing)."""
+        source = self.controller if kind == "controller" else self.estimator
+        seen = len(source)
+        deadline = time.monotonic() + timeout_s
+        while len(source) == seen and time.monotonic() < deadline:
+            self.run(0.01)
+        assert len(source) > seen, f"no /diagnostics from the {kind} within {timeout_s} s"
+        return source[-1][2]
+
+    def set_parameters(self, **values: str) -> None:
+        """Set string parameters of /controller while the robot keeps publishing; assert they were accepted."""
+        import rclpy
+
+        request = SetParameters.Request(parameters=[ParameterMsg(name=name, value=ParameterValue(
+            type=ParameterType.PARAMETER_STRING, string_value=value)) for name, value in values.items()])
+        assert self.param_client.wait_for_service(timeout_sec=10.0), "no /controller/set_parameters"
+        future = self.param_client.call_async(request)
+        executor = rclpy.executors.SingleThreadedExecutor(context=self.node.context)
+        executor.add_node(self.node)
+        deadline = time.monotonic() + 10.0
+        while not future.done() and time.monotonic() < deadline:
+            self.run(0.005)
+            executor.spin_once(timeout_sec=0)
+        executor.remove_node(self.node)
+        assert future.done(), "no answer from /controller/set_parameters"
+        assert all(result.successful for result in future.result().results), future.result().results
+
+    def commands_between(self, start_wall: float, end_wall: float) -> np.ndarray:
+        sent = np.array(self.commands.sent_s)
+        tau = np.array(self.commands.tau).reshape(-1, 7)
+        return tau[(sent >= start_wall) & (sent < end_wall)]
+
+
+# ---------------------------------------------------------------------------- processes
+
+
+def _params(tmp: Path, name: str, text: str) -> Path:
+    path = tmp / f"{name}.yaml"
+    path.write_text(text)
+    return path
+
+
+def _controller_file(tmp: Path, law: str, sim_time: bool) -> Path:
+    return _params(tmp, "controller", f"""
+controller:
+  ros__parameters:
+    law: {law}
+    model_file: {MODEL}
+    use_sim_time: {str(sim_time).lower()}
+    diagnostics_period_s: {DIAGNOSTICS_PERIOD_S}
+    enable:
+      mode: always
+    safety:
+      joint_state_timeout_s: {JOINT_TIMEOUT_S}
+      base_state_timeout_s: {BASE_TIMEOUT_S}
+    task:
+      q_desired_rad: {Q_TASK.tolist()}
+""")
+
+
+def _estimator_file(tmp: Path, sim_time: bool) -> Path:
+    return _params(tmp, "estimator", f"""
+estimator:
+  ros__parameters:
+    model_file: {MODEL}
+    use_sim_time: {str(sim_time).lower()}
+    diagnostics_period_s: {DIAGNOSTICS_PERIOD_S}
+    measurement_std_m: {MARKER_NOISE_M}
+""")
+
+
+def controller_process(tmp: Path, domain: int, law: str, sim_time: bool):
+    args = ["-m", "flexbase_control.nodes.controller", "--ros-args", "--params-file",
+            str(config_dir() / "gains_table2.yaml"), "--params-file", str(_controller_file(tmp, law, sim_time))]
+    return node_process(PYTHON, args, domain, tmp / "controller.log")
+
+
+def estimator_process(tmp: Path, domain: int, sim_time: bool, log_name: str = "estimator"):
+    args = ["-m", "flexbase_control.nodes.estimator", "--ros-args", "--params-file",
+            str(_estimator_file(tmp, sim_time))]
+    return node_process(PYTHON, args, domain, tmp / f"{log_name}.log")
+
+
+def _b_held(robot: RobotModel) -> float:
+    """The still base the camera sees: 2 cm below its rest point (PA's torque then differs from CI's)."""
+    return float(LinearStiffness(2260.0, 1).rest_point(robot.weight_on_base())[0]) - 0.02
+
+
+def _wait_running(h: Harness, law: str, timeout_s: float = 60.0) -> None:
+    h.wait_for(lambda d: d.get("law") == law and d.get("mode") == RUN, timeout_s)
+
+
+# ---------------------------------------------------------------------------- (d) the clock jumps back
+
+
+def test_a_simulation_clock_jumping_back_resets_the_timers_and_filter(tmp_path):
+    domain = fresh_domain_id()
+    robot = RobotModel(MODEL)
+    torque = reference_torques(_b_held(robot))
+    limits = mujoco_effort_limits(MODEL)
+    with controller_process(tmp_path, domain, "pa", sim_time=True) as controller, \
+            estimator_process(tmp_path, domain, sim_time=True) as estimator, ros_context(domain) as context:
+        h = Harness(context, robot, _b_held(robot), sim_start_s=100.0)
+        _wait_running(h, "pa")
+        h.run(0.3)
+        estimator_before = h.latest("estimator")
+        controller_before = h.latest()
+        old_time = h.now()
+        # the clock jumps back 5 s and the robot's first joint state on the new timeline is 0.1 s late:
+        # meanwhile the last joint state (stamped 5 s "ahead") must count as stale, not as fresh
+        h.jump_clock_to(old_time - 5.0)
+        jump_wall = time.time()
+        h.run(0.1, markers=False, joints=False)
+        resumed_wall = time.time()
+        h.q = Q_AFTER
+        h.run(0.3)
+        after = h.wait_for(lambda d: d.get("mode") == RUN, 20.0, before_s=old_time - 0.5)
+        run_again_wall = time.time()
+        estimator_after = h.wait_for(lambda d: d.get("health") == "ok", 20.0, kind="estimator",
+                                     before_s=old_time - 0.5)
+        # on the new timeline the estimate still goes lost without markers, and the controller then
+        # holds the arm where the new joint states put it (CI at Q_AFTER)
+        h.run(0.1)
+        dropout_wall = time.time()
+        h.run(0.5, markers=False)
+        end_dropout_wall = time.time()
+        _wait_running(h, "pa", 20.0)
+        assert controller.poll() is None and estimator.poll() is None
+    for name in ("controller", "estimator"):
+        assert_clean(tmp_path / f"{name}.log")
+    seq, _, tau = h.commands.since(0)
+    largest = check_commands(seq, tau, limits)
+
+    safe = h.commands_between(jump_wall + 0.05, resumed_wall)
+    assert len(safe) > 0 and np.abs(safe - torque[SAFE](Q_HELD)).max() <= ATOL_NM, \
+        "the joint state of the old timeline was used as fresh after the clock jumped back"
+    held = h.commands_between(dropout_wall + LOST_TIMEOUT_S + 0.15, end_dropout_wall)
+    assert len(held) > 0 and np.abs(held - torque[FALLBACK](Q_AFTER)).max() <= ATOL_NM, \
+        "no CI hold of the new arm position when the estimate was lost on the new timeline"
+    assert int(estimator_after["clock_resets"]) - int(estimator_before["clock_resets"]) == 1
+    assert int(estimator_after.get("internal_errors", "0")) == 0
+    grown = {k: v - counters(controller_before, "fault ").get(k, 0) for k, v in counters(after, "fault ").items()}
+    for topic in ("/joint_states", "/flexbase/base_state", "/flexbase/momentum"):
+        # jumps beyond StampGuard.reset_after_backwards_s reset the guards: nothing refused as "backwards"
+        assert grown.get(f"fault {topic} stamp_backwards", 0) == 0, grown
+    report(f"clock jumped back 5 s: controller in run on the new timeline {run_again_wall - resumed_wall:.2f} s "
+           f"(wall) after the joint states resumed; estimator clock_resets +1; controller faults since: "
+           f"{ {k: v for k, v in grown.items() if v} }; largest torque change per cycle {largest:.4f} N m "
+           f"(limit {MAX_STEP_NM:.4f})")
+
+
+# ---------------------------------------------------------------------------- (b) the sim bridge dies
+
+
+def test_the_sim_bridge_killed_and_restarted_puts_the_controller_in_safe_mode_and_back(tmp_path):
+    domain = fresh_domain_id()
+    presets = ["--params-file", str(config_dir() / "gains_table2.yaml"),
+               "--params-file", str(config_dir() / "scenario_release.yaml")]
+    controller_args = ["-m", "flexbase_control.nodes.controller", "--ros-args", *presets,
+                       "-p", "use_sim_time:=false", "-p", "diagnostics_period_s:=0.1",
+                       # the bridge paces itself against the wall clock: on a loaded machine 5 ms (the preset) is
+                       # missed now and then; the SIGKILL is not a late joint state, 20 ms still tells them apart
+                       "-p", f"safety.joint_state_timeout_s:={JOINT_TIMEOUT_S}"]
+    bridge_args = ["-m", "sim_bridge.node", "--ros-args", *presets, "-p", "sim_time:=false", "-p", "pacing:=realtime"]
+    log = tmp_path / "controller.log"
+    hold_text = "holding the pose with CI"
+    with node_process(PYTHON, controller_args, domain, log) as controller, ros_context(domain) as context:
+        listener = Harness(context, RobotModel(MODEL), 0.0)  # it only listens here
+        with node_process(PYTHON, bridge_args, domain, tmp_path / "bridge1.log") as bridge:
+            deadline = time.monotonic() + 60
+            # holding the pose, and this process discovered (it hears the commands and the diagnostics)
+            while not (log_times(log, hold_text) and listener.commands.seq and listener.controller) \
+                    and time.monotonic() < deadline:
+                assert controller.poll() is None and bridge.poll() is None, log.read_text()
+                listener.listen(0.1)
+            assert log_times(log, hold_text) and listener.controller, log.read_text()
+            listener.listen(1.0)
+            bridge.send_signal(signal.SIGKILL)
+            killed = time.time()
+            bridge.wait(10)
+        listener.listen(1.0)
+        mode_without_bridge = listener.controller[-1][2]["mode"]
+        safe_lines = log_times(log, "SAFE MODE", after=killed)
+        restarted = time.time()
+        with node_process(PYTHON, bridge_args, domain, tmp_path / "bridge2.log") as bridge:
+            deadline = time.monotonic() + 60
+            while not log_times(log, hold_text, after=restarted) and time.monotonic() < deadline:
+                assert controller.poll() is None and bridge.poll() is None, log.read_text()
+                listener.listen(0.1)
+            held_again = log_times(log, hold_text, after=restarted)
+            first_status = listener.latest()
+            listener.listen(1.0)
+            last_status = listener.latest()
+            assert controller.poll() is None and bridge.poll() is None
+        listener.node.destroy_node()
+    assert_clean(log)
+    seq, _, tau = listener.commands.since(0)
+    largest = check_commands(seq, tau, mujoco_effort_limits("miro_linear_guide.xml"))
+    assert mode_without_bridge == SAFE, mode_without_bridge
+    assert safe_lines, "no SAFE MODE line after the bridge was killed"
+    latency = safe_lines[0] - killed
+    assert latency <= 0.2, f"safe mode {latency:.3f} s after the bridge was killed"
+    assert held_again, "the controller did not hold the pose again with the new bridge"
+    # mostly holding over the last second (a loaded machine may still delay a joint state beyond the timeout)
+    grown = {mode: int(last_status[f"cycles_in_{mode}"]) - int(first_status[f"cycles_in_{mode}"])
+             for mode in ("safe", "hold", "fallback", "run")}
+    assert grown["hold"] > 0.5 * sum(grown.values()), grown
+    report(f"sim bridge killed: SAFE MODE logged {1e3 * latency:.1f} ms after the SIGKILL (joint state timeout "
+           f"{1e3 * JOINT_TIMEOUT_S:g} ms); holding the pose again {held_again[0] - restarted:.2f} s after the new "
+           f"bridge was started (cycles over the last second {grown}); {len(tau)} commands, largest change per "
+           f"cycle {largest:.4f} N m (limit {MAX_STEP_NM:.4f})")
+
+
+# ---------------------------------------------------------------------------- (a), (c): camera and estimator
+
+
+@dataclass
+class System:
+    """Estimator and controller processes (wall clock) fed by one harness."""
+
+    harness: Harness
+    controller: object
+    estimators: list
+    tmp: Path
+    domain: int
+    torque: dict
+    limits: np.ndarray
+
+
+@pytest.fixture(scope="module")
+def system(tmp_path_factory):
+    tmp = tmp_path_factory.mktemp("faults")
+    domain = fresh_domain_id()
+    robot = RobotModel(MODEL)
+    with controller_process(tmp, domain, "lvd", sim_time=False) as controller, ros_context(domain) as context:
+        with estimator_process(tmp, domain, sim_time=False) as estimator:
+            harness = Harness(context, robot, _b_held(robot))
+            system = System(harness, controller, [estimator], tmp, domain, reference_torques(_b_held(robot)),
+                            mujoco_effort_limits(MODEL))
+            _wait_running(harness, "lvd")
+            yield system
+            harness.node.destroy_node()
+    for path in tmp.glob("*.log"):
+        assert_clean(path)
+
+
+@pytest.mark.parametrize("law", ["lvd", "ivd", "pa"])
+def test_marker_dropouts_fall_back_to_ci_only_once_the_estimate_is_lost(system, law):
+    h, log = system.harness, system.tmp / "controller.log"
+    h.set_parameters(law=law)
+    _wait_running(h, law)
+    h.run(0.3)
+    first = len(h.commands.seq)
+    hold = system.torque[FALLBACK](Q_HELD)
+    figures = []
+    for dropout_s in (0.2, 2.0):
+        estimator_before, before = h.latest("estimator"), h.latest()
+        last_marker = h.markers_sent[-1]
+        h.run(dropout_s, markers=False)
+        h.run(0.6)
+        after = h.wait_for(lambda d, running=law: d.get("mode") == RUN and d.get("law") == running, 20.0)
+        estimator_after = h.latest("estimator")
+        entered = {health: int(estimator_after[f"entered_{health}"]) - int(estimator_before[f"entered_{health}"])
+                   for health in ("degraded", "lost")}
+        gap = h.markers_sent[h.markers_sent.index(last_marker) + 1] - last_marker
+        resumed = last_marker + gap
+        fallbacks = log_times(log, "FALLBACK to CI", after=last_marker)
+        returns = log_times(log, f"running {law}", after=last_marker)
+        fallback_cycles = int(after["cycles_in_fallback"]) - int(before["cycles_in_fallback"])
+        if gap < LOST_TIMEOUT_S - 0.02:
+            # short of lost_timeout_s the estimate is only degraded: the law keeps running
+            assert entered["degraded"] >= 1 and entered["lost"] == 0, entered
+            assert fallback_cycles == 0 and not fallbacks, (gap, fallback_cycles, fallbacks)
+            figures.append(f"{1e3 * gap:.0f} ms gap: estimate degraded, never lost, no fallback")
+        elif gap > LOST_TIMEOUT_S + 0.02:
+            assert entered["lost"] == 1, entered
+            assert fallbacks and returns, (fallbacks, returns)
+            fell, left = fallbacks[0] - last_marker, returns[0] - resumed
+            assert LOST_TIMEOUT_S - 0.005 <= fell <= LOST_TIMEOUT_S + 0.3, fell
+            assert 0.0 <= left <= 0.5, left
+            held = h.commands_between(fallbacks[0] + 0.05, resumed)
+            assert len(held) > 0 and np.abs(held - hold).max() <= ATOL_NM, \
+                "not CI holding the pose while the estimate was lost"
+            figures.append(f"{1e3 * gap:.0f} ms gap: lost, fallback {1e3 * fell:.0f} ms after the last marker, "
+                           f"{law} again {1e3 * left:.0f} ms after the first new one ({fallback_cycles} cycles of CI)")
+        else:  # a harness held up for tens of ms made the gap too close to lost_timeout_s to say
+            figures.append(f"{1e3 * gap:.0f} ms gap: too close to lost_timeout_s to judge")
+    seq, _, tau = h.commands.since(first)
+    largest = check_commands(seq, tau, system.limits)
+    assert system.controller.poll() is None
+    report(f"marker dropouts under {law}: " + "; ".join(figures)
+           + f"; largest change per cycle {largest:.4f} N m (limit {MAX_STEP_NM:.4f})")
+
+
+def test_the_estimator_killed_falls_back_to_ci_and_a_new_one_resumes(system):
+    h, log = system.harness, system.tmp / "controller.log"
+    h.set_parameters(law="pa")
+    _wait_running(h, "pa")
+    h.run(0.3)
+    first = len(h.commands.seq)
+    estimator = system.estimators[-1]
+    estimator.send_signal(signal.SIGKILL)
+    killed = time.time()
+    estimator.wait(10)
+    h.run(1.0)
+    assert h.latest()["mode"] == FALLBACK
+    fallbacks = log_times(log, "FALLBACK to CI", after=killed)
+    assert fallbacks, "no FALLBACK line after the estimator was killed"
+    entered = fallbacks[0] - killed
+    held = h.commands_between(fallbacks[0] + 0.05, time.time())
+    assert len(held) > 0 and np.abs(held - system.torque[FALLBACK](Q_HELD)).max() <= ATOL_NM
+    started = time.time()
+    with estimator_process(system.tmp, system.domain, sim_time=False, log_name="estimator2") as new_estimator:
+        system.estimators.append(new_estimator)
+        _wait_running(h, "pa", 60.0)
+        resumed = log_times(log, "running pa", after=started)
+        h.run(0.3)
+        assert new_estimator.poll() is None
+    seq, _, tau = h.commands.since(first)
+    largest = check_commands(seq, tau, system.limits)
+    assert system.controller.poll() is None
+    assert entered <= BASE_TIMEOUT_S + 0.2, entered
+    report(f"estimator killed: fallback {1e3 * entered:.0f} ms after the SIGKILL (base_state_timeout_s "
+           f"{BASE_TIMEOUT_S}); pa again {resumed[0] - started:.2f} s after a new estimator was started "
+           f"(process start-up included); largest change per cycle {largest:.4f} N m (limit {MAX_STEP_NM:.4f})")
+    print("\n" + "\n".join(REPORT))
