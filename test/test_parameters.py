@@ -63,11 +63,15 @@ RCLPY_PARAMETERS = {"use_sim_time", "start_type_description_service"}
 # ---------------------------------------------------------------------------------------------------------------
 # the table: the invalid values of each type, then of each parameter's meaning
 
+#: a dynamically typed number (the controller's gains: ParamSpec.dynamic_typing)
+NUMBER = "number"
 #: (kind, value) per declared type; None is the sim bridge's dynamically typed spring values (scalar or per axis)
 WRONG_TYPES: dict[T | None, tuple[tuple[str, Any], ...]] = {
     T.DOUBLE: (("string for a number", "fast"), ("bool for a number", True), ("list for a scalar", [1.0, 2.0]),
                # rclpy types parameters strictly: a YAML `3` is an integer, which a double parameter refuses
                ("integer for a double", 3)),
+    # a gain is dynamically typed: any number (an integer too) is taken, anything else refused by name
+    NUMBER: (("string for a number", "fast"), ("bool for a number", True), ("list for a scalar", [1.0, 2.0])),
     T.INTEGER: (("string for a number", "three"), ("bool for a number", True), ("list for a scalar", [1, 2]),
                 ("double for an integer", 1.5)),
     T.STRING: (("number for a string", 1.0), ("bool for a string", True), ("list for a scalar", ["a", "b"])),
@@ -87,7 +91,7 @@ class Declared:
     """A parameter as its node declares it: name, type (None: dynamic) and default (None: unset)."""
 
     name: str
-    type: T | None
+    type: T | str | None
     default: Any
     read_only: bool
 
@@ -98,6 +102,8 @@ def from_specs(specs: Sequence[ParamSpec], dynamic: bool = False) -> list[Declar
     for spec in specs:
         if dynamic:
             kind, default = None, spec.default
+        elif getattr(spec, "dynamic_typing", False) and isinstance(spec.default, float):
+            kind, default = NUMBER, spec.default
         elif isinstance(spec.default, T):
             kind, default = spec.default, None
         else:
@@ -109,7 +115,11 @@ def from_specs(specs: Sequence[ParamSpec], dynamic: bool = False) -> list[Declar
 def from_node(node: Node) -> list[Declared]:
     """Declared parameters of a constructed node (except rclpy's own), from its descriptors."""
     names = sorted(set(node.list_parameters([], 0).names) - RCLPY_PARAMETERS)
-    return [Declared(name, T(descriptor.type), node.get_parameter_or(name).value, descriptor.read_only)
+    def kind(descriptor) -> T | str:
+        declared = T(descriptor.type)
+        return NUMBER if descriptor.dynamic_typing and declared is T.DOUBLE else declared
+
+    return [Declared(name, kind(descriptor), node.get_parameter_or(name).value, descriptor.read_only)
             for name, descriptor in zip(names, node.describe_parameters(names), strict=True)]
 
 
@@ -182,7 +192,7 @@ def build_table(declared: Sequence[Declared], meaning: Mapping[str, Sequence[Val
     for param in declared:
         ctx = dict((context or {}).get(param.name, {}))
         values = [bad(kind, value) for kind, value in WRONG_TYPES[param.type]]
-        if param.type in (T.DOUBLE, None):
+        if param.type in (T.DOUBLE, None, NUMBER):
             values += [bad(kind, value) for kind, value in NON_FINITE]
         if param.type is T.DOUBLE_ARRAY and param.default:  # unset arrays: their lengths are in the meaning tables
             values += [bad(f"{kind} element", [value, *param.default[1:]]) for kind, value in NON_FINITE]

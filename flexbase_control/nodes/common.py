@@ -16,7 +16,7 @@ import numpy as np
 import rclpy
 from builtin_interfaces.msg import Time as TimeMsg
 from diagnostic_msgs.msg import DiagnosticArray, DiagnosticStatus, KeyValue
-from rcl_interfaces.msg import ParameterDescriptor
+from rcl_interfaces.msg import ParameterDescriptor, SetParametersResult
 from rclpy.callback_groups import CallbackGroup
 from rclpy.clock import Clock as RosClock
 from rclpy.clock import ClockType
@@ -67,6 +67,9 @@ class ParamSpec:
     default: Any
     description: str
     read_only: bool = False
+    #: accept any type at the ROS level and let the node validate it (so that an integer gain such as
+    #: ``ros2 param set /controller pa.kr_n_per_m 12000`` is taken, and a wrong type is refused by name)
+    dynamic_typing: bool = False
 
 
 def declare(node: Node, specs: Sequence[ParamSpec]) -> dict[str, Any]:
@@ -77,7 +80,8 @@ def declare(node: Node, specs: Sequence[ParamSpec]) -> dict[str, Any]:
     """
     values = {}
     for spec in specs:
-        descriptor = ParameterDescriptor(description=spec.description, read_only=spec.read_only)
+        descriptor = ParameterDescriptor(description=spec.description, read_only=spec.read_only,
+                                         dynamic_typing=spec.dynamic_typing)
         try:
             param = node.declare_parameter(spec.name, spec.default, descriptor)
         except Exception as exc:  # wrong type in the file: rclpy raises InvalidParameterTypeException
@@ -234,6 +238,13 @@ class LoopOwnedGroup(CallbackGroup):
 
     def ending_execution(self, entity: Any) -> None:
         """Nothing to release."""
+
+
+def refuse_use_sim_time_changes(params: list) -> SetParametersResult:
+    """A node's clock is set up at start: use_sim_time cannot change while it runs (the bag's or the loop's time)."""
+    if any(param.name == "use_sim_time" for param in params):
+        return SetParametersResult(successful=False, reason="use_sim_time: cannot change while running")
+    return SetParametersResult(successful=True)
 
 
 def ignore_message(_msg: object) -> None:

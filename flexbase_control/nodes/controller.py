@@ -89,6 +89,7 @@ from flexbase_control.safety import SafetyConfig, SafetyConfigError
 from flexbase_control.stiffness import StiffnessError, stiffness_from_config
 
 LOOP_MODES = ("thread", "timer", "triggered")
+_MODE_LOG_PERIOD_S = 0.5
 _SAFETY_DEFAULTS = SafetyConfig()
 
 #: parameters that can change while running (validated by ControllerCore.update_parameters)
@@ -103,7 +104,7 @@ PARAMETERS: tuple[ParamSpec, ...] = (
     ParamSpec("stiffness.c_per_m2", 0.0, "cubic hardening c, 1/m^2 (cubic springs only)", read_only=True),
     ParamSpec("task.q_desired_rad", list(DEFAULT_Q_DESIRED_RAD), "arm configuration of the task x_d, rad",
               read_only=True),
-    *(ParamSpec(spec.name, spec.default, spec.description + " (run-time)") for spec in GAINS),
+    *(ParamSpec(spec.name, spec.default, spec.description + " (run-time)", dynamic_typing=True) for spec in GAINS),
     ParamSpec("enable.mode", "always", "when the law takes over from CI: always | base_above | base_below",
               read_only=True),
     ParamSpec("enable.axis", 0, "base coordinate of the enable condition", read_only=True),
@@ -200,6 +201,10 @@ class ControllerNode(Node):
         self.have_base = False
         self.clock_s: float | None = None
         self.last_mode = None
+        self.internal_errors = 0
+        self._last_error_log = -math.inf
+        self._last_mode_log = -math.inf
+        self._mode_changes_unlogged = 0
         self._stop = threading.Event()
 
         # The hot subscriptions live on a node of their own that no executor spins: the loop takes
@@ -282,12 +287,12 @@ class ControllerNode(Node):
             start = time.monotonic()
             try:
                 self._cycle()
-            except Exception:
+            except Exception as exc:
                 # SIGINT/SIGTERM shut the context down under a publish: not a failure (issue 8 tests saw its
-                # traceback at shutdown); anything else still ends the loop loudly
+                # traceback at shutdown)
                 if self._stop.is_set() or not self.context.ok():
                     return
-                raise
+                self._internal_error(exc)
             end = time.monotonic()
             missed = end > deadline
             self.stats.record(start, end - start, missed)
@@ -300,7 +305,10 @@ class ControllerNode(Node):
 
     def _timer_cycle(self) -> None:
         start = time.monotonic()
-        self._cycle()
+        try:
+            self._cycle()
+        except Exception as exc:
+            self._internal_error(exc)
         end = time.monotonic()
         self.stats.record(start, end - start, end - start > self.period_s)
 
@@ -318,7 +326,12 @@ class ControllerNode(Node):
 
     def _on_joint_state_triggered(self, msg: bytes) -> None:
         start = time.monotonic()
-        self._cycle(msg)
+        try:
+            self._cycle(msg)
+        except Exception as exc:
+            if self._stop.is_set() or not self.context.ok():
+                return
+            self._internal_error(exc)
         end = time.monotonic()
         self.stats.record(start, end - start, False)
 
@@ -441,7 +454,27 @@ class ControllerNode(Node):
         self.momentum_stamp_s = msg.stamp_s
         self.have_base = True
 
+    def _internal_error(self, exc: Exception) -> None:
+        """A bug in a cycle: count it, log it (throttled), and go on with the next cycle.
+
+        The loop must not die with the process still alive (the robot would see commands stop: the
+        bridge's timeout brakes it, but nothing would say why); a cycle that raised published nothing.
+        """
+        self.internal_errors += 1
+        now = time.monotonic()
+        if now - self._last_error_log >= 2.0:
+            self._last_error_log = now
+            self.get_logger().error(f"internal error in the control cycle ({self.internal_errors} so far): "
+                                    f"{type(exc).__name__}: {exc}")
+
     def _log_mode(self, mode: str) -> None:
+        # a mode that flaps (stale inputs on a loaded machine) must not flood the log: at most one line per
+        # _MODE_LOG_PERIOD_S, saying how many changes it summarises
+        now = time.monotonic()
+        self._mode_changes_unlogged += 1
+        if now - self._last_mode_log < _MODE_LOG_PERIOD_S:
+            return
+        changes, self._mode_changes_unlogged, self._last_mode_log = self._mode_changes_unlogged, 0, now
         logger = self.get_logger()
         text = {"safe": "SAFE MODE (gravity compensation + joint damping): joint states stale or law failure",
                 "hold": "holding the pose with CI until the enable condition is met",
@@ -450,6 +483,8 @@ class ControllerNode(Node):
                 "run": f"running {self.core.law_name}"}[mode]
         if self.core.last_failure and mode == "safe":
             text += f" (last failure: {self.core.last_failure})"
+        if changes > 1:
+            text += f" ({changes} mode changes since the last such line)"
         # rclpy ties a severity to each call site: one call per severity
         if mode in (MODE_RUN, "hold"):
             logger.info(text)
@@ -458,11 +493,17 @@ class ControllerNode(Node):
 
     # ------------------------------------------------------------------ diagnostics
     def _publish_diagnostics(self) -> None:
+        if self._mode_changes_unlogged:
+            # the changes the throttle held back: say where the mode ended up
+            self._mode_changes_unlogged -= 1
+            self._last_mode_log = -math.inf
+            self._log_mode(self.core.mode)
         summary = self.stats.summary(time.monotonic())
         core = self.core
         mode = core.mode
         level = OK if mode in ("run", "hold") else (WARN if mode == "fallback" else ERROR)
         values = {"law": core.law_name, "mode": mode, **summary, "law_failures": core.law_failures,
+                  "internal_errors": self.internal_errors,
                   "torques_clamped": core.guard.clamped, "torques_rate_limited": core.guard.rate_limited,
                   "torques_rejected": core.guard.rejected, "faults_total": self.faults.total(),
                   **{f"cycles_in_{m}": c for m, c in core.mode_counts.items()}, **self.faults.as_values()}

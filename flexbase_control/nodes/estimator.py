@@ -81,7 +81,6 @@ import rclpy
 from diagnostic_msgs.msg import DiagnosticArray
 from geometry_msgs.msg import PoseStamped
 from nav_msgs.msg import Odometry
-from rcl_interfaces.msg import SetParametersResult
 from rclpy.clock import Clock as RosClock
 from rclpy.clock import ClockType
 from rclpy.impl.implementation_singleton import rclpy_implementation as _rclpy
@@ -125,6 +124,7 @@ from flexbase_control.nodes.common import (
     diagnostic_array,
     drop_clock_subscription,
     ignore_message,
+    refuse_use_sim_time_changes,
     run_node,
     s_to_stamp,
     stamp_to_s,
@@ -434,7 +434,7 @@ class EstimatorNode(Node):
         self.pub_diagnostics = self.create_publisher(DiagnosticArray, TOPIC_DIAGNOSTICS, QOS_RELIABLE)
         if self.use_sim_time:
             drop_clock_subscription(self)
-        self.add_on_set_parameters_callback(_refuse_use_sim_time_changes)
+        self.add_on_set_parameters_callback(refuse_use_sim_time_changes)
         self.create_timer(values["diagnostics_period_s"], self._publish_diagnostics,
                           clock=RosClock(clock_type=ClockType.STEADY_TIME))
         self._thread = threading.Thread(target=self._run, name="estimator-loop", daemon=True)
@@ -725,13 +725,6 @@ class EstimatorNode(Node):
         self._stop.set()
         self._thread.join(timeout=2.0)
         self.io.destroy_node()
-
-
-def _refuse_use_sim_time_changes(params: list[Parameter]) -> SetParametersResult:
-    """The loop reads its clock as configured at start: use_sim_time cannot change while running."""
-    if any(param.name == "use_sim_time" for param in params):
-        return SetParametersResult(successful=False, reason="use_sim_time: cannot change while running")
-    return SetParametersResult(successful=True)
 
 
 def _set_vector(target, values: np.ndarray) -> None:

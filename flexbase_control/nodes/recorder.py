@@ -133,6 +133,7 @@ from flexbase_control.nodes.common import (
     declare,
     diagnostic_array,
     ignore_message,
+    refuse_use_sim_time_changes,
     run_node,
     status,
 )
@@ -771,6 +772,7 @@ class Recorder(Node):
                 if topic.msgtype is not None:
                     self._subscribe(topic)
             self._discover()
+            self.add_on_set_parameters_callback(refuse_use_sim_time_changes)  # the bag's time base
             self.create_timer(self.flush_interval_s, self._flush)
             self.create_timer(1.0, self._publish_diagnostics)
             self.create_timer(1.0, self._discover)
