@@ -254,10 +254,19 @@ def _status_named(diagnostics: dict[str, dict[str, str]], part: str) -> dict[str
     return {}
 
 
-def loop_figures(duration_s: float) -> dict[str, Any]:
+#: how the benchmark runs the controller's loop: its own thread with absolute deadlines, pinned to the
+#: last CPU at SCHED_FIFO priority where permitted (the node falls back to normal scheduling with a
+#: warning where not); the README compares this with the rclpy timer
+LOOP_SETTINGS = {"mode": "thread", "cpu": -1, "realtime_priority": 50}
+
+
+def loop_figures(duration_s: float, loop: dict[str, Any] | None = None) -> dict[str, Any]:
     """The controller node at 3 kHz beside the realtime sim bridge, estimator and recorder."""
+    settings = dict(loop or LOOP_SETTINGS)
+    if settings.get("cpu") == -1 and settings.get("mode") == "thread" and (os.cpu_count() or 1) > 1:
+        settings["cpu"] = (os.cpu_count() or 1) - 1
     with tempfile.TemporaryDirectory() as tmp:
-        result = _ros_system(duration_s, "realtime", Path(tmp))
+        result = _ros_system(duration_s, "realtime", Path(tmp), {"loop": settings})
     loop = _status_named(result["diagnostics"], "control loop")
     if not loop:
         raise RuntimeError("no diagnostics from the controller's control loop")
@@ -329,7 +338,18 @@ def main(argv: Sequence[str] | None = None) -> int:
     parser = argparse.ArgumentParser(prog="flexbase-bench", description=__doc__.split("\n\n")[0])
     parser.add_argument("--json", action="store_true", help="print the figures as JSON")
     parser.add_argument("--quick", action="store_true", help="shorter runs (loop 10 s)")
+    parser.add_argument("--compare-loops", action="store_true",
+                        help="only the loop figure, for each loop mode (thread with and without real-time "
+                             "priority, rclpy timer)")
     args = parser.parse_args(argv)
+    if args.compare_loops:
+        duration = 10.0 if args.quick else 30.0
+        variants = {"thread, SCHED_FIFO, pinned": LOOP_SETTINGS,
+                    "thread, normal priority": {"mode": "thread", "cpu": -1, "realtime_priority": 0},
+                    "rclpy timer": {"mode": "timer", "cpu": -1, "realtime_priority": 0}}
+        figures = {name: loop_figures(duration, settings) for name, settings in variants.items()}
+        print(json.dumps(figures, indent=2))
+        return 0
     signal.signal(signal.SIGTERM, signal.default_int_handler)
     figures = run(quick=args.quick)
     print(json.dumps(figures, indent=2) if args.json else render(figures))
