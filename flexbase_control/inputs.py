@@ -56,11 +56,12 @@ class JointStateReader:
         order = self._order if names == self._last_names else self._map(names)
         q = np.asarray(position, dtype=float)[order]
         dq = np.asarray(velocity, dtype=float)[order]
-        if not (np.all(np.isfinite(q)) and np.all(np.isfinite(dq))):
+        # the largest magnitudes answer both questions: NaN and Inf propagate through max
+        largest_q, largest_dq = float(np.abs(q).max()), float(np.abs(dq).max())
+        if not math.isfinite(largest_q + largest_dq):
             raise InputFault("non_finite", "NaN or Inf in position or velocity")
-        if np.abs(q).max() > HUGE_POSITION_RAD or np.abs(dq).max() > HUGE_VELOCITY_RAD_S:
-            raise InputFault("huge_values", f"|q| up to {np.abs(q).max():.3g} rad, |dq| up to "
-                             f"{np.abs(dq).max():.3g} rad/s")
+        if largest_q > HUGE_POSITION_RAD or largest_dq > HUGE_VELOCITY_RAD_S:
+            raise InputFault("huge_values", f"|q| up to {largest_q:.3g} rad, |dq| up to {largest_dq:.3g} rad/s")
         return q, dq
 
     def _map(self, names: list[str]) -> np.ndarray:
@@ -123,10 +124,12 @@ def check_frame(frame_id: str, expected: str) -> None:
 def check_vector(values: Sequence[float], limit: float, what: str) -> np.ndarray:
     """A finite vector no larger than ``limit`` in any component, as an array."""
     arr = np.asarray(values, dtype=float)
-    if not np.all(np.isfinite(arr)):
-        raise InputFault("non_finite", f"NaN or Inf in {what}")
-    if arr.size and np.abs(arr).max() > limit:
-        raise InputFault("huge_values", f"{what} up to {np.abs(arr).max():.3g}")
+    if arr.size:
+        largest = float(np.abs(arr).max())  # NaN and Inf propagate through max
+        if not math.isfinite(largest):
+            raise InputFault("non_finite", f"NaN or Inf in {what}")
+        if largest > limit:
+            raise InputFault("huge_values", f"{what} up to {largest:.3g}")
     return arr
 
 

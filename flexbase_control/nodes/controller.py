@@ -191,6 +191,7 @@ class ControllerNode(Node):
         self.base_frame_id = values["base_frame_id"]
         S = self.robot.base_axes
         self._S_T = S.T
+        self._along_base = self.core.coords.along_base  # S^T x, a row selection for world-aligned axes
         nb = self.robot.nb
         self.q_m = np.zeros(self.robot.n)
         self.dq_m = np.zeros(self.robot.n)
@@ -428,8 +429,8 @@ class ControllerNode(Node):
         except InputFault as fault:
             self.faults.report(TOPIC_BASE_STATE, fault.kind, fault.detail)
             return
-        self.base.b = self._S_T @ b
-        self.base.db = self._S_T @ db
+        self.base.b = self._along_base(b)
+        self.base.db = self._along_base(db)
         self.base.health = "lost" if msg.pose_covariance[0] < 0 else "ok"
         self.base_stamp_s = msg.stamp_s
 
@@ -449,8 +450,8 @@ class ControllerNode(Node):
         except InputFault as fault:
             self.faults.report(TOPIC_MOMENTUM, fault.kind, fault.detail)
             return
-        S_T = self._S_T
-        self.base.p, self.base.dp, self.base.ddp = S_T @ p, S_T @ dp, S_T @ ddp
+        along = self._along_base
+        self.base.p, self.base.dp, self.base.ddp = along(p), along(dp), along(ddp)
         self.momentum_stamp_s = msg.stamp_s
         self.have_base = True
 

@@ -79,14 +79,19 @@ class JointStateWire:
             buf = _check(raw)
             stamp, _, offset = _header(buf)
             start = _align(offset, 4)
-            (count,) = _U32.unpack_from(buf, start)
-            if count > 10_000:
-                raise WireError(f"{count} joint names")
-            offset = start + 4
-            for _ in range(count):
-                _, offset = _string(buf, offset)
-            names_bytes = bytes(buf[start:offset])
+            cached = self._names_bytes
+            if cached is not None and buf[start:start + len(cached)] == cached:
+                names_bytes, offset = cached, start + len(cached)  # the usual case: the same joints as before
+            else:
+                (count,) = _U32.unpack_from(buf, start)
+                if count > 10_000:
+                    raise WireError(f"{count} joint names")
+                offset = start + 4
+                for _ in range(count):
+                    _, offset = _string(buf, offset)
+                names_bytes = bytes(buf[start:offset])
             if names_bytes != self._names_bytes:
+                (count,) = _U32.unpack_from(buf, start)
                 names, pos = [], start + 4
                 for _ in range(count):
                     name, pos = _string(buf, pos)
