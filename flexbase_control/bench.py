@@ -129,16 +129,17 @@ def estimator_update_times(states: list[tuple], scenario_name: str, marker_origi
 
 
 def offline_rtf(duration_s: float) -> float:
-    """Simulated seconds per wall second of flexbase-experiment --transport offline (bags written), all laws."""
-    from flexbase_control.experiment import Scenario, run_offline
+    """Simulated seconds per wall second of flexbase-experiment --transport offline (bags written), all laws,
+    one worker process per core (``--jobs`` = the number of cores)."""
+    from flexbase_control.experiment import _offline_task
+    from flexbase_control.sweep import Workers
 
-    scenario = Scenario.load("release")
     with tempfile.TemporaryDirectory() as tmp:
         wall0 = time.perf_counter()
-        simulated = 0.0
-        for law in LAW_NAMES:
-            simulated += run_offline(scenario, law, Path(tmp), duration_s=duration_s).simulated_s
-        return simulated / (time.perf_counter() - wall0)
+        with Workers(os.cpu_count() or 1) as workers:
+            results = workers.map(_offline_task, [("release", (), law, Path(tmp), duration_s, "estimated")
+                                                  for law in LAW_NAMES])
+        return sum(r.simulated_s for r in results) / (time.perf_counter() - wall0)
 
 
 # ---------------------------------------------------------------------------------------------- over DDS

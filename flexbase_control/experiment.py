@@ -345,8 +345,24 @@ def build_parser() -> argparse.ArgumentParser:
     parser.add_argument("--pacing", choices=("lockstep", "realtime"), default="lockstep",
                         help="ros transport: the sim bridge waits for every answer (repeatable, default) or runs "
                              "against the wall clock like hardware")
+    parser.add_argument("--jobs", type=int, default=1, metavar="N",
+                        help="offline transport: run N laws at a time in worker processes (default 1)")
     parser.add_argument("--no-report", action="store_true", help="skip the figures in DIR/report")
     return parser
+
+
+def _offline_task(task: tuple) -> RunResult:
+    """One law of an offline experiment in a worker process (picklable arguments)."""
+    scenario_name, configs, law, out, duration, state = task
+    return run_offline(Scenario.load(scenario_name, configs), law, out, duration_s=duration, state_source=state)
+
+
+def _report_run(result: RunResult) -> None:
+    status = "DIVERGED" if result.diverged else "done"
+    print(f"[{result.law}] {status}: {result.simulated_s:.2f} s simulated in {result.wall_s:.1f} s "
+          f"(real-time factor {result.real_time_factor:.2f}) -> {result.bag}", flush=True)
+    for note in result.notes:
+        print(f"[{result.law}] {note}", flush=True)
 
 
 def main(argv: Sequence[str] | None = None) -> int:
@@ -364,26 +380,37 @@ def main(argv: Sequence[str] | None = None) -> int:
     except OSError as exc:
         parser.error(f"--out: cannot create {out}: {exc.strerror}")
     results: list[RunResult] = []
-    for law in args.laws:
-        print(f"[{law}] {args.scenario} scenario, {duration:.1f} s, {args.transport} transport, "
-              f"{args.state} state ...", flush=True)
-        try:
-            if args.transport == "offline":
-                result = run_offline(scenario, law, out, duration_s=duration, state_source=args.state)
-            else:
-                from flexbase_control.ros_experiment import run_ros
+    if args.jobs < 1:
+        parser.error(f"--jobs: expected a positive number of worker processes, got {args.jobs}")
+    if args.transport == "offline" and args.jobs > 1 and len(args.laws) > 1:
+        from flexbase_control.sweep import Workers
 
-                result = run_ros(scenario, law, out, duration_s=duration, state_source=args.state,
-                                 pacing=args.pacing)
+        print(f"{len(args.laws)} laws, {args.scenario} scenario, {duration:.1f} s each, offline transport, "
+              f"{args.state} state, {args.jobs} at a time ...", flush=True)
+        try:
+            with Workers(args.jobs) as workers:
+                tasks = [(args.scenario, tuple(args.config), law, out, duration, args.state) for law in args.laws]
+                results = workers.map(_offline_task, tasks, progress=_report_run)
         except ExperimentError as exc:
             print(f"flexbase-experiment: error: {exc}", file=sys.stderr)
             return 1
-        results.append(result)
-        status = "DIVERGED" if result.diverged else "done"
-        print(f"[{law}] {status}: {result.simulated_s:.2f} s simulated in {result.wall_s:.1f} s "
-              f"(real-time factor {result.real_time_factor:.2f}) -> {result.bag}", flush=True)
-        for note in result.notes:
-            print(f"[{law}] {note}", flush=True)
+    else:
+        for law in args.laws:
+            print(f"[{law}] {args.scenario} scenario, {duration:.1f} s, {args.transport} transport, "
+                  f"{args.state} state ...", flush=True)
+            try:
+                if args.transport == "offline":
+                    result = run_offline(scenario, law, out, duration_s=duration, state_source=args.state)
+                else:
+                    from flexbase_control.ros_experiment import run_ros
+
+                    result = run_ros(scenario, law, out, duration_s=duration, state_source=args.state,
+                                     pacing=args.pacing)
+            except ExperimentError as exc:
+                print(f"flexbase-experiment: error: {exc}", file=sys.stderr)
+                return 1
+            results.append(result)
+            _report_run(result)
     from flexbase_control.analysis import compute_metrics, write_metrics_json
 
     metrics = {result.law: compute_metrics(result.bag) for result in results}

@@ -77,3 +77,16 @@ def test_bad_arguments_are_refused(tmp_path, capsys):
         with pytest.raises(SystemExit) as exc:
             main(argv)
         assert exc.value.code == 2
+
+
+def test_laws_in_parallel_give_the_same_bags_as_one_after_the_other(tmp_path):
+    """--jobs runs laws in worker processes; the offline loop is deterministic, so nothing may change."""
+    runs = {}
+    for jobs in (1, 2):
+        out = tmp_path / f"jobs{jobs}"
+        assert main(["--scenario", "release", "--laws", "ci,pa", "--duration", "0.8", "--out", str(out),
+                     "--jobs", str(jobs), "--no-report"]) == 0
+        runs[jobs] = json.loads((out / "metrics.json").read_text())
+    for law in ("ci", "pa"):
+        for key in METRIC_KEYS:
+            assert runs[1][law][key] == runs[2][law][key], (law, key)
