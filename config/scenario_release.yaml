@@ -47,4 +47,4 @@ controller:
 experiment:                         # read by flexbase-experiment only (no node has this name)
   ros__parameters:
     gains: gains_table2.yaml
-    duration_s: 5.0
+    duration_s: 6.0
