@@ -729,17 +729,20 @@ def compute_metrics(bag_path: str | Path, overrides: Mapping[str, Any] | None = 
     return metrics_from_run(load_run(bag_path, overrides))
 
 
-def _jsonable(value: Any) -> Any:
+def jsonable(value: Any) -> Any:
+    """A JSON-ready copy: numpy scalars and arrays as Python numbers and lists, NaN and Inf as None, paths as text."""
     if isinstance(value, Mapping):
-        return {str(k): _jsonable(v) for k, v in value.items()}
+        return {str(k): jsonable(v) for k, v in value.items()}
     if isinstance(value, list | tuple | np.ndarray):
-        return [_jsonable(v) for v in value]
+        return [jsonable(v) for v in value]
     if isinstance(value, bool | np.bool_):
         return bool(value)
     if isinstance(value, int | np.integer):
         return int(value)
     if isinstance(value, float | np.floating):
         return float(value) if math.isfinite(value) else None
+    if isinstance(value, Path):
+        return str(value)
     return value
 
 
@@ -747,7 +750,7 @@ def write_metrics_json(metrics_by_law: Mapping[str, Mapping[str, Any]], path: st
     """Write {law: metrics} as JSON (NaN and infinities become null); returns the path."""
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
-    text = json.dumps(_jsonable(metrics_by_law), indent=2, allow_nan=False)
+    text = json.dumps(jsonable(metrics_by_law), indent=2, allow_nan=False)
     path.write_text(text + "\n", encoding="utf-8")
     return path
 

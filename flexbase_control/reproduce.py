@@ -34,7 +34,7 @@ from typing import Any
 import numpy as np
 import yaml
 
-from flexbase_control.analysis import SETTLING_BAND_1MM_M, SETTLING_FRACTION, RunData
+from flexbase_control.analysis import SETTLING_BAND_1MM_M, SETTLING_FRACTION, RunData, jsonable
 from flexbase_control.claims import (
     SETTLING_RESOLUTION_S,
     ClaimInputError,
@@ -898,25 +898,9 @@ def _render_sweeps(sweeps: Mapping[str, Any] | None) -> list[str]:
 # ---------------------------------------------------------------------------------------------
 # command line
 
-def _jsonable(value: Any) -> Any:
-    if isinstance(value, Mapping):
-        return {str(k): _jsonable(v) for k, v in value.items()}
-    if isinstance(value, list | tuple | np.ndarray):
-        return [_jsonable(v) for v in value]
-    if isinstance(value, bool | np.bool_):
-        return bool(value)
-    if isinstance(value, int | np.integer):
-        return int(value)
-    if isinstance(value, float | np.floating):
-        return float(value) if math.isfinite(value) else None
-    if isinstance(value, Path):
-        return str(value)
-    return value
-
-
 def _write_json(data: Any, path: Path) -> Path:
     path.parent.mkdir(parents=True, exist_ok=True)
-    path.write_text(json.dumps(_jsonable(data), indent=2, allow_nan=False) + "\n", encoding="utf-8")
+    path.write_text(json.dumps(jsonable(data), indent=2, allow_nan=False) + "\n", encoding="utf-8")
     return path
 
 

@@ -48,7 +48,7 @@ import pinocchio as pin
 from matplotlib.backends.backend_agg import FigureCanvasAgg
 from matplotlib.figure import Figure
 
-from flexbase_control.analysis import FACT_KEYS, RunData, ScenarioFacts, metrics_from_run, task_errors
+from flexbase_control.analysis import FACT_KEYS, RunData, ScenarioFacts, jsonable, metrics_from_run, task_errors
 from flexbase_control.bag import TOPIC_BASE_TRUTH, TOPIC_EFFORT_COMMANDS
 from flexbase_control.experiment import SCENARIOS, ExperimentError, OfflineLoop, Scenario
 from flexbase_control.laws import make_law
@@ -678,7 +678,7 @@ def main(argv: Sequence[str] | None = None) -> int:
                        progress=lambda line: print(line, flush=True))
     result["command"] = "flexbase-sweep " + " ".join(sys.argv[1:] if argv is None else argv)
     target = out / "sweep.json"
-    target.write_text(json.dumps(_jsonable(result), indent=2, allow_nan=False) + "\n", encoding="utf-8")
+    target.write_text(json.dumps(jsonable(result), indent=2, allow_nan=False) + "\n", encoding="utf-8")
     figure = out / "sweep.png"
     figure_sweep(result).savefig(figure, dpi=110)
     best = result["best"]
@@ -690,20 +690,6 @@ def main(argv: Sequence[str] | None = None) -> int:
     print(f"wrote {target} and {figure}")
     errors = [p for p in result["points"] if p.get("error")]
     return 1 if len(errors) == len(result["points"]) else 0
-
-
-def _jsonable(value: Any) -> Any:
-    if isinstance(value, Mapping):
-        return {str(k): _jsonable(v) for k, v in value.items()}
-    if isinstance(value, list | tuple | np.ndarray):
-        return [_jsonable(v) for v in value]
-    if isinstance(value, bool | np.bool_):
-        return bool(value)
-    if isinstance(value, int | np.integer):
-        return int(value)
-    if isinstance(value, float | np.floating):
-        return float(value) if math.isfinite(value) else None
-    return value
 
 
 if __name__ == "__main__":
