@@ -25,8 +25,10 @@ PINOCCHIO_CALLS = {"ci": 4, "ivd": 4, "lvd": 6, "pa": 6}
 #: peak memory allocated during one cycle above what was live before it, bytes (measured: CI 1.1 kB,
 #: IVD 1.6 kB, LVD and PA 4.7 kB on numpy 2.4 -- a few dozen 10x10 temporaries at most at a time)
 PEAK_TRANSIENT_BYTES = {"ci": 2_000, "ivd": 2_500, "lvd": 6_000, "pa": 6_000}
-#: memory still held after 1,000 more cycles: nothing accumulates from cycle to cycle
-RETAINED_BYTES_PER_1000_CYCLES = 2_000
+#: memory still held after 2,000 more cycles (after 1,000 of warm-up under tracing): nothing accumulates from
+#: cycle to cycle -- one leaked 10x10 array per cycle would be 1.6 MB; Python's own caches settle within the
+#: warm-up (measured: 0 to 800 bytes afterwards)
+RETAINED_BYTES_PER_2000_CYCLES = 4_000
 
 Q = np.array([0.0, 0.6, 0.0, 1.6, 0.0, 0.9, 0.0]) + 0.01
 
@@ -75,10 +77,12 @@ def test_memory_per_cycle(guide, law):
         core.step(*inputs)
         _, peak = tracemalloc.get_traced_memory()
         assert peak - before <= PEAK_TRANSIENT_BYTES[law], peak - before
-        start, _ = tracemalloc.get_traced_memory()
         for _ in range(1000):
             core.step(*inputs)
+        start, _ = tracemalloc.get_traced_memory()
+        for _ in range(2000):
+            core.step(*inputs)
         end, _ = tracemalloc.get_traced_memory()
-        assert end - start <= RETAINED_BYTES_PER_1000_CYCLES, end - start
+        assert end - start <= RETAINED_BYTES_PER_2000_CYCLES, end - start
     finally:
         tracemalloc.stop()
