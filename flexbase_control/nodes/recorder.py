@@ -37,10 +37,9 @@ How much a stop can lose:
   0.17 s at 3 kHz) loses the overflow. DDS reports such losses; they appear per topic in
   /diagnostics (``<topic> lost``) and in ``recorder.dds_lost``. A recorder that falls behind by more
   than ``queue_depth`` messages of a topic loses the oldest ones unreported (the publication
-  sequence numbers that would count them cannot be had: rclpy's EventsExecutor fails on callbacks
-  that take the message info).
+  sequence numbers the take returns could count them; not done yet).
 - SIGINT / SIGTERM: nothing that reached the process before the signal. The signal only sets a flag;
-  the executor goes on taking the messages queued in the readers (up to ``stop_drain_s``), then the
+  the loop goes on taking the messages queued in the readers (up to ``stop_drain_s``), then the
   bag is finished (summary, metadata.yaml) and the node exits with code 0.
 - SIGKILL: the MCAP file has no summary, which :func:`recover_bag` rebuilds (``recover_main`` is its
   command line). What survives is every complete chunk. A chunk is completed every
@@ -50,13 +49,11 @@ How much a stop can lose:
   1 + 1 kHz, about 10,000 messages/s) that is at most about 0.5 s, 5,000 messages. The kernel keeps
   what was handed to it, so this holds for a killed process, not for a power cut (no fsync).
 
-Cost (2 shared cores, Fast DDS, JointState of 7 joints, publisher in another process): the
-callback (clock read and rosbags ``Writer.write``) takes about 13 us; with the rclpy EventsExecutor
-the whole process spends about 30 us of CPU per message at 10,000 messages/s (a third of a core)
-and about 85 us at 3,000/s (fixed costs spread over fewer messages). Up to 20,000 messages/s were
-recorded without a loss; at 30,000/s the two cores are saturated and a third is lost. The
-SingleThreadedExecutor needs about 105 us per message at 10,000/s and loses some, hence the
-EventsExecutor.
+Cost: the subscriptions are not run by an executor; the recording loop takes every waiting
+message itself (``take_message``, raw) every millisecond and writes the batch with one clock reading,
+and serves its executor (timers, lost-message events, parameter services) every 5 ms. Beside the
+running system at the contract rates (about 10,000 messages/s) the recorder uses about a quarter of a
+core on this 2-core machine (flexbase-bench); with an executor callback per message it used 42 %.
 """
 
 from __future__ import annotations
@@ -1048,7 +1045,7 @@ class Recorder(Node):
 
 
 def spin_recorder(node: Recorder) -> None:
-    """Spin with the EventsExecutor until SIGINT/SIGTERM or a storage failure, then drain the readers.
+    """Record until SIGINT/SIGTERM or a storage failure, then drain the readers.
 
     The signals only set a flag (the rclpy handlers, which would shut the context down at once, are
     replaced), so messages queued before the signal are still written; a second signal ends the drain.
