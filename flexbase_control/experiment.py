@@ -317,7 +317,8 @@ def parse_laws(text: str) -> list[str]:
     return laws
 
 
-def _positive_float(text: str) -> float:
+def positive_float(text: str) -> float:
+    """argparse type: a finite number > 0."""
     try:
         value = float(text)
     except ValueError:
@@ -335,7 +336,7 @@ def build_parser() -> argparse.ArgumentParser:
     parser.add_argument("--scenario", choices=SCENARIOS, required=True)
     parser.add_argument("--laws", type=parse_laws, default=list(LAW_NAMES), help="comma-separated, e.g. pa,lvd,ivd,ci")
     parser.add_argument("--transport", choices=("offline", "ros"), default="offline")
-    parser.add_argument("--duration", type=_positive_float, default=None, metavar="S",
+    parser.add_argument("--duration", type=positive_float, default=None, metavar="S",
                         help="simulated seconds (default: the scenario preset's)")
     parser.add_argument("--out", type=Path, required=True, metavar="DIR")
     parser.add_argument("--config", action="append", default=[], metavar="YAML",

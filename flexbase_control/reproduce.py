@@ -44,7 +44,7 @@ from flexbase_control.claims import (
     claim_d_release_order,
     claim_e_ivd_tuning,
 )
-from flexbase_control.experiment import ExperimentError, OfflineLoop, Scenario
+from flexbase_control.experiment import ExperimentError, OfflineLoop, Scenario, positive_float
 from flexbase_control.laws.params import GAIN_SPECS, LAW_NAMES
 from flexbase_control.paths import resolve_config
 from flexbase_control.sweep import Workers, best_point, check_jobs, linearize, simulate, summary
@@ -910,16 +910,6 @@ def _parse_laws(text: str) -> list[str]:
     return parse_laws(text)
 
 
-def _positive(text: str) -> float:
-    try:
-        value = float(text)
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"not a number: {text!r}") from None
-    if not (math.isfinite(value) and value > 0):
-        raise argparse.ArgumentTypeError(f"must be a positive number, got {text}")
-    return value
-
-
 def _non_negative_list(text: str) -> list[float]:
     values = []
     for part in text.split(","):
@@ -955,8 +945,8 @@ def build_parser() -> argparse.ArgumentParser:
     run.add_argument("--results", type=Path, default=None, metavar="PATH",
                      help="the Markdown to write (default: docs/results.md; DIR/results.md with --quick)")
     run.add_argument("--laws", type=_parse_laws, default=list(LAW_NAMES), help="comma-separated (default: all four)")
-    run.add_argument("--release-duration", type=_positive, default=None, metavar="S")
-    run.add_argument("--disturbance-duration", type=_positive, default=None, metavar="S")
+    run.add_argument("--release-duration", type=positive_float, default=None, metavar="S")
+    run.add_argument("--disturbance-duration", type=positive_float, default=None, metavar="S")
     run.add_argument("--no-sweeps", action="store_true")
     run.add_argument("--jobs", type=int, default=os.cpu_count() or 1, metavar="N")
     run.add_argument("--config", action="append", default=[], metavar="YAML",
@@ -973,10 +963,10 @@ def build_parser() -> argparse.ArgumentParser:
     ident.add_argument("--alternatives", type=_non_negative_list, default=[], metavar="N1,N2",
                        help="other stictions to identify the viscous friction for (identifiability study)")
     ident.add_argument("--viscous-range", type=_range, default=FRICTION_VISCOUS_RANGE, metavar="LOW,HIGH")
-    ident.add_argument("--target", type=_positive, default=FRICTION_TARGET_S, metavar="S")
+    ident.add_argument("--target", type=positive_float, default=FRICTION_TARGET_S, metavar="S")
     ident.add_argument("--grid-points", type=int, default=FRICTION_GRID_POINTS)
-    ident.add_argument("--tolerance", type=_positive, default=FRICTION_TOLERANCE_NS_PER_M, metavar="NS_PER_M")
-    ident.add_argument("--duration", type=_positive, default=FRICTION_DURATION_S, metavar="S")
+    ident.add_argument("--tolerance", type=positive_float, default=FRICTION_TOLERANCE_NS_PER_M, metavar="NS_PER_M")
+    ident.add_argument("--duration", type=positive_float, default=FRICTION_DURATION_S, metavar="S")
     ident.add_argument("--no-predict", action="store_true", help="skip the other laws' settling times")
     ident.add_argument("--no-sensitivity", action="store_true")
     ident.add_argument("--jobs", type=int, default=os.cpu_count() or 1, metavar="N")
