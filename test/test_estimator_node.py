@@ -38,6 +38,7 @@ from sensor_msgs.msg import JointState
 from flexbase_control.bag import TOPIC_BASE_STATE, TOPIC_JOINT_STATES, TOPIC_MARKER_POSE, TOPIC_MOMENTUM
 from flexbase_control.estimation import MEASUREMENT_OUTCOMES, EstimatorConfig
 from flexbase_control.model import RobotModel
+from flexbase_control.nodes import estimator as estimator_node
 from flexbase_control.nodes.common import QOS_HIGH_RATE, QOS_RELIABLE, TOPIC_CLOCK, TOPIC_DIAGNOSTICS, s_to_stamp
 from flexbase_control.nodes.estimator import (
     PARAMETERS,
@@ -337,6 +338,41 @@ def test_marker_origin_parameter_replaces_the_models():
             finally:
                 node.close()
                 node.destroy_node()
+
+
+def test_an_idle_wake_up_under_sim_time_keeps_the_joint_state_for_the_next_marker():
+    """Lockstep: an idle wake-up before the first marker publishes nothing, yet uses the joint state it took.
+
+    (Dropping it made the first marker's fate depend on whether a wake-up fell between the joint state
+    and the marker: two lockstep runs of the same seed recorded different base states.)
+    """
+    robot = RobotModel("miro_linear_guide.xml")
+    with ros_context(fresh_domain_id()) as context:
+        node = EstimatorNode(context=context, parameter_overrides=[
+            rclpy.parameter.Parameter("use_sim_time", value=True),
+            rclpy.parameter.Parameter("model_file", value="miro_linear_guide.xml")])
+        harness = Harness(context, robot, mujoco_marker_origin("miro_linear_guide.xml"), sim_time_s=0.0)
+        try:
+            node._stop.set()  # this test drives the wake-ups itself
+            node._thread.join(5.0)
+            assert not node._thread.is_alive()
+            deadline = time.monotonic() + 10.0
+            while (harness.pub_joints.get_subscription_count() < 1 or harness.pub_clock.get_subscription_count() < 1
+                   or node.sub_joints.get_publisher_count() < 1) and time.monotonic() < deadline:
+                time.sleep(0.01)
+            time.sleep(0.2)  # both sides of the match settle
+            harness.pub_clock.publish(Clock(clock=s_to_stamp(0.0)))
+            harness.pub_joints.publish(harness.joint_state(0.0))
+            time.sleep(0.2)
+            with node._lock:
+                assert node._cycle([], idle=True) is None  # nothing to predict before the first marker
+                assert node.joint_states_used == 1 and node.published == 0
+                assert node._cycle([harness.marker(0.0)], idle=False) == estimator_node._PUBLISHED_MARKERS
+            assert node.published == 1
+        finally:
+            harness.node.destroy_node()
+            node.close()
+            node.destroy_node()
 
 
 # ---------------------------------------------------------------------------- start-up refusal

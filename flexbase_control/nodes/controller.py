@@ -415,44 +415,51 @@ class ControllerNode(Node):
         self.q_m, self.dq_m = q, dq
         self.joint_stamp_s = stamp
 
-    def _read_base_state(self, raw: bytes, now: float) -> None:
+    def _checked_odometry(self, raw: bytes, topic: str, guard: StampGuard, now: float,
+                          fields: tuple[tuple[str, float, str], ...]) -> tuple[float, list[np.ndarray], float] | None:
+        """(stamp, the named vectors, pose covariance[0]) of an estimate on ``topic``, or None (the fault counted).
+
+        ``fields`` names each vector (an OdometryFields attribute), its largest allowed magnitude and what it
+        is; the frame is checked, then the vectors, then the stamp (last: the guard remembers what it accepts).
+        """
         try:
             msg = read_odometry(raw)
             if self.base_frame_id and msg.frame_id != self.base_frame_id:
                 raise InputFault("wrong_frame", f"frame_id {msg.frame_id!r}, expected {self.base_frame_id!r}")
-            b = check_vector(msg.position, HUGE_DISTANCE_M, "the base position")
-            db = check_vector(msg.linear, HUGE_DISTANCE_M, "the base velocity")
-            self.base_stamps.check(msg.stamp_s, now)
+            vectors = [check_vector(getattr(msg, name), limit, what) for name, limit, what in fields]
+            guard.check(msg.stamp_s, now)
         except WireError as exc:
-            self.faults.report(TOPIC_BASE_STATE, "malformed", str(exc))
-            return
+            self.faults.report(topic, "malformed", str(exc))
+            return None
         except InputFault as fault:
-            self.faults.report(TOPIC_BASE_STATE, fault.kind, fault.detail)
+            self.faults.report(topic, fault.kind, fault.detail)
+            return None
+        return msg.stamp_s, vectors, float(msg.pose_covariance[0])
+
+    _BASE_FIELDS = (("position", HUGE_DISTANCE_M, "the base position"),
+                    ("linear", HUGE_DISTANCE_M, "the base velocity"))
+    _MOMENTUM_FIELDS = (("position", 1e7, "the momentum"), ("linear", 1e7, "the momentum rate"),
+                        ("angular", 1e9, "the momentum acceleration"))
+
+    def _read_base_state(self, raw: bytes, now: float) -> None:
+        checked = self._checked_odometry(raw, TOPIC_BASE_STATE, self.base_stamps, now, self._BASE_FIELDS)
+        if checked is None:
             return
+        stamp, (b, db), covariance = checked
         self.base.b = self._along_base(b)
         self.base.db = self._along_base(db)
-        self.base.health = "lost" if msg.pose_covariance[0] < 0 else "ok"
-        self.base_stamp_s = msg.stamp_s
+        self.base.health = "lost" if covariance < 0 else "ok"
+        self.base_stamp_s = stamp
 
     def _read_momentum(self, raw: bytes, now: float) -> None:
-        try:
-            msg = read_odometry(raw)
-            if self.base_frame_id and msg.frame_id != self.base_frame_id:
-                raise InputFault("wrong_frame", f"frame_id {msg.frame_id!r}, expected {self.base_frame_id!r}")
-            p = check_vector(msg.position, 1e7, "the momentum")
-            dp = check_vector(msg.linear, 1e7, "the momentum rate")
-            ddp = check_vector(msg.angular, 1e9, "the momentum acceleration")
-            # last: it remembers the stamp it accepts; a repeated or backwards momentum was used (and not counted)
-            self.momentum_stamps.check(msg.stamp_s, now)
-        except WireError as exc:
-            self.faults.report(TOPIC_MOMENTUM, "malformed", str(exc))
+        # its own stamp guard: a repeated or backwards momentum must be refused (and counted) too
+        checked = self._checked_odometry(raw, TOPIC_MOMENTUM, self.momentum_stamps, now, self._MOMENTUM_FIELDS)
+        if checked is None:
             return
-        except InputFault as fault:
-            self.faults.report(TOPIC_MOMENTUM, fault.kind, fault.detail)
-            return
+        stamp, (p, dp, ddp), _ = checked
         along = self._along_base
         self.base.p, self.base.dp, self.base.ddp = along(p), along(dp), along(ddp)
-        self.momentum_stamp_s = msg.stamp_s
+        self.momentum_stamp_s = stamp
         self.have_base = True
 
     def _internal_error(self, exc: Exception) -> None:

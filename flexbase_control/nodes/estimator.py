@@ -502,17 +502,20 @@ class EstimatorNode(Node):
         # the clock is read after the inputs are taken: none of them can be newer than "now"
         joint_msg = take_latest(self.sub_joints, JointState)
         now = self._now_s()
-        if idle and not markers and now is not None and self.use_sim_time \
-                and now - self._last_published_stamp < self.idle_period_s:
-            # under simulation time "no marker for a while" is simulated time: a lockstep bridge runs slower
-            # than the wall clock, and a prediction between its markers would answer a marker not yet filtered
-            return None
         if now is None:
             for _ in markers:
                 self.faults.report(TOPIC_MARKER_POSE, "no_clock", "no /clock received yet under use_sim_time")
             return None
         if joint_msg is not None:
+            # before the gate below: a joint state taken is used, or the next marker would lack its arm CoM
             self._use_joint_state(joint_msg, now)
+        if idle and not markers and self.use_sim_time and (
+                self._last_marker_stamp == -math.inf or now - self._last_published_stamp < self.idle_period_s):
+            # under simulation time "no marker for a while" is simulated time (a lockstep bridge runs slower than
+            # the wall clock, and a prediction between its markers would answer a marker not yet filtered), and
+            # before the first marker there is nothing to predict: when the first wake-up comes in simulated
+            # time would otherwise decide what a lockstep run records
+            return None
         t0 = time.perf_counter()
         used = 0
         newest_stamp = -math.inf
