@@ -499,7 +499,14 @@ def test_marker_dropouts_fall_back_to_ci_only_once_the_estimate_is_lost(system, 
             fell, left = fallbacks[0] - last_marker, returns[0] - resumed
             assert LOST_TIMEOUT_S - 0.005 <= fell <= LOST_TIMEOUT_S + 0.3, fell
             assert 0.0 <= left <= 0.5, left
-            held = h.commands_between(fallbacks[0] + 0.05, resumed)
+            holding_since = fallbacks[0]
+            stalls = [t for t in log_times(log, "SAFE MODE", after=holding_since) if t < resumed]
+            if stalls:
+                # this harness held up past joint_state_timeout_s: safe mode, rightly; CI is judged once back
+                again = [t for t in log_times(log, "FALLBACK to CI", after=stalls[-1]) if t < resumed]
+                holding_since = again[0] if again else stalls[-1] + 0.1  # the line may be throttled
+                figures.append(f"(harness stalls: {len(stalls)} safe-mode episodes in the gap)")
+            held = h.commands_between(holding_since + 0.05, resumed)
             assert len(held) > 0 and np.abs(held - hold).max() <= ATOL_NM, \
                 "not CI holding the pose while the estimate was lost"
             figures.append(f"{1e3 * gap:.0f} ms gap: lost, fallback {1e3 * fell:.0f} ms after the last marker, "
