@@ -13,7 +13,8 @@ Figures (all from this run, on this machine; the JSON has exactly these keys):
 - ``loop``: the controller node at 3 kHz for 30 s (10 s with --quick) beside the sim bridge
   (realtime pacing), the estimator and the recorder, all on this machine: achieved rate,
   p99 of |period - 333.3 us|, fraction of missed deadlines, CPU use of each process;
-- ``lockstep_rtf``: real-time factor of the whole loop over DDS with lockstep pacing;
+- ``lockstep_rtf``: real-time factor of the whole loop over DDS with lockstep pacing while it steps
+  (the sim bridge's step rate over 3 kHz; the processes' start-up left out);
 - ``offline_rtf``: real-time factor of the offline experiment, bags written.
 
 Shared machines are noisy: compare ratios and percentiles from one run, not absolute
@@ -41,6 +42,8 @@ import pinocchio as pin
 from flexbase_control.laws.params import LAW_NAMES
 
 _LOCAL = pin.ReferenceFrame.LOCAL
+#: the rate of the control loop and of a lockstep bridge's steps in the scenarios
+CONTROL_RATE_HZ = 3000.0
 
 
 def kernel_floor_us(model_file: str = "miro_linear_guide.xml", repeats: int = 20000) -> float:
@@ -276,10 +279,17 @@ def loop_figures(duration_s: float, loop: dict[str, Any] | None = None) -> dict[
 
 
 def lockstep_rtf(duration_s: float) -> float:
-    """Simulated seconds per wall second of the closed loop over DDS with lockstep pacing."""
+    """Simulated seconds per wall second of the closed loop over DDS with lockstep pacing, while it steps.
+
+    The sim bridge's whole-run step rate over the control rate: the start-up of the four
+    processes (imports, discovery, several seconds) is not part of the loop and is left out.
+    """
     with tempfile.TemporaryDirectory() as tmp:
         result = _ros_system(duration_s, "lockstep", Path(tmp))
-    return duration_s / result["wall_s"]
+    bridge = _status_named(result["diagnostics"], "sim_bridge")
+    if "rate_hz_run" not in bridge:
+        raise RuntimeError("no whole-run step rate in the sim bridge's diagnostics")
+    return float(bridge["rate_hz_run"]) / CONTROL_RATE_HZ
 
 
 def run(quick: bool = False) -> dict[str, Any]:

@@ -28,7 +28,7 @@ from flexbase_control.coordinates import Coordinates
 from flexbase_control.laws import LAW_NAMES, ControlState, Law, Task, make_law
 from flexbase_control.laws.params import LawParameterError, check_law_name, flatten, gains_from
 from flexbase_control.model import RobotModel
-from flexbase_control.safety import SafetyConfig, SafetyConfigError, TorqueGuard
+from flexbase_control.safety import SafetyConfig, SafetyConfigError, TorqueGuard, all_finite
 from flexbase_control.stiffness import Stiffness
 
 MODE_SAFE, MODE_HOLD, MODE_FALLBACK, MODE_RUN = "safe", "hold", "fallback", "run"
@@ -212,7 +212,7 @@ class ControllerCore:
                 self.law_failures += 1
                 self.last_failure = f"{type(exc).__name__}: {exc}"
                 raw = None
-            if raw is not None and not np.all(np.isfinite(raw)):
+            if raw is not None and not all_finite(raw):
                 self.law_failures += 1
                 self.last_failure = "non-finite torque"
                 raw = None

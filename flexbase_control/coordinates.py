@@ -60,6 +60,8 @@ class Coordinates:
         # the base axes are, in practice, world axes: S^T x is then a row selection, not a product
         rows = np.argmax(np.abs(self.S), axis=0)
         self._axis_rows = rows if np.array_equal(self.S, np.eye(3)[:, rows]) else None
+        if self._axis_rows is not None and np.array_equal(rows, np.arange(rows[0], rows[0] + nb)):
+            self._axis_rows = slice(int(rows[0]), int(rows[0]) + nb)  # a view, not a fancy-index copy
         self._base_joints = [j for j in range(1, self.model.njoints)
                              if self.model.idx_vs[j] < nb and self.model.inertias[j].mass > 0]
         self.Z: np.ndarray | None = None  # (k, n)
@@ -68,7 +70,7 @@ class Coordinates:
         self.T = np.zeros((nv, nv))
         self.dT = np.zeros((nv, nv))
         self._eye = np.eye(nv)
-        self._eye_k = np.eye(self.k)
+        self._eye_k_3_2 = 1.5 * np.eye(self.k)
         self._minus_weight = -robot.m * robot.gravity
         self._inputs = np.zeros(nv)
         self._inv_m = 1.0 / robot.m
@@ -80,6 +82,19 @@ class Coordinates:
         offset = sum(self.model.inertias[j].mass * data.oMi[j].act(self.model.inertias[j].lever)
                      for j in self._base_joints) / robot.m_b - data.oMf[robot.base_frame_id].translation
         self.base_com_term = (robot.m_b / robot.m_r) * offset
+        self._r_offset = self.along_base(self.base_com_term)
+        self._com_ratio = robot.m / robot.m_r
+        self._weight_on_base = robot.weight_on_base()
+        # pinocchio's results live in ``data`` and its accessors return views of them: taken once here (each
+        # access costs about a microsecond), they show every later update
+        ee, base_frame = data.oMf[robot.ee_frame_id], data.oMf[robot.base_frame_id]
+        self._views = (data.M, data.Jcom, ee.translation, ee.rotation, base_frame.translation, base_frame.rotation)
+        self._C = data.C
+        self._Ag_base = self.along_base(data.Ag[:3]) if isinstance(self._axis_rows, slice) else None
+        self._dAg_base = self.along_base(data.dAg[:3]) if isinstance(self._axis_rows, slice) else None
+        self._com_base = self.along_base(data.com[0]) if isinstance(self._axis_rows, slice) else None
+        self._base_origin_base = self.along_base(base_frame.translation) if isinstance(self._axis_rows, slice) else None
+        self.M, self.Jc, self.ee_position, self.ee_rotation, self.base_position, self.base_rotation = self._views
         self.transform_valid = False
 
     def along_base(self, x: np.ndarray) -> np.ndarray:
@@ -95,35 +110,34 @@ class Coordinates:
         self.q, self.dq = q, dq
         pin.computeAllTerms(model, data, q, dq)
         pin.updateFramePlacements(model, data)
-        self.M = data.M
-        self.Jc = data.Jcom
         # g(q) = -(m J_c)^T g_vec for any tree: the gradient of the potential energy -m g^T c.
         self.g = self._minus_weight @ self.Jc
-        ee = data.oMf[robot.ee_frame_id]
-        base = data.oMf[robot.base_frame_id]
-        self.ee_position = ee.translation
-        self.ee_rotation = ee.rotation
-        self.base_position = base.translation
-        self.base_rotation = base.rotation
         self.J_ee_local = pin.getFrameJacobian(model, data, robot.ee_frame_id, _LOCAL)
         self.transform_valid = False
         self._lambda = None
         if not with_transform:
             return
 
-        C = self.C = pin.computeCoriolisMatrix(model, data, self.q, self.dq)
-        dAg = pin.computeCentroidalMapTimeVariation(model, data, self.q, self.dq)
+        pin.computeCoriolisMatrix(model, data, q, dq)
+        pin.computeCentroidalMapTimeVariation(model, data, q, dq)
+        C = self.C = self._C
         T, dT = self.T, self.dT
         # J_p = m S^T J_c: the linear rows of the centroidal map Ag are m J_c (and of dAg, m J_c_dot)
-        T[:nb] = self.along_base(data.Ag[:3])
-        dT[:nb] = self.along_base(dAg[:3])
+        if self._Ag_base is not None:
+            T[:nb] = self._Ag_base
+            dT[:nb] = self._dAg_base
+            com, origin = self._com_base, self._base_origin_base
+        else:
+            T[:nb] = self.along_base(data.Ag[:3])
+            dT[:nb] = self.along_base(data.dAg[:3])
+            com, origin = self.along_base(data.com[0]), self.along_base(self.base_position)
         # J_r = S^T (m J_c - m [S, 0]) / m_r: no base block, and its arm block is J_p,m / m_r
         inv_m_r = 1.0 / robot.m_r
         self.J_rm = T[nb:2 * nb, nb:] = T[:nb, nb:] * inv_m_r
         self.dJ_rm = dT[nb:2 * nb, nb:] = dT[:nb, nb:] * inv_m_r
         self.J_p = T[:nb]
         # arm CoM relative to the base origin: c_arm = (m c - m_b c_b) / m_r, c_b a fixed offset from it
-        self.r = self.along_base((robot.m * inv_m_r) * (data.com[0] - self.base_position) - self.base_com_term)
+        self.r = self._com_ratio * (com - origin) - self._r_offset
         self._update_null_space()
 
         # N_r,m = (Z M_m Z^T)^-1 Z M_m (27).  M_m (the arm block with the base replaced by the CoM) is
@@ -141,7 +155,7 @@ class Coordinates:
         self.N_rm = T[2 * nb:, nb:] = _solve(A, ZM)
         self.dN_rm = dT[2 * nb:, nb:] = _solve(A, dZM - dA @ self.N_rm)
         T_inv = self.T_inv = _solve(T, self._eye)
-        self.xi = T @ self.dq
+        self.xi = T @ dq
         self.Gamma = T_inv.T @ (C - self.M @ (T_inv @ dT)) @ T_inv
         self.Gamma_r = self.Gamma[nb:2 * nb]
         self.Gamma_v = self.Gamma[2 * nb:]
@@ -171,15 +185,16 @@ class Coordinates:
     def _update_null_space(self) -> None:
         """Carry Z (k x n, orthonormal rows, J_r,m Z^T = 0) to this cycle, and its rate Z_dot."""
         J = self.J_rm
-        J_pinv_T = _solve(J @ J.T, J)  # (J^T (J J^T)^-1)^T
+        # minus the transpose of the pseudo-inverse, -(J^T (J J^T)^-1)^T (one division on a 1-DoF base)
+        minus_pinv_T = J * (-1.0 / (J[0] @ J[0])) if self.nb == 1 else -_solve(J @ J.T, J)
         Z = self.Z
         if Z is not None:
-            Z = Z - (Z @ J.T) @ J_pinv_T  # project the previous basis onto the new null space
+            Z = Z + (Z @ J.T) @ minus_pinv_T  # project the previous basis onto the new null space
             gram = Z @ Z.T
-            # one Newton-Schulz step towards the polar factor: orthonormal again to O(drift^2); the drift
-            # of one 3 kHz step is tiny, a large one means the configuration jumped (re-seed instead)
+            # one Newton-Schulz step towards the polar factor, (3/2 I - 1/2 Z Z^T) Z: orthonormal again to
+            # O(drift^2); the drift of one 3 kHz step is tiny, a large one means the configuration jumped
             if abs(gram.trace() - self.k) < self._RESEED_DRIFT:
-                Z = 1.5 * Z - 0.5 * gram @ Z
+                Z = (self._eye_k_3_2 - 0.5 * gram) @ Z
             else:
                 Z = None
         if Z is None:
@@ -187,7 +202,7 @@ class Coordinates:
         self.Z = Z
         # The rate of the carried basis: no rotation within the null space, only what keeps
         # J Z^T = 0 (d/dt: dJ Z^T + J dZ^T = 0, dZ^T in the row space of J).
-        self.dZ = -(Z @ self.dJ_rm.T) @ J_pinv_T
+        self.dZ = (Z @ self.dJ_rm.T) @ minus_pinv_T
 
     def reset_null_space(self) -> None:
         """Forget the carried basis (after a jump in q); the next update seeds a new one."""
@@ -196,7 +211,7 @@ class Coordinates:
     # ------------------------------------------------------------------ quantities
     def force(self, b: np.ndarray, stiffness) -> np.ndarray:
         """F(b) = S^T m g - grad psi(b) (8c): the sum of external forces on the system along the base axes."""
-        return self.robot.weight_on_base() - stiffness.gradient(b)
+        return self._weight_on_base - stiffness.gradient(b)
 
     def torque(self, F: np.ndarray, f: np.ndarray, u: np.ndarray) -> np.ndarray:
         """Joint torques from the new-coordinate inputs, (17)/(29) with B_m = I.
@@ -228,7 +243,12 @@ class ArmCom:
         self._ratio = robot.m / robot.m_r
         reference = Coordinates(robot)
         reference.update(self._q, self._v, with_transform=False)
-        self._offset = self._ratio * reference.base_position + reference.base_com_term
+        self._along_base = reference.along_base
+        self._offset = reference.along_base(self._ratio * reference.base_position + reference.base_com_term)
+        # views of pinocchio's results along the base axes (see Coordinates), or None for general axes
+        rows = reference._axis_rows
+        self._com_view = self.data.com[0][rows] if isinstance(rows, slice) else None
+        self._vcom_view = self.data.vcom[0][rows] if isinstance(rows, slice) else None
 
     def __call__(self, q_m: np.ndarray, dq_m: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """(r, r_dot) for the arm at q_m moving with dq_m."""
@@ -236,5 +256,8 @@ class ArmCom:
         self._q[nb:] = q_m
         self._v[nb:] = dq_m
         pin.centerOfMass(self.model, self.data, self._q, self._v)
-        S = self.robot.base_axes
-        return S.T @ (self._ratio * self.data.com[0] - self._offset), S.T @ (self._ratio * self.data.vcom[0])
+        if self._com_view is not None:
+            com, vcom = self._com_view, self._vcom_view
+        else:
+            com, vcom = self._along_base(self.data.com[0]), self._along_base(self.data.vcom[0])
+        return self._ratio * com - self._offset, self._ratio * vcom

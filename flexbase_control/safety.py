@@ -51,6 +51,11 @@ class SafetyConfig:
                 raise SafetyConfigError(f"{name}: must be <= {high}, got {value}")
 
 
+def all_finite(x: np.ndarray) -> bool:
+    """Whether every entry of x is finite (the sum first: one cheap reduction on the usual, finite, path)."""
+    return math.isfinite(x.sum()) or bool(np.isfinite(x).all())
+
+
 class TorqueGuard:
     """Makes a torque command safe: finite, within +-limits, and within the rate limit of the last one.
 
@@ -79,20 +84,22 @@ class TorqueGuard:
 
     def apply(self, tau: np.ndarray) -> np.ndarray:
         """The safe torque for this cycle (a new array); the guard remembers it as the previous one."""
-        out, previous = self._out, self.previous
+        out, previous, limits = self._out, self.previous, self.limits
         # the sum is finite exactly when every entry is (or the entries are huge: then check one by one)
-        if tau.shape != previous.shape or not (math.isfinite(tau.sum()) or np.isfinite(tau).all()):
+        if tau.shape != previous.shape or not all_finite(tau):
             self.rejected += 1
             out[:] = previous
         else:
-            np.clip(tau, self._lower, self.limits, out=out)
+            # minimum/maximum with out=: what np.clip does, at half its call overhead on small arrays
+            np.minimum(np.maximum(tau, self._lower, out=out), limits, out=out)
             if not (out == tau).all():
                 self.clamped += 1
-        step = self._step
+        step, max_step = self._step, self.max_step
         np.subtract(out, previous, out=step)
-        if step.max() > self.max_step or step.min() < -self.max_step:
+        if np.abs(step, out=step).max() > max_step:
             self.rate_limited += 1
-            np.clip(step, -self.max_step, self.max_step, out=step)
+            np.subtract(out, previous, out=step)
+            np.minimum(np.maximum(step, -max_step, out=step), max_step, out=step)
             np.add(previous, step, out=out)
         previous[:] = out
         return out.copy()

@@ -114,6 +114,7 @@ from flexbase_control.nodes.common import (
     WARN,
     FaultLog,
     LoopOwnedGroup,
+    MessageWaiter,
     NodeStartError,
     ParamSpec,
     RateStats,
@@ -131,6 +132,8 @@ PACING_MODES = ("realtime", "lockstep")
 MAX_CATCH_UP_S = 0.01
 #: lockstep start-up: time for discovery to finish on both sides once the partners are seen
 STARTUP_SETTLE_S = 0.2
+#: longest single wait for an answer before the loop checks for a stop request again, s
+_WAIT_SLICE_S = 0.05
 #: a realtime run held by start_on_command repeats the initial state this often (wall time)
 START_REPEAT_S = 0.1
 DIAGNOSTICS_PERIOD_S = 1.0
@@ -347,6 +350,9 @@ class SimBridge(Node):
         self._base_state_sub = (self.create_subscription(Odometry, TOPIC_BASE_STATE, lambda _msg: None,
                                                          QOS_HIGH_RATE, callback_group=loop_owned)
                                 if self.lockstep else None)
+        self._command_waiter = MessageWaiter(self._command_sub, self.context)
+        self._base_state_waiter = (MessageWaiter(self._base_state_sub, self.context)
+                                   if self._base_state_sub is not None else None)
         self._last_clock_bytes: bytes | None = None
         self._last_joint_bytes: bytes | None = None
         # the 3 kHz messages go out as bytes patched into a serialised template (rclpy's conversion of a
@@ -640,7 +646,7 @@ class SimBridge(Node):
             if waited >= limit_s:
                 break
             if result is None:
-                self._poll_sleep(waited)
+                self._block(self._command_waiter, limit_s - waited)
             self._housekeeping_while_waiting()
         if counting and not self._stopping():
             self.command_wait_timeouts += 1
@@ -659,7 +665,7 @@ class SimBridge(Node):
             waited = time.monotonic() - started
             if waited >= self.estimator_wait_s:
                 break
-            self._poll_sleep(waited)
+            self._block(self._base_state_waiter, self.estimator_wait_s - waited)
             self._housekeeping_while_waiting()
         if not self._stopping():
             self.estimator_wait_timeouts += 1
@@ -669,10 +675,9 @@ class SimBridge(Node):
                 f"t = {self.plant.time_s:.4f} s: going on without waiting [{self.estimator_wait_timeouts} so far]",
                 throttle_duration_sec=2.0)
 
-    @staticmethod
-    def _poll_sleep(waited_s: float) -> None:
-        # short sleeps while an answer is due any moment, longer ones when it is late (spare the CPU)
-        time.sleep(min(1e-3, 2e-5 + 0.05 * waited_s))
+    def _block(self, waiter: MessageWaiter, remaining_s: float) -> None:
+        """Sleep until the waiter's message arrives, remaining_s passes, or diagnostics or a stop check are due."""
+        waiter.wait(min(remaining_s, self._next_diag_s - time.monotonic(), _WAIT_SLICE_S))
 
     def _housekeeping_while_waiting(self) -> None:
         now = time.monotonic()

@@ -45,6 +45,13 @@ _TIME_EPS_S = 1e-9
 PAPER_DISTURBANCE_STIFFNESS_N_PER_M = 2260.0
 
 
+
+def _index(addresses: list[int]) -> slice | np.ndarray:
+    """Index of MuJoCo addresses: a slice (a view, and cheaper) when they are consecutive, else an array."""
+    if addresses and list(addresses) == list(range(addresses[0], addresses[0] + len(addresses))):
+        return slice(int(addresses[0]), int(addresses[0]) + len(addresses))
+    return np.array(addresses, dtype=int)
+
 class PlantError(ValueError):
     """A plant that cannot be built or a command it cannot take, with the reason in the message."""
 
@@ -248,10 +255,10 @@ class Plant:
         self.nb, self.n, self.nv = len(base_joints), len(arm_joints), model.nv
         if self.nv != self.nb + self.n:
             raise PlantError(f"model_file: expected {self.nb + self.n} degrees of freedom, MuJoCo has {self.nv}")
-        self._base_qpos = np.array([model.jnt_qposadr[j] for j in base_joints])
-        self._base_dof = np.array([model.jnt_dofadr[j] for j in base_joints])
-        self._arm_qpos = np.array([model.jnt_qposadr[j] for j in arm_joints])
-        self._arm_dof = np.array([model.jnt_dofadr[j] for j in arm_joints])
+        self._base_qpos = _index([model.jnt_qposadr[j] for j in base_joints])
+        self._base_dof = _index([model.jnt_dofadr[j] for j in base_joints])
+        self._arm_qpos = _index([model.jnt_qposadr[j] for j in arm_joints])
+        self._arm_dof = _index([model.jnt_dofadr[j] for j in arm_joints])
 
         limits = []
         for j in arm_joints:
@@ -410,13 +417,15 @@ class Plant:
         data = self.data
         mujoco.mj_fullM(self.model, data, self._mass_matrix)
         forces = data.qfrc_applied + data.qfrc_passive - data.qfrc_bias
-        mass_mm = self._mass_matrix[np.ix_(self._arm_dof, self._arm_dof)]
-        mass_bm = self._mass_matrix[np.ix_(self._base_dof, self._arm_dof)]
+        mass_mm = self._mass_matrix[self._arm_dof][:, self._arm_dof]
+        mass_bm = self._mass_matrix[self._base_dof][:, self._arm_dof]
         acc_m = np.linalg.solve(mass_mm, forces[self._arm_dof])
         return mass_bm @ acc_m - forces[self._base_dof]
 
     def _ee_generalized_force(self, t_s: float) -> np.ndarray:
         self._qfrc_ee[:] = 0.0
+        if not self._ee_forces:
+            return self._qfrc_ee
         force = self._ee_force_vector(t_s)
         if np.any(force):
             mujoco.mj_applyFT(self.model, self.data, force, np.zeros(3), self.data.site_xpos[self._ee_site],

@@ -21,6 +21,7 @@ from rclpy.callback_groups import CallbackGroup
 from rclpy.clock import Clock as RosClock
 from rclpy.clock import ClockType
 from rclpy.executors import ExternalShutdownException
+from rclpy.impl.implementation_singleton import rclpy_implementation as _rclpy
 from rclpy.node import Node
 from rclpy.qos import DurabilityPolicy, HistoryPolicy, QoSProfile, ReliabilityPolicy
 
@@ -259,6 +260,27 @@ def take_latest(subscription, msg_type, raw: bool = False):
         if taken is None:
             return latest
         latest = taken[0]
+
+
+class MessageWaiter:
+    """Blocks a loop thread until a message waits on one subscription (or a timeout), with no executor.
+
+    What rclpy.wait_for_message does, kept for the life of the loop: an rcl wait set woken by
+    the middleware the moment a message arrives. Polling with short sleeps added 60-100 us of
+    latency per wait on this machine (Linux sleeps at least that long), and an executor's
+    spin_once costs hundreds of us of Python per message.
+    """
+
+    def __init__(self, subscription, context) -> None:
+        self.subscription = subscription
+        self._wait_set = _rclpy.WaitSet(1, 0, 0, 0, 0, 0, context.handle)
+
+    def wait(self, timeout_s: float) -> None:
+        """Return once a message is ready on the subscription, or after timeout_s (>= 0) seconds."""
+        wait_set = self._wait_set
+        wait_set.clear_entities()
+        wait_set.add_subscription(self.subscription.handle)
+        wait_set.wait(max(0, int(timeout_s * 1e9)))
 
 
 def take_all(subscription, msg_type) -> list:

@@ -38,7 +38,6 @@ import rclpy
 from diagnostic_msgs.msg import DiagnosticArray
 from nav_msgs.msg import Odometry
 from rcl_interfaces.msg import SetParametersResult
-from rclpy.executors import ExternalShutdownException, SingleThreadedExecutor
 from rclpy.node import Node
 from rclpy.parameter import Parameter
 from rosgraph_msgs.msg import Clock
@@ -65,7 +64,7 @@ from flexbase_control.nodes.common import (
     TOPIC_DIAGNOSTICS,
     WARN,
     FaultLog,
-    LoopOwnedGroup,
+    MessageWaiter,
     NodeStartError,
     ParamSpec,
     RateStats,
@@ -209,24 +208,18 @@ class ControllerNode(Node):
         self._stop = threading.Event()
 
         # The hot subscriptions live on a node of their own that no executor spins: the loop takes
-        # their newest messages itself (or, in triggered mode, spins that node alone).
+        # their newest messages itself (in triggered mode, woken by a wait set on the joint states).
         io_overrides = [Parameter("use_sim_time", Parameter.Type.BOOL, False)]
         self.io = rclpy.create_node(f"{self.get_name()}_io", namespace=self.get_namespace(),
                                     context=self.context, start_parameter_services=False,
                                     parameter_overrides=io_overrides, enable_rosout=False)
-        triggered = values["loop.mode"] == "triggered"
-        self.sub_joints = self.io.create_subscription(
-            JointState, TOPIC_JOINT_STATES, self._on_joint_state_triggered if triggered else ignore_message,
-            QOS_HIGH_RATE, raw=True)
-        # in triggered mode an executor spins the I/O node for the joint states: the loop's other
-        # subscriptions must stay out of its reach, or it would take their messages first
-        owned = LoopOwnedGroup()
-        self.sub_base = self.io.create_subscription(Odometry, TOPIC_BASE_STATE, ignore_message, QOS_HIGH_RATE,
-                                                    callback_group=owned)
-        self.sub_momentum = self.io.create_subscription(Odometry, TOPIC_MOMENTUM, ignore_message, QOS_HIGH_RATE,
-                                                        callback_group=owned)
-        self.sub_clock = self.io.create_subscription(Clock, TOPIC_CLOCK, ignore_message, QOS_HIGH_RATE,
-                                                     callback_group=owned) if self.use_sim_time else None
+        # no executor spins the I/O node: every loop mode takes from these subscriptions itself
+        self.sub_joints = self.io.create_subscription(JointState, TOPIC_JOINT_STATES, ignore_message, QOS_HIGH_RATE,
+                                                      raw=True)
+        self.sub_base = self.io.create_subscription(Odometry, TOPIC_BASE_STATE, ignore_message, QOS_HIGH_RATE)
+        self.sub_momentum = self.io.create_subscription(Odometry, TOPIC_MOMENTUM, ignore_message, QOS_HIGH_RATE)
+        self.sub_clock = self.io.create_subscription(Clock, TOPIC_CLOCK, ignore_message,
+                                                     QOS_HIGH_RATE) if self.use_sim_time else None
         self.pub_command = self.io.create_publisher(Float64MultiArray, TOPIC_EFFORT_COMMANDS, QOS_HIGH_RATE)
         self.command = Float64ArrayWriter(self.robot.n, "joints")
         self.joint_wire = JointStateWire()
@@ -315,15 +308,17 @@ class ControllerNode(Node):
 
     def _run_triggered(self) -> None:
         self._tune_thread()
-        executor = SingleThreadedExecutor(context=self.context)
-        executor.add_node(self.io)
-        try:
-            while not self._stop.is_set() and self.context.ok():
-                executor.spin_once(timeout_sec=0.05)
-        except ExternalShutdownException:
-            pass  # SIGINT/SIGTERM shut the context down under the wait
-        finally:
-            executor.remove_node(self.io)
+        waiter = MessageWaiter(self.sub_joints, self.context)
+        take = self.sub_joints.handle.take_message
+        while not self._stop.is_set() and self.context.ok():
+            try:
+                waiter.wait(0.05)
+                while (taken := take(JointState, True)) is not None:  # one cycle (one answer) per joint state
+                    self._on_joint_state_triggered(taken[0])
+            except Exception as exc:
+                if self._stop.is_set() or not self.context.ok():
+                    return  # SIGINT/SIGTERM shut the context down under the wait
+                self._internal_error(exc)
 
     def _on_joint_state_triggered(self, msg: bytes) -> None:
         start = time.monotonic()

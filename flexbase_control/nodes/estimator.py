@@ -83,7 +83,6 @@ from geometry_msgs.msg import PoseStamped
 from nav_msgs.msg import Odometry
 from rclpy.clock import Clock as RosClock
 from rclpy.clock import ClockType
-from rclpy.impl.implementation_singleton import rclpy_implementation as _rclpy
 from rclpy.node import Node
 from rclpy.parameter import Parameter
 from rclpy.qos import DurabilityPolicy, HistoryPolicy, QoSProfile, ReliabilityPolicy
@@ -118,6 +117,7 @@ from flexbase_control.nodes.common import (
     TOPIC_DIAGNOSTICS,
     WARN,
     FaultLog,
+    MessageWaiter,
     NodeStartError,
     ParamSpec,
     declare,
@@ -465,14 +465,11 @@ class EstimatorNode(Node):
 
     # ------------------------------------------------------------------ loop
     def _run(self) -> None:
-        # the waiting rclpy.wait_for_message does, on one subscription: no executor in the 1 kHz path
-        wait_set = _rclpy.WaitSet(1, 0, 0, 0, 0, 0, self.context.handle)
+        waiter = MessageWaiter(self.sub_marker, self.context)  # no executor in the 1 kHz path
         next_idle = time.monotonic() + self.idle_period_s
         while not self._stop.is_set() and self.context.ok():
             try:
-                wait_set.clear_entities()
-                wait_set.add_subscription(self.sub_marker.handle)
-                wait_set.wait(max(0, int((next_idle - time.monotonic()) * 1e9)))
+                waiter.wait(next_idle - time.monotonic())
                 markers = take_all(self.sub_marker, PoseStamped)
                 woke = time.monotonic()
             except Exception as exc:
@@ -643,12 +640,14 @@ class EstimatorNode(Node):
         if est.health in (HEALTH_LOST, HEALTH_UNINITIALISED):
             base_pose_cov[0] = -1.0
             momentum_pose_cov[0] = -1.0
-        self.pub_base.publish(self.wire_base.write(
-            est.t_s, S @ est.b, S @ est.b_dot, None, base_pose_cov,
-            covariance_6x6(S, est.cov_b_dot if known else None)))
+        # momentum first: a lockstep bridge goes on when it sees the base state, and the controller's answer
+        # to the next joint state must find this step's momentum already sent
         self.pub_momentum.publish(self.wire_momentum.write(
             est.t_s, S @ est.p, S @ est.p_dot, S @ est.p_ddot, momentum_pose_cov,
             covariance_6x6(S, est.cov_p_dot if known else None, est.cov_p_ddot if known else None)))
+        self.pub_base.publish(self.wire_base.write(
+            est.t_s, S @ est.b, S @ est.b_dot, None, base_pose_cov,
+            covariance_6x6(S, est.cov_b_dot if known else None)))
         self._last_published_stamp = est.t_s
         self._last_estimate = est
         self.published += 1
