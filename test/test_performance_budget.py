@@ -22,8 +22,8 @@ from flexbase_control.stiffness import LinearStiffness
 #: pinocchio calls per cycle: computeAllTerms, updateFramePlacements, getFrameJacobian and log3 for every
 #: law; computeCoriolisMatrix and computeCentroidalMapTimeVariation for the transformation (LVD, PA)
 PINOCCHIO_CALLS = {"ci": 4, "ivd": 4, "lvd": 6, "pa": 6}
-#: peak memory allocated during one cycle above what was live before it, bytes (measured: CI 1.1 kB,
-#: IVD 1.6 kB, LVD and PA 4.7 kB on numpy 2.4 -- a few dozen 10x10 temporaries at most at a time)
+#: peak memory allocated during one cycle above what was live before it, bytes (measured: CI 1.2 kB,
+#: IVD 1.6 kB, LVD and PA 5.5 kB on numpy 2.4 -- a few dozen 10x10 temporaries at most at a time)
 PEAK_TRANSIENT_BYTES = {"ci": 2_000, "ivd": 2_500, "lvd": 6_000, "pa": 6_000}
 #: memory still held after 2,000 more cycles (after 1,000 of warm-up under tracing): nothing accumulates from
 #: cycle to cycle -- one leaked 10x10 array per cycle would be 1.6 MB; Python's own caches settle within the

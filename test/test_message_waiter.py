@@ -1,0 +1,40 @@
+"""nodes.common.MessageWaiter: the loops' way to sleep until a message arrives, without an executor."""
+
+from __future__ import annotations
+
+import time
+
+import pytest
+import rclpy
+from rosutil import fresh_domain_id
+from rosutil import test_context as ros_context
+from std_msgs.msg import Float64MultiArray
+
+from flexbase_control.nodes.common import QOS_HIGH_RATE, MessageWaiter
+
+pytestmark = pytest.mark.ros
+
+
+def test_the_waiter_wakes_for_a_message_and_otherwise_sleeps_its_timeout():
+    with ros_context(fresh_domain_id()) as context:
+        node = rclpy.create_node("waiter_test", context=context, start_parameter_services=False, enable_rosout=False)
+        try:
+            pub = node.create_publisher(Float64MultiArray, "waiter_test", QOS_HIGH_RATE)
+            sub = node.create_subscription(Float64MultiArray, "waiter_test", lambda _m: None, QOS_HIGH_RATE, raw=True)
+            waiter = MessageWaiter(sub, context)
+            deadline = time.monotonic() + 10.0
+            while pub.get_subscription_count() < 1 and time.monotonic() < deadline:
+                time.sleep(0.01)
+            started = time.monotonic()
+            waiter.wait(0.2)
+            assert time.monotonic() - started >= 0.2 - 1e-3  # nothing sent: the whole timeout
+            assert sub.handle.take_message(Float64MultiArray, True) is None
+            pub.publish(Float64MultiArray(data=[1.0, 2.0]))
+            started = time.monotonic()
+            waiter.wait(30.0)
+            woke_after = time.monotonic() - started
+            assert woke_after < 5.0, woke_after  # woken by the message, not by the 30 s timeout
+            assert sub.handle.take_message(Float64MultiArray, False)[0].data.tolist() == [1.0, 2.0]
+            waiter.wait(0.0)  # a zero timeout returns at once
+        finally:
+            node.destroy_node()
