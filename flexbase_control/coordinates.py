@@ -88,13 +88,14 @@ class Coordinates:
         # pinocchio's results live in ``data`` and its accessors return views of them: taken once here (each
         # access costs about a microsecond), they show every later update
         ee, base_frame = data.oMf[robot.ee_frame_id], data.oMf[robot.base_frame_id]
-        self._views = (data.M, data.Jcom, ee.translation, ee.rotation, base_frame.translation, base_frame.rotation)
-        self._C = data.C
-        self._Ag_base = self.along_base(data.Ag[:3]) if isinstance(self._axis_rows, slice) else None
-        self._dAg_base = self.along_base(data.dAg[:3]) if isinstance(self._axis_rows, slice) else None
-        self._com_base = self.along_base(data.com[0]) if isinstance(self._axis_rows, slice) else None
-        self._base_origin_base = self.along_base(base_frame.translation) if isinstance(self._axis_rows, slice) else None
-        self.M, self.Jc, self.ee_position, self.ee_rotation, self.base_position, self.base_rotation = self._views
+        self.M, self.C, self.Jc = data.M, data.C, data.Jcom
+        self.ee_position, self.ee_rotation = ee.translation, ee.rotation
+        self.base_position, self.base_rotation = base_frame.translation, base_frame.rotation
+        # along world-aligned base axes (a slice) the base rows are views too; for other axes None (computed)
+        self._base_rows = None
+        if isinstance(self._axis_rows, slice):
+            rows = self._axis_rows
+            self._base_rows = (data.Ag[:3][rows], data.dAg[:3][rows], data.com[0][rows], base_frame.translation[rows])
         self.transform_valid = False
 
     def along_base(self, x: np.ndarray) -> np.ndarray:
@@ -120,17 +121,16 @@ class Coordinates:
 
         pin.computeCoriolisMatrix(model, data, q, dq)
         pin.computeCentroidalMapTimeVariation(model, data, q, dq)
-        C = self.C = self._C
+        C = self.C
         T, dT = self.T, self.dT
         # J_p = m S^T J_c: the linear rows of the centroidal map Ag are m J_c (and of dAg, m J_c_dot)
-        if self._Ag_base is not None:
-            T[:nb] = self._Ag_base
-            dT[:nb] = self._dAg_base
-            com, origin = self._com_base, self._base_origin_base
+        if self._base_rows is not None:
+            Ag_base, dAg_base, com, origin = self._base_rows
         else:
-            T[:nb] = self.along_base(data.Ag[:3])
-            dT[:nb] = self.along_base(data.dAg[:3])
+            Ag_base, dAg_base = self.along_base(data.Ag[:3]), self.along_base(data.dAg[:3])
             com, origin = self.along_base(data.com[0]), self.along_base(self.base_position)
+        T[:nb] = Ag_base
+        dT[:nb] = dAg_base
         # J_r = S^T (m J_c - m [S, 0]) / m_r: no base block, and its arm block is J_p,m / m_r
         inv_m_r = 1.0 / robot.m_r
         self.J_rm = T[nb:2 * nb, nb:] = T[:nb, nb:] * inv_m_r
