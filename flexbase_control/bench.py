@@ -278,6 +278,38 @@ def loop_figures(duration_s: float, loop: dict[str, Any] | None = None) -> dict[
             "missed_ratio": float(loop["missed_ratio_run"]), "cpu_percent": result["cpu_percent"]}
 
 
+def loop_floor(duration_s: float, loop: dict[str, Any] | None = None) -> dict[str, float]:
+    """The controller's deadline loop (realtime.run_at_rate) with an empty cycle, no ROS, nothing beside it.
+
+    What this machine allows any 3 kHz loop: its wake-up latency and the time the hypervisor takes the
+    CPU away. Same tuning as ``loop_figures`` (pinned to the last CPU at SCHED_FIFO where permitted).
+    """
+    import threading
+
+    from flexbase_control.realtime import RateStats, run_at_rate, tune_thread
+
+    settings = dict(loop or LOOP_SETTINGS)
+    cpu = settings.get("cpu", -1)
+    if cpu == -1 and (os.cpu_count() or 1) > 1:
+        cpu = (os.cpu_count() or 1) - 1
+    stats = RateStats(1.0 / CONTROL_RATE_HZ)
+    warnings: list[str] = []
+
+    def body() -> None:
+        warnings.extend(tune_thread(cpu, settings.get("realtime_priority", 0)))
+        end = time.monotonic() + duration_s
+        run_at_rate(1.0 / CONTROL_RATE_HZ, lambda: None, lambda: time.monotonic() < end, stats)
+
+    thread = threading.Thread(target=body, name="loop-floor")
+    thread.start()
+    thread.join()
+    for warning in warnings:
+        print(f"flexbase-bench: {warning}", file=sys.stderr)
+    run = stats.run_summary()
+    return {"rate_hz": run["rate_hz_run"], "period_jitter_p99_us": run["period_jitter_p99_us_run"],
+            "missed_ratio": run["missed_ratio_run"]}
+
+
 def lockstep_rtf(duration_s: float) -> float:
     """Simulated seconds per wall second of the closed loop over DDS with lockstep pacing, while it steps.
 
@@ -352,7 +384,13 @@ def main(argv: Sequence[str] | None = None) -> int:
     parser.add_argument("--compare-loops", action="store_true",
                         help="only the loop figure, for each loop mode (thread with and without real-time "
                              "priority, rclpy timer)")
+    parser.add_argument("--loop-floor", action="store_true",
+                        help="only the machine's own floor: the controller's deadline loop with an empty cycle "
+                             "and nothing else running (JSON)")
     args = parser.parse_args(argv)
+    if args.loop_floor:
+        print(json.dumps(loop_floor(10.0 if args.quick else 30.0), indent=2))
+        return 0
     if args.compare_loops:
         duration = 10.0 if args.quick else 30.0
         variants = {"thread, SCHED_FIFO, pinned": LOOP_SETTINGS,

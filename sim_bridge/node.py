@@ -117,12 +117,12 @@ from flexbase_control.nodes.common import (
     MessageWaiter,
     NodeStartError,
     ParamSpec,
-    RateStats,
     run_node,
     s_to_stamp,
     status,
 )
 from flexbase_control.nodes.wire import PatchedMessage, sentinels
+from flexbase_control.realtime import RateStats
 from sim_bridge.camera import CameraConfig
 from sim_bridge.scenario import DEFAULTS, SCENARIOS, ScenarioError, scenario_camera, scenario_plant
 

@@ -12,7 +12,6 @@ from collections.abc import Callable, Mapping, Sequence
 from dataclasses import dataclass
 from typing import Any
 
-import numpy as np
 import rclpy
 from builtin_interfaces.msg import Time as TimeMsg
 from diagnostic_msgs.msg import DiagnosticArray, DiagnosticStatus, KeyValue
@@ -147,83 +146,6 @@ class FaultLog:
     def as_values(self) -> dict[str, int]:
         """{'<topic> <fault>': count} for /diagnostics."""
         return {f"fault {topic} {kind}": count for (topic, kind), count in sorted(self.counts.items())}
-
-
-class RateStats:
-    """Cycle periods and compute times of a loop: achieved rate, percentiles, deadline misses.
-
-    Keeps a window of recent cycles for the 1 Hz diagnostics and, for the whole run, a
-    histogram of the period error |period - nominal| in 1 us bins (up to 20 ms), so the
-    run's jitter percentile is exact without storing every cycle.
-    """
-
-    _HISTOGRAM_BINS = 20_000
-
-    def __init__(self, period_s: float, window: int = 4096):
-        self.period_s = period_s
-        self.window = window
-        self.compute_us = np.zeros(window)
-        self.period_us = np.zeros(window)
-        self.count = 0
-        self.misses = 0
-        self.total_cycles = 0
-        self._last_start: float | None = None
-        self._first_start: float | None = None
-        self._window_start: float | None = None
-        self._window_cycles = 0
-        self._jitter_histogram = np.zeros(self._HISTOGRAM_BINS + 1, dtype=np.int64)
-        self._period_us_nominal = period_s * 1e6
-
-    def record(self, start_s: float, compute_s: float, missed: bool) -> None:
-        """One cycle that started at start_s (monotonic) and computed for compute_s."""
-        i = self.count % self.window
-        self.compute_us[i] = compute_s * 1e6
-        if self._last_start is None:
-            self.period_us[i] = 0.0
-            self._first_start = start_s
-        else:
-            period = (start_s - self._last_start) * 1e6
-            self.period_us[i] = period
-            self._jitter_histogram[min(int(abs(period - self._period_us_nominal)), self._HISTOGRAM_BINS)] += 1
-        self._last_start = start_s
-        if self._window_start is None:
-            self._window_start = start_s
-        self.count += 1
-        self.total_cycles += 1
-        self._window_cycles += 1
-        self.misses += int(missed)
-
-    def summary(self, now_s: float) -> dict[str, float]:
-        """Rate since the last summary and compute-time/jitter percentiles over the window; resets the rate.
-
-        The ``*_run`` entries cover every cycle since the start.
-        """
-        filled = min(self.count, self.window)
-        compute = self.compute_us[:filled]
-        periods = self.period_us[:filled][self.period_us[:filled] > 0]
-        elapsed = now_s - self._window_start if self._window_start is not None else 0.0
-        rate = self._window_cycles / elapsed if elapsed > 0 else 0.0
-        self._window_start, self._window_cycles = now_s, 0
-        out = {"rate_hz": rate, "cycles": float(self.total_cycles), "deadline_misses": float(self.misses)}
-        if compute.size:
-            out.update(compute_p50_us=float(np.percentile(compute, 50)),
-                       compute_p99_us=float(np.percentile(compute, 99)), compute_max_us=float(compute.max()))
-        if periods.size:
-            jitter = np.abs(periods - self.period_s * 1e6)
-            out.update(period_jitter_p99_us=float(np.percentile(jitter, 99)))
-        out.update(self.run_summary())
-        return out
-
-    def run_summary(self) -> dict[str, float]:
-        """Whole-run figures: mean rate, period-error p99 (us, 1 us resolution) and the missed fraction."""
-        out: dict[str, float] = {}
-        if self.total_cycles > 1 and self._last_start is not None and self._first_start is not None:
-            span = self._last_start - self._first_start
-            out["rate_hz_run"] = (self.total_cycles - 1) / span if span > 0 else 0.0
-            cumulative = np.cumsum(self._jitter_histogram)
-            out["period_jitter_p99_us_run"] = float(np.searchsorted(cumulative, 0.99 * cumulative[-1]))
-            out["missed_ratio_run"] = self.misses / self.total_cycles
-        return out
 
 
 class LoopOwnedGroup(CallbackGroup):

@@ -24,7 +24,6 @@ the base fall back to CI holding the pose, stale joint states switch to the safe
 
 from __future__ import annotations
 
-import ctypes
 import math
 import os
 import sys
@@ -67,7 +66,6 @@ from flexbase_control.nodes.common import (
     MessageWaiter,
     NodeStartError,
     ParamSpec,
-    RateStats,
     declare,
     diagnostic_array,
     drop_clock_subscription,
@@ -84,6 +82,7 @@ from flexbase_control.nodes.wire import (
     read_clock,
     read_odometry,
 )
+from flexbase_control.realtime import RateStats, run_at_rate, tune_thread
 from flexbase_control.safety import SafetyConfig, SafetyConfigError
 from flexbase_control.stiffness import StiffnessError, stiffness_from_config
 
@@ -133,15 +132,6 @@ def _stiffness_message(exc: StiffnessError) -> str:
     if text.startswith("stiffness"):
         return text
     return f"stiffness.{text}" if text.startswith(("k_n_per_m", "c_per_m2")) else f"stiffness: {text}"
-
-
-def _set_timer_slack_ns(ns: int) -> bool:
-    """Tighten the kernel's sleep slack for this thread (Linux prctl); False where not possible."""
-    try:
-        libc = ctypes.CDLL(None, use_errno=True)
-        return libc.prctl(29, ctypes.c_ulong(ns), 0, 0, 0) == 0  # 29 = PR_SET_TIMERSLACK
-    except (OSError, AttributeError):
-        return False
 
 
 class ControllerNode(Node):
@@ -274,28 +264,19 @@ class ControllerNode(Node):
     # ------------------------------------------------------------------ loops
     def _run_thread(self) -> None:
         self._tune_thread()
-        period = self.period_s
-        deadline = time.monotonic()
-        while not self._stop.is_set() and self.context.ok():
-            deadline += period
-            start = time.monotonic()
-            try:
-                self._cycle()
-            except Exception as exc:
-                # SIGINT/SIGTERM shut the context down under a publish: not a failure (issue 8 tests saw its
-                # traceback at shutdown)
-                if self._stop.is_set() or not self.context.ok():
-                    return
-                self._internal_error(exc)
-            end = time.monotonic()
-            missed = end > deadline
-            self.stats.record(start, end - start, missed)
-            if missed and end - deadline > 10 * period:
-                deadline = end  # a long stall: restart the schedule instead of bursting to catch up
-                continue
-            delay = deadline - time.monotonic()
-            if delay > 0:
-                time.sleep(delay)
+        run_at_rate(self.period_s, self._thread_cycle, lambda: not self._stop.is_set() and self.context.ok(),
+                    self.stats)
+
+    def _thread_cycle(self) -> None:
+        try:
+            self._cycle()
+        except Exception as exc:
+            # SIGINT/SIGTERM shut the context down under a publish: not a failure (issue 8 tests saw its
+            # traceback at shutdown)
+            if self._stop.is_set() or not self.context.ok():
+                self._stop.set()
+                return
+            self._internal_error(exc)
 
     def _timer_cycle(self) -> None:
         start = time.monotonic()
@@ -332,20 +313,8 @@ class ControllerNode(Node):
         self.stats.record(start, end - start, False)
 
     def _tune_thread(self) -> None:
-        _set_timer_slack_ns(1000)
-        cpu = self.values["loop.cpu"]
-        if cpu >= 0:
-            try:
-                os.sched_setaffinity(0, {cpu})
-            except (OSError, ValueError) as exc:
-                self.get_logger().warning(f"loop.cpu: cannot pin the loop to CPU {cpu} ({exc}); running unpinned")
-        priority = self.values["loop.realtime_priority"]
-        if priority > 0:
-            try:
-                os.sched_setscheduler(0, os.SCHED_FIFO, os.sched_param(priority))
-            except (OSError, AttributeError) as exc:
-                self.get_logger().warning(f"loop.realtime_priority: SCHED_FIFO {priority} not permitted ({exc}); "
-                                          "running at normal priority")
+        for warning in tune_thread(self.values["loop.cpu"], self.values["loop.realtime_priority"]):
+            self.get_logger().warning(warning)
 
     # ------------------------------------------------------------------ one cycle
     def _now_s(self) -> float | None:
