@@ -229,6 +229,8 @@ class BagWriter:
         self._quaternion = types["geometry_msgs/msg/Quaternion"]
         self._pose_stamped = types[POSE_STAMPED]
         self._templates: dict[tuple, _Template] = {}
+        self._names_given: tuple = ()
+        self._names: tuple[str, ...] = ()
 
     # -- lifecycle ---------------------------------------------------------------------------
     def open(self) -> None:
@@ -307,7 +309,10 @@ class BagWriter:
                     effort: Any) -> None:
         """One /joint_states message; velocity or effort may be None (sent empty, as ROS allows)."""
         t_ns = _to_ns(t_s)
-        names = tuple(str(n) for n in names)
+        given = tuple(names)
+        if given != self._names_given:  # the same names every message: converted once
+            self._names_given, self._names = given, tuple(str(n) for n in given)
+        names = self._names
         n = len(names)
         arrays = {"position": _vector(position, n, "position")}
         if velocity is not None:

@@ -239,6 +239,12 @@ def discretise(a: np.ndarray, qc: np.ndarray, dt: float,
     return phi, 0.5 * (qd + qd.T), (None if b_in is None else e[:n, 2 * n:])
 
 
+def inverse_1x1(s: np.ndarray) -> np.ndarray:
+    """Inverse of a 1 x 1 innovation covariance: filterpy's ``inv`` hook for one base axis, without the
+    LAPACK call of np.linalg.inv (a few microseconds per marker at 1 kHz)."""
+    return 1.0 / s
+
+
 class _ArmComBuffer:
     """Arm CoM samples (t, r, r-dot) in time order, interpolated at any time in the past."""
 
@@ -567,6 +573,8 @@ class BaseEstimator:
         if self._model.linear:
             self._kf: KalmanFilter | ExtendedKalmanFilter = KalmanFilter(dim_x=n, dim_z=self.nb)
             self._kf.H = self._h
+            if self.nb == 1:
+                self._kf.inv = inverse_1x1
         else:
             self._kf = ExtendedKalmanFilter(dim_x=n, dim_z=self.nb)
         self._kf.R = self._r_meas

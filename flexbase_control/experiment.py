@@ -237,13 +237,16 @@ class OfflineLoop:
     def diverged(self) -> str | None:
         """Why the run left the sane envelope, or None."""
         plant = self.plant
-        if not np.all(np.isfinite(plant.dq_m)) or not np.all(np.isfinite(plant.b)):
+        base_error = np.abs(plant.b - plant.b_rest).max()
+        joint_speed = np.abs(plant.dq_m).max()
+        # one test on the usual path: NaN fails both comparisons, so a non-finite state cannot slip through
+        if base_error <= DIVERGED_BASE_M and joint_speed <= DIVERGED_JOINT_SPEED_RAD_S:
+            return None
+        if not (np.isfinite(base_error) and np.isfinite(joint_speed)):
             return "non-finite state"
-        if np.abs(plant.b - plant.b_rest).max() > DIVERGED_BASE_M:
+        if base_error > DIVERGED_BASE_M:
             return f"|b - b_d| > {DIVERGED_BASE_M} m"
-        if np.abs(plant.dq_m).max() > DIVERGED_JOINT_SPEED_RAD_S:
-            return f"|q_dot| > {DIVERGED_JOINT_SPEED_RAD_S} rad/s"
-        return None
+        return f"|q_dot| > {DIVERGED_JOINT_SPEED_RAD_S} rad/s"
 
 
 def run_offline(scenario: Scenario, law: str, out_dir: Path, *, duration_s: float, state_source: str = "estimated",

@@ -349,11 +349,24 @@ def linearize(scenario: Scenario, law: str, controller_params: Mapping[str, Any]
 # ---------------------------------------------------------------------------------------------
 # worker processes
 
+def worker_start_method() -> str:
+    """"fork" on Linux when this process has no ROS middleware loaded, else "spawn".
+
+    A forked child inherits only the forking thread: the DDS threads of an rclpy process would be
+    missing there with their locks possibly held, so such a process spawns its workers.
+    """
+    if sys.platform.startswith("linux") and "rclpy" not in sys.modules:
+        return "fork"
+    return "spawn"
+
+
 class Workers:
-    """``jobs`` worker processes (spawned, so each imports the package afresh) for independent runs.
+    """``jobs`` worker processes for independent runs.
 
     ``jobs == 1`` runs everything in the calling process. Use as a context manager; ``map``
-    returns the results in the order of the inputs.
+    returns the results in the order of the inputs. Workers are forked where that is safe
+    (see :func:`worker_start_method`): they start with the package already imported, which
+    saves each about half a second; otherwise spawned, each importing the package afresh.
     """
 
     def __init__(self, jobs: int):
@@ -362,7 +375,8 @@ class Workers:
 
     def __enter__(self) -> Workers:
         if self.jobs > 1:
-            self._pool = ProcessPoolExecutor(max_workers=self.jobs, mp_context=multiprocessing.get_context("spawn"))
+            context = multiprocessing.get_context(worker_start_method())
+            self._pool = ProcessPoolExecutor(max_workers=self.jobs, mp_context=context)
         return self
 
     def __exit__(self, *exc: object) -> None:

@@ -170,7 +170,7 @@ class CameraModel:
         if self._last_t_s is not None and t_s < self._last_t_s:
             raise CameraConfigError(f"t_s: time went backwards ({t_s} < {self._last_t_s}); reset() the camera")
         true = np.asarray(marker_position, dtype=float).reshape(-1)
-        if true.shape != (3,) or not np.all(np.isfinite(true)):
+        if true.shape != (3,) or not np.isfinite(true).all():
             raise CameraConfigError(f"marker_position: expected 3 finite values, got {marker_position!r}")
         self._last_t_s = t_s
         if self._origin_s is None:

@@ -75,7 +75,7 @@ def _vector(value: Any, size: int, name: str) -> np.ndarray:
         raise PlantError(f"{name}: expected {size} numbers, got {value!r}") from None
     if arr.shape != (size,):
         raise PlantError(f"{name}: expected {size} values, got {arr.size}")
-    if not np.all(np.isfinite(arr)):
+    if not np.isfinite(arr).all():
         raise PlantError(f"{name}: values must be finite, got {arr.tolist()}")
     return arr
 
@@ -268,6 +268,7 @@ class Plant:
                                  "(its torque limit)")
             limits.append(high)
         self.effort_limits = np.array(limits, dtype=float)
+        self._lower_effort = -self.effort_limits
         self._lower = np.where(model.jnt_limited[arm_joints], model.jnt_range[arm_joints, 0], -np.inf)
         self._upper = np.where(model.jnt_limited[arm_joints], model.jnt_range[arm_joints, 1], np.inf)
         # ctrl stays 0, so an actuator acts by itself only through a bias term: refuse those.
@@ -378,7 +379,8 @@ class Plant:
         PlantError and leaves the held torque unchanged.
         """
         tau = _vector(tau, self.n, "tau")
-        self._torque = np.clip(tau, -self.effort_limits, self.effort_limits)
+        # minimum/maximum: np.clip's result at a third of its call overhead on 7 values
+        self._torque = np.minimum(np.maximum(tau, self._lower_effort), self.effort_limits)
         return self._torque.copy()
 
     def step(self) -> None:

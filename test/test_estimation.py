@@ -29,6 +29,7 @@ from flexbase_control.estimation import (
     EstimatorConfigError,
     EstimatorInputError,
     discretise,
+    inverse_1x1,
 )
 from flexbase_control.stiffness import CubicStiffness, LinearStiffness, Stiffness
 
@@ -482,6 +483,14 @@ def test_moving_arm_is_an_input_the_model_uses():
     # without r the model must explain the arm's reaction force by its external-force state
     assert figures["model, arm not fed"]["b_dot_mm_s"] > 1.5 * figures["model"]["b_dot_mm_s"]
     assert math.isfinite(figures["model_free"]["b_dot_mm_s"]) and figures["model_free"]["b_dot_mm_s"] < 100.0
+
+
+def test_one_axis_filters_invert_the_innovation_without_lapack_and_agree_with_it():
+    """The 1 x 1 inverse hook is what the DARE test above exercises for one axis; it must equal LAPACK's."""
+    s = np.array([[3.7e-6]])
+    np.testing.assert_allclose(inverse_1x1(s), np.linalg.inv(s), rtol=1e-15)
+    assert _estimator(nb=1)._kf.inv is inverse_1x1
+    assert _estimator(nb=3, weight=np.zeros(3))._kf.inv is not inverse_1x1  # a 3 x 3 innovation needs LAPACK
 
 
 def test_cubic_spring_uses_the_ekf():

@@ -3,10 +3,13 @@
 from __future__ import annotations
 
 import json
+import math
+import sys
 
 import matplotlib.image
 import pytest
 
+from flexbase_control import sweep
 from flexbase_control.analysis import compute_metrics
 from flexbase_control.bag import (
     TOPIC_BASE_STATE,
@@ -18,7 +21,13 @@ from flexbase_control.bag import (
     bag_custom_data,
     read_bag,
 )
-from flexbase_control.experiment import main
+from flexbase_control.experiment import (
+    DIVERGED_BASE_M,
+    DIVERGED_JOINT_SPEED_RAD_S,
+    OfflineLoop,
+    Scenario,
+    main,
+)
 
 METRIC_KEYS = ("base_settling_time_s", "base_settling_time_1mm_s", "base_peak_deflection_m",
                "task_position_error_rms_m", "task_orientation_error_rms_rad", "max_effort_ratio", "diverged")
@@ -79,14 +88,41 @@ def test_bad_arguments_are_refused(tmp_path, capsys):
         assert exc.value.code == 2
 
 
-def test_laws_in_parallel_give_the_same_bags_as_one_after_the_other(tmp_path):
-    """--jobs runs laws in worker processes; the offline loop is deterministic, so nothing may change."""
+def test_laws_in_parallel_give_the_same_bags_as_one_after_the_other(tmp_path, monkeypatch):
+    """--jobs runs laws in worker processes, forked or spawned; the offline loop is deterministic, so nothing
+    may change."""
     runs = {}
-    for jobs in (1, 2):
-        out = tmp_path / f"jobs{jobs}"
+    for jobs, start_method in ((1, None), (2, "fork"), (2, "spawn")):
+        monkeypatch.setattr(sweep, "worker_start_method", lambda method=start_method: method)
+        out = tmp_path / f"jobs{jobs}{start_method}"
         assert main(["--scenario", "release", "--laws", "ci,pa", "--duration", "0.8", "--out", str(out),
                      "--jobs", str(jobs), "--no-report"]) == 0
-        runs[jobs] = json.loads((out / "metrics.json").read_text())
+        runs[start_method] = json.loads((out / "metrics.json").read_text())
     for law in ("ci", "pa"):
         for key in METRIC_KEYS:
-            assert runs[1][law][key] == runs[2][law][key], (law, key)
+            assert runs[None][law][key] == runs["fork"][law][key] == runs["spawn"][law][key], (law, key)
+
+
+def test_workers_fork_only_without_ros_middleware_in_the_process(monkeypatch):
+    monkeypatch.setitem(sys.modules, "rclpy", object())
+    assert sweep.worker_start_method() == "spawn"
+    monkeypatch.delitem(sys.modules, "rclpy")
+    assert sweep.worker_start_method() == ("fork" if sys.platform.startswith("linux") else "spawn")
+
+
+@pytest.mark.parametrize("joint_speed, base_offset, reason", [
+    (0.0, 0.0, None),
+    (0.99 * DIVERGED_JOINT_SPEED_RAD_S, 0.99 * DIVERGED_BASE_M, None),
+    (1.01 * DIVERGED_JOINT_SPEED_RAD_S, 0.0, "|q_dot|"),
+    (-1.01 * DIVERGED_JOINT_SPEED_RAD_S, 0.0, "|q_dot|"),
+    (0.0, -1.01 * DIVERGED_BASE_M, "|b - b_d|"),
+    (math.nan, 0.0, "non-finite state"),
+    (0.0, math.inf, "non-finite state"),
+])
+def test_the_offline_loop_stops_outside_the_sane_envelope_and_says_why(joint_speed, base_offset, reason):
+    loop = OfflineLoop(Scenario.load("release"), "ci", state_source="truth")
+    model, data = loop.plant.model, loop.plant.data
+    data.qvel[model.joint("joint4").dofadr[0]] = joint_speed
+    data.qpos[model.joint("base_z").qposadr[0]] = loop.plant.b_rest[0] + base_offset
+    verdict = loop.diverged()
+    assert (verdict is None) if reason is None else (verdict is not None and reason in verdict)
