@@ -13,24 +13,29 @@ simulation time; ``DIR/metrics.json`` is then computed from the bags by flexbase
 from __future__ import annotations
 
 import argparse
+import gc
 import json
 import math
 import sys
 import time
-from collections.abc import Callable, Sequence
+from collections.abc import Callable, Iterator, Sequence
+from contextlib import contextmanager
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
 import numpy as np
 
+from flexbase_control.bag import TOPIC_BASE_STATE, TOPIC_BASE_TRUTH, TOPIC_MOMENTUM, BagWriter
 from flexbase_control.config import ConfigError, node_parameters, section
 from flexbase_control.controller import BaseInput, ControllerCore
 from flexbase_control.coordinates import ArmCom
+from flexbase_control.estimation import BaseEstimator, EstimatorConfig
 from flexbase_control.laws.params import LAW_NAMES
 from flexbase_control.model import RobotModel
 from flexbase_control.paths import resolve_config
 from flexbase_control.stiffness import stiffness_from_config
+from sim_bridge.scenario import ScenarioError, scenario_camera, scenario_plant
 
 SCENARIOS = ("release", "disturbance")
 #: a run whose base leaves this envelope (m from the rest point) or whose joints spin faster
@@ -116,8 +121,6 @@ def build_plant(scenario: Scenario):
     Built by sim_bridge.scenario from the bridge's own parameters, so both transports simulate
     the same scenario.
     """
-    from sim_bridge.scenario import ScenarioError, scenario_plant
-
     params = {"initial.q_m_rad": scenario.controller.get("task.q_desired_rad"), **scenario.bridge,
               "rate_hz": float(scenario.controller.get("rate_hz", 3000.0))}
     try:
@@ -128,8 +131,6 @@ def build_plant(scenario: Scenario):
 
 def build_estimator(scenario: Scenario, robot: RobotModel, stiffness):
     """The base-state estimator of a scenario, from the estimator node's parameters."""
-    from flexbase_control.estimation import BaseEstimator, EstimatorConfig
-
     known = set(EstimatorConfig.__dataclass_fields__)
     config = EstimatorConfig.from_mapping({k: v for k, v in scenario.estimator.items() if k in known})
     return BaseEstimator(config, nb=robot.nb, m_b=robot.m_b, m_r=robot.m_r, weight=robot.weight_on_base(),
@@ -182,8 +183,6 @@ class OfflineLoop:
 
     def __init__(self, scenario: Scenario, law: str, *, state_source: str = "estimated",
                  controller_params: dict[str, Any] | None = None):
-        from sim_bridge.scenario import scenario_camera
-
         if state_source not in ("estimated", "truth"):
             raise ExperimentError(f"--state: expected truth or estimated, got {state_source!r}")
         self.scenario = scenario
@@ -249,12 +248,25 @@ class OfflineLoop:
         return f"|q_dot| > {DIVERGED_JOINT_SPEED_RAD_S} rad/s"
 
 
+@contextmanager
+def frozen_collector() -> Iterator[None]:
+    """The objects alive now (modules, models, the loop) left out of the garbage collector's passes meanwhile.
+
+    A run allocates steadily, so the collector now and then walks every object of the process (scipy,
+    rosbags, pinocchio and MuJoCo bring over 100,000: ~35 ms a pass on the benchmark's machine).
+    Nothing frozen is lost: it is handed back to the collector when the block ends.
+    """
+    gc.freeze()
+    try:
+        yield
+    finally:
+        gc.unfreeze()
+
+
 def run_offline(scenario: Scenario, law: str, out_dir: Path, *, duration_s: float, state_source: str = "estimated",
                 progress: Callable[[str], None] | None = None,
                 controller_params: dict[str, Any] | None = None) -> RunResult:
     """One law through one scenario in a single process; the bag at ``out_dir/<law>/bag``."""
-    from flexbase_control.bag import TOPIC_BASE_STATE, TOPIC_BASE_TRUTH, TOPIC_MOMENTUM, BagWriter
-
     loop = OfflineLoop(scenario, law, state_source=state_source, controller_params=controller_params)
     robot, plant = loop.robot, loop.plant
     S = robot.base_axes
@@ -268,7 +280,7 @@ def run_offline(scenario: Scenario, law: str, out_dir: Path, *, duration_s: floa
     diverged = False
     notes: list[str] = []
     wall0 = time.perf_counter()
-    with BagWriter(bag_path) as bag:
+    with frozen_collector(), BagWriter(bag_path) as bag:
         for k in range(steps):
             rec = loop.step()
             t = rec.t_s

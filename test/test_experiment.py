@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import gc
 import json
 import math
 import sys
@@ -26,6 +27,7 @@ from flexbase_control.experiment import (
     DIVERGED_JOINT_SPEED_RAD_S,
     OfflineLoop,
     Scenario,
+    frozen_collector,
     main,
 )
 
@@ -126,3 +128,11 @@ def test_the_offline_loop_stops_outside_the_sane_envelope_and_says_why(joint_spe
     data.qpos[model.joint("base_z").qposadr[0]] = loop.plant.b_rest[0] + base_offset
     verdict = loop.diverged()
     assert (verdict is None) if reason is None else (verdict is not None and reason in verdict)
+
+
+def test_a_run_freezes_the_collector_and_gives_everything_back():
+    before = gc.get_freeze_count()
+    with pytest.raises(RuntimeError), frozen_collector():
+        assert gc.get_freeze_count() > before
+        raise RuntimeError("a failed run")
+    assert gc.get_freeze_count() == before
