@@ -145,6 +145,16 @@ def offline_rtf(duration_s: float) -> float:
         return sum(r.simulated_s for r in results) / (time.perf_counter() - wall0)
 
 
+def offline_rtf_fresh(duration_s: float) -> float:
+    """``offline_rtf`` measured in a new Python process, as ``flexbase-experiment`` starts: what this process
+    loaded before (rclpy for the loop figures, which makes workers spawn instead of fork) changes nothing."""
+    code = "import sys; from flexbase_control.bench import offline_rtf; print(offline_rtf(float(sys.argv[1])))"
+    done = subprocess.run([sys.executable, "-c", code, str(duration_s)], capture_output=True, text=True, check=False)
+    if done.returncode != 0:
+        raise RuntimeError(f"offline real-time factor: the run failed:\n{done.stderr.strip()}")
+    return float(done.stdout.strip().splitlines()[-1])
+
+
 # ---------------------------------------------------------------------------------------------- over DDS
 
 def _cpu_seconds(pid: int) -> float:
@@ -338,7 +348,7 @@ def run(quick: bool = False) -> dict[str, Any]:
         "estimator": estimator_update_times(states, "release", marker_origin),
         "loop": loop_figures(10.0 if quick else 30.0),
         "lockstep_rtf": lockstep_rtf(3.0 if quick else 10.0),
-        "offline_rtf": offline_rtf(1.0 if quick else 3.0),
+        "offline_rtf": offline_rtf_fresh(1.0 if quick else 3.0),
     }
 
 
