@@ -9,11 +9,14 @@ model's torque limits and plays scenario events: a base held at a deflection and
 (Eq. (26) of Section V). It knows nothing of control laws. Every rigid-body quantity
 (mass matrix, bias forces, Jacobians, momentum) comes from MuJoCo.
 
-Physics step layout (per physics substep of length ``control_dt_s / substeps``):
-``mj_step1`` (positions and velocities of the current state), then the applied generalised
-forces are written from that fresh state (held torque, spring, end-effector forces, and
-the holding force of the rope while held), then ``mj_step2`` (accelerations, constraints,
-``implicitfast`` integration). The arm torques enter through ``qfrc_applied``; the model's
+Physics step layout (per physics substep of length ``control_dt_s / substeps``): the
+applied generalised forces are written from the current state, whose positions and
+velocities ``mj_step1`` has computed (held torque, spring, end-effector forces, and the
+holding force of the rope while held), then ``mj_step2`` (accelerations, constraints,
+``implicitfast`` integration), then ``mj_step1`` of the new state, so that everything read
+between steps (positions, velocities and what depends on them) is current; ``qacc`` is the
+last substep's. Code that writes ``data.qpos`` / ``data.qvel`` itself calls ``mj_forward``
+before the next step (``reset`` does). The arm torques enter through ``qfrc_applied``; the model's
 motor actuators stay at ``ctrl = 0``.
 
 Guide friction is MuJoCo's: joint ``damping`` (viscous, integrated implicitly) and
@@ -394,7 +397,8 @@ class Plant:
                     and t_sub >= self._release_at_s - _TIME_EPS_S):
                 self._hold_b = None
                 self.released_at_s = t_sub
-            mujoco.mj_step1(model, data)
+            # mj_step1 (positions and velocities of this state) ran when the state was made: by reset's
+            # mj_forward or at the end of the previous substep
             qfrc = data.qfrc_applied
             qfrc[:] = self._ee_generalized_force(t_sub)
             qfrc[self._arm_dof] += self._torque
@@ -406,9 +410,13 @@ class Plant:
                 # the holding force leaves only round-off on the base; remove it
                 data.qpos[self._base_qpos] = self._hold_b
                 data.qvel[self._base_dof] = 0.0
+            data.time = t_start + (k + 1) * self.physics_dt_s
+            # the new state's positions and velocities: what the readers between steps (marker, end-effector,
+            # momentum, bias forces) and the next substep's forces use. Computed once per state, not once
+            # more by an mj_forward; only the accelerations (qacc) are those of the previous state
+            mujoco.mj_step1(model, data)
         self._steps += 1
         data.time = self.time_s
-        mujoco.mj_forward(model, data)
 
     def _holding_force(self) -> np.ndarray:
         """Base force of the rope: makes the base acceleration zero, so the arm moves as on a fixed base.

@@ -476,3 +476,23 @@ def test_sim_bridge_does_not_import_the_controller():
     forbidden = {m for m in loaded if m.split(".")[1:2] in (["laws"], ["coordinates"], ["estimation"])}
     assert not forbidden, f"sim_bridge imports {forbidden}"
     assert "flexbase_control.stiffness" in loaded
+
+
+@pytest.mark.parametrize("substeps", [1, 3])
+def test_what_is_read_between_steps_is_the_state_mujoco_forward_computes(substeps):
+    """After step() every position- and velocity-dependent quantity belongs to the new state: the same as a
+    fresh mj_forward of that state gives (the step computes it once, by mj_step1, not by an extra mj_forward)."""
+    plant = Plant("miro_linear_guide.xml", LinearStiffness(2260.0, nb=1), substeps=substeps)
+    plant.reset(plant.q_m, b=plant.b_rest + 0.02, dq_m=np.full(plant.n, 0.3))
+    plant.add_ee_force(EEForce.constant(0.0, [5.0, 0.0, -3.0]))
+    for _ in range(7):
+        plant.set_torque(np.full(plant.n, 2.0))
+        plant.step()
+    fresh = mujoco.MjData(plant.model)
+    fresh.qpos[:], fresh.qvel[:], fresh.time = plant.data.qpos, plant.data.qvel, plant.data.time
+    mujoco.mj_forward(plant.model, fresh)
+    for name in ("xpos", "xmat", "site_xpos", "site_xmat", "qfrc_bias", "qfrc_passive", "cvel", "cdof_dot", "M"):
+        np.testing.assert_array_equal(getattr(plant.data, name), getattr(fresh, name), err_msg=name)
+    momentum = plant.momentum()
+    mujoco.mj_subtreeVel(plant.model, fresh)
+    np.testing.assert_allclose(momentum, plant.base_axes.T @ (plant.total_mass * fresh.subtree_linvel[0]), rtol=1e-12)
