@@ -179,6 +179,8 @@ class ControllerCore:
             self._pending = (law_name, law_set)
 
     def _apply_pending(self) -> None:
+        if self._pending is None:  # the usual cycle: no lock taken (reading a reference is atomic)
+            return
         with self._lock:
             if self._pending is not None:
                 self.law_name, self._laws = self._pending

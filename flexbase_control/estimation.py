@@ -84,6 +84,7 @@ MEASUREMENT_OUTCOMES = (ACCEPTED, GATED, LATE_DROPPED, DUPLICATE, FUTURE, NON_FI
 OUT_OF_ORDER = "out_of_order"
 #: outcomes of :meth:`BaseEstimator.set_arm_com` (counted with an ``arm_`` prefix).
 ARM_OUTCOMES = (ACCEPTED, OUT_OF_ORDER, NON_FINITE, BAD_SHAPE)
+_ARM_COUNTER = {outcome: f"arm_{outcome}" for outcome in ARM_OUTCOMES}
 
 HEALTH_OK = "ok"
 HEALTH_DEGRADED = "degraded"
@@ -254,13 +255,15 @@ class _ArmComBuffer:
         self._r_dot = np.empty((capacity, nb))
         self._count = 0
         self._zero = np.zeros(nb)
+        self._last_t: float | None = None
 
     def clear(self) -> None:
         self._count = 0
+        self._last_t = None
 
     @property
     def last_t(self) -> float | None:
-        return float(self._t[self._count - 1]) if self._count else None
+        return self._last_t
 
     def push(self, t: float, r: np.ndarray, r_dot: np.ndarray) -> None:
         if self._count == self._t.size:
@@ -276,6 +279,7 @@ class _ArmComBuffer:
         self._r[i] = r
         self._r_dot[i] = r_dot
         self._count += 1
+        self._last_t = float(t)
 
     def at(self, t: float) -> tuple[np.ndarray, np.ndarray]:
         """(r, r-dot) at t: linear between samples, first-order extrapolation past the last."""
@@ -586,7 +590,7 @@ class BaseEstimator:
         self._history.clear()
         self._arm.clear()
         self.counters: dict[str, int] = dict.fromkeys(MEASUREMENT_OUTCOMES, 0)
-        self.counters.update({f"arm_{k}": 0 for k in ARM_OUTCOMES})
+        self.counters.update(dict.fromkeys(_ARM_COUNTER.values(), 0))
         self.counters.update(reinitialised=0, refiltered=0)
 
     # ------------------------------------------------------------------ inputs
@@ -602,14 +606,16 @@ class BaseEstimator:
         r_dot_arr = _as_vector(r_dot, self.nb)
         if r_arr is None or r_dot_arr is None:
             outcome = BAD_SHAPE
-        elif t is None or not (np.isfinite(r_arr).all() and np.isfinite(r_dot_arr).all()):
+        # one sum for both: finite exactly when every entry is (or huge entries overflow it: then look closer)
+        elif t is None or not (math.isfinite(r_arr.sum() + r_dot_arr.sum())
+                               or (np.isfinite(r_arr).all() and np.isfinite(r_dot_arr).all())):
             outcome = NON_FINITE
         elif self._arm.last_t is not None and t <= self._arm.last_t:
             outcome = OUT_OF_ORDER
         else:
             self._arm.push(t, r_arr, r_dot_arr)
             outcome = ACCEPTED
-        self.counters[f"arm_{outcome}"] += 1
+        self.counters[_ARM_COUNTER[outcome]] += 1
         return outcome
 
     def add_measurement(self, stamp_s: float, b_measured: Any, now_s: float | None = None) -> str:
