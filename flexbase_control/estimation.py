@@ -247,12 +247,15 @@ def inverse_1x1(s: np.ndarray) -> np.ndarray:
 
 
 class _ArmComBuffer:
-    """Arm CoM samples (t, r, r-dot) in time order, interpolated at any time in the past."""
+    """Arm CoM samples (t, r, r-dot) in time order, interpolated at any time in the past.
+
+    r and r-dot of a sample are stored side by side in one row, so one interpolation gives both.
+    """
 
     def __init__(self, nb: int, capacity: int):
+        self._nb = nb
         self._t = np.empty(capacity)
-        self._r = np.empty((capacity, nb))
-        self._r_dot = np.empty((capacity, nb))
+        self._rows = np.empty((capacity, 2 * nb))
         self._count = 0
         self._zero = np.zeros(nb)
         self._last_t: float | None = None
@@ -271,33 +274,33 @@ class _ArmComBuffer:
             half = self._count // 2
             keep = self._count - half
             self._t[:keep] = self._t[half:self._count]
-            self._r[:keep] = self._r[half:self._count]
-            self._r_dot[:keep] = self._r_dot[half:self._count]
+            self._rows[:keep] = self._rows[half:self._count]
             self._count = keep
         i = self._count
         self._t[i] = t
-        self._r[i] = r
-        self._r_dot[i] = r_dot
+        row = self._rows[i]
+        row[:self._nb] = r
+        row[self._nb:] = r_dot
         self._count += 1
         self._last_t = float(t)
 
     def at(self, t: float) -> tuple[np.ndarray, np.ndarray]:
         """(r, r-dot) at t: linear between samples, first-order extrapolation past the last."""
-        count = self._count
+        count, nb = self._count, self._nb
         if count == 0:
             return self._zero, self._zero
-        last = count - 1
-        t_last = self._t[last]
-        if t >= t_last:
-            return self._r[last] + self._r_dot[last] * (t - t_last), self._r_dot[last]
+        if t >= self._last_t:
+            row = self._rows[count - 1]
+            r_dot = row[nb:]
+            return row[:nb] + r_dot * (t - self._last_t), r_dot.copy()
         if t <= self._t[0]:
-            return self._r[0], self._r_dot[0]
+            row = self._rows[0]
+            return row[:nb].copy(), row[nb:].copy()
         j = int(self._t[:count].searchsorted(t, side="right"))
         t0 = self._t[j - 1]
-        w = (t - t0) / (self._t[j] - t0)
-        r = self._r[j - 1] + w * (self._r[j] - self._r[j - 1])
-        r_dot = self._r_dot[j - 1] + w * (self._r_dot[j] - self._r_dot[j - 1])
-        return r, r_dot
+        before = self._rows[j - 1]
+        row = before + (t - t0) / (self._t[j] - t0) * (self._rows[j] - before)
+        return row[:nb], row[nb:]
 
 
 class _History:
