@@ -17,6 +17,7 @@ from flexbase_control.bag import (
     TOPIC_JOINT_STATES,
     TOPIC_MARKER_POSE,
     TOPIC_MOMENTUM,
+    WRITE_BATCH,
     BagError,
     BagWriter,
     bag_custom_data,
@@ -129,6 +130,43 @@ def test_write_serialized_and_topics_registered_lazily(tmp_path):
     assert list(data) == ["/diagnostics"]
     np.testing.assert_allclose(data["/diagnostics"].bag_t_s, [3.000000005, 4.0], rtol=0, atol=1e-12)
     assert data["/diagnostics"].fields == {}
+
+
+def test_batched_and_raw_messages_all_arrive_in_the_order_written(tmp_path):
+    """Typed messages go to rosbags in batches: none may be lost at a batch edge or at close, and a raw
+    message written between typed ones must not overtake the typed ones batched before it."""
+    msgtype = "diagnostic_msgs/msg/DiagnosticArray"
+    types = JAZZY.types
+    count = 2 * WRITE_BATCH + WRITE_BATCH // 2
+    raw_at = {WRITE_BATCH - 1, WRITE_BATCH, 1700}
+    order = []
+    with BagWriter(tmp_path / "run") as bag:
+        for i in range(count):
+            t_s = 1e-3 * i
+            bag.joint_state(t_s, NAMES, np.full(7, float(i)), None, None)
+            order.append(("joint", i))
+            if i in raw_at:
+                msg = types[msgtype](header=types["std_msgs/msg/Header"](
+                    stamp=types["builtin_interfaces/msg/Time"](sec=0, nanosec=i), frame_id=str(i)), status=[])
+                bag.write_serialized("/diagnostics", msgtype, round(t_s * 1e9), JAZZY.serialize_cdr(msg, msgtype))
+                order.append(("raw", i))
+    with AnyReader([tmp_path / "run"]) as reader:
+        got = []
+        for conn, _, raw in reader.messages():
+            msg = reader.deserialize(raw, conn.msgtype)
+            got.append(("raw", int(msg.header.frame_id)) if conn.topic == "/diagnostics"
+                       else ("joint", int(msg.position[0])))
+    assert got == order
+    metadata = yaml.safe_load((tmp_path / "run" / "metadata.yaml").read_text())
+    assert metadata["rosbag2_bagfile_information"]["message_count"] == count + len(raw_at)
+
+
+def test_a_failed_run_writes_no_complete_bag_even_with_messages_batched(tmp_path):
+    with pytest.raises(RuntimeError), BagWriter(tmp_path / "run") as bag:
+        for i in range(WRITE_BATCH + 10):
+            bag.joint_state(1e-3 * i, NAMES, np.zeros(7), None, None)
+        raise RuntimeError("the run failed")
+    assert not (tmp_path / "run" / "metadata.yaml").exists()
 
 
 def test_bad_input_is_refused_with_the_parameter_named(tmp_path):
