@@ -15,7 +15,12 @@ Figures (all from this run, on this machine; the JSON has exactly these keys):
   p99 of |period - 333.3 us|, fraction of missed deadlines, CPU use of each process;
 - ``lockstep_rtf``: real-time factor of the whole loop over DDS with lockstep pacing while it steps
   (the sim bridge's step rate over 3 kHz; the processes' start-up left out);
-- ``offline_rtf``: real-time factor of the offline experiment, bags written.
+- ``offline_rtf``: real-time factor of the offline experiment, bags written, measured in a new
+  process (as ``flexbase-experiment`` starts) from the start of its worker processes.
+
+``--compare-loops`` runs only the loop figure, once per loop mode; ``--loop-floor`` runs the
+controller's deadline loop with an empty cycle and nothing beside it: what the machine itself
+allows any 3 kHz loop.
 
 Shared machines are noisy: compare ratios and percentiles from one run, not absolute
 numbers across runs.
