@@ -296,10 +296,10 @@ def controller_process(tmp: Path, domain: int, law: str, sim_time: bool):
     return node_process(PYTHON, args, domain, tmp / "controller.log")
 
 
-def estimator_process(tmp: Path, domain: int, sim_time: bool, log_name: str = "estimator"):
+def estimator_process(tmp: Path, domain: int, sim_time: bool, log_name: str = "estimator", **env: str):
     args = ["-m", "flexbase_control.nodes.estimator", "--ros-args", "--params-file",
             str(_estimator_file(tmp, sim_time))]
-    return node_process(PYTHON, args, domain, tmp / f"{log_name}.log")
+    return node_process(PYTHON, args, domain, tmp / f"{log_name}.log", **env)
 
 
 def _b_held(robot: RobotModel) -> float:
@@ -538,7 +538,11 @@ def test_the_estimator_killed_falls_back_to_ci_and_a_new_one_resumes(system):
     held = h.commands_between(fallbacks[0] + 0.05, time.time())
     assert len(held) > 0 and np.abs(held - system.torque[FALLBACK](Q_HELD)).max() <= ATOL_NM
     started = time.time()
-    with estimator_process(system.tmp, system.domain, sim_time=False, log_name="estimator2") as new_estimator:
+    # the new estimator talks over UDP: Fast DDS's shared-memory transport may deliver nothing to a participant
+    # started after another was SIGKILLed (eProsima/Fast-DDS#5053, #5469; seen once here: the new estimator
+    # received no marker for 60 s), a fault of the middleware, not of the fallback and resume checked here
+    with estimator_process(system.tmp, system.domain, sim_time=False, log_name="estimator2",
+                           FASTDDS_BUILTIN_TRANSPORTS="UDPv4") as new_estimator:
         system.estimators.append(new_estimator)
         _wait_running(h, "pa", 60.0)
         resumed = log_times(log, "running pa", after=started)
