@@ -529,8 +529,10 @@ def test_the_estimator_killed_falls_back_to_ci_and_a_new_one_resumes(system):
     estimator = system.estimators[-1]
     estimator.send_signal(signal.SIGKILL)
     killed = time.time()
-    estimator.wait(10)
+    # joint states go on while the process dies: waiting for it first stalled them past the 5 ms timeout, and the
+    # SAFE MODE line that followed held the FALLBACK line back by the log throttle (entered looked 1 s late)
     h.run(1.0)
+    estimator.wait(10)
     assert h.latest()["mode"] == FALLBACK
     fallbacks = log_times(log, "FALLBACK to CI", after=killed)
     assert fallbacks, "no FALLBACK line after the estimator was killed"
