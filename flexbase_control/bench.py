@@ -279,11 +279,17 @@ def _status_named(diagnostics: dict[str, dict[str, str]], part: str) -> dict[str
 LOOP_SETTINGS = {"mode": "thread", "cpu": -1, "realtime_priority": 50}
 
 
+def _last_cpu() -> int:
+    """The CPU a benchmarked loop is pinned to (the last one), or -1 (no pinning) on a single core."""
+    count = os.cpu_count() or 1
+    return count - 1 if count > 1 else -1
+
+
 def loop_figures(duration_s: float, loop: dict[str, Any] | None = None) -> dict[str, Any]:
     """The controller node at 3 kHz beside the realtime sim bridge, estimator and recorder."""
     settings = dict(loop or LOOP_SETTINGS)
-    if settings.get("cpu") == -1 and settings.get("mode") == "thread" and (os.cpu_count() or 1) > 1:
-        settings["cpu"] = (os.cpu_count() or 1) - 1
+    if settings.get("cpu") == -1 and settings.get("mode") == "thread":
+        settings["cpu"] = _last_cpu()
     with tempfile.TemporaryDirectory() as tmp:
         result = _ros_system(duration_s, "realtime", Path(tmp), {"loop": settings})
     loop = _status_named(result["diagnostics"], "control loop")
@@ -293,7 +299,7 @@ def loop_figures(duration_s: float, loop: dict[str, Any] | None = None) -> dict[
             "missed_ratio": float(loop["missed_ratio_run"]), "cpu_percent": result["cpu_percent"]}
 
 
-def loop_floor(duration_s: float, loop: dict[str, Any] | None = None) -> dict[str, float]:
+def loop_floor(duration_s: float) -> dict[str, float]:
     """The controller's deadline loop (realtime.run_at_rate) with an empty cycle, no ROS, nothing beside it.
 
     What this machine allows any 3 kHz loop: its wake-up latency and the time the hypervisor takes the
@@ -303,15 +309,11 @@ def loop_floor(duration_s: float, loop: dict[str, Any] | None = None) -> dict[st
 
     from flexbase_control.realtime import RateStats, run_at_rate, tune_thread
 
-    settings = dict(loop or LOOP_SETTINGS)
-    cpu = settings.get("cpu", -1)
-    if cpu == -1 and (os.cpu_count() or 1) > 1:
-        cpu = (os.cpu_count() or 1) - 1
     stats = RateStats(1.0 / CONTROL_RATE_HZ)
     warnings: list[str] = []
 
     def body() -> None:
-        warnings.extend(tune_thread(cpu, settings.get("realtime_priority", 0)))
+        warnings.extend(tune_thread(_last_cpu(), LOOP_SETTINGS["realtime_priority"]))
         end = time.monotonic() + duration_s
         run_at_rate(1.0 / CONTROL_RATE_HZ, lambda: None, lambda: time.monotonic() < end, stats)
 

@@ -126,6 +126,18 @@ def _off_axis_ratio(values: Mapping[str, Any], on_axis: str, what: str) -> float
     return off / along
 
 
+def _axis_verdict(ratios: Mapping[str, float], tolerance: float,
+                  contrast_seen: str) -> tuple[bool, dict[str, bool], str, str]:
+    """The shared verdict of (b) and (c) on off-axis ratios: (held, whether each reference law is off
+    axis, the ratios as text, the explanation's last clause, ``contrast_seen`` when CI and IVD are)."""
+    held = all(ratios[law] <= tolerance for law in DAMPING_LAWS)
+    contrast = {law: ratios[law] > tolerance for law in REFERENCE_LAWS if law in ratios}
+    text = ", ".join(f"{law.upper()} {ratios[law]:.3f}" for law in ratios)
+    ending = (f"; {contrast_seen} (the paper's contrast holds)." if contrast and all(contrast.values())
+              else "; the contrast with CI/IVD is not seen." if contrast else ".")
+    return held, contrast, text, ending
+
+
 def claim_b_base_along_z(base_axis_rms_m: Mapping[str, Mapping[str, float]], *, axis: str = "base_z",
                          tolerance: float = OFF_AXIS_BASE_TOLERANCE) -> ClaimResult:
     """(b) For LVD and PA the disturbance moves the base only along z.
@@ -137,14 +149,10 @@ def claim_b_base_along_z(base_axis_rms_m: Mapping[str, Mapping[str, float]], *, 
     """
     _require(base_axis_rms_m, DAMPING_LAWS, "per-axis base deflection")
     ratios = {law: _off_axis_ratio(values, axis, f"{law} base deflection") for law, values in base_axis_rms_m.items()}
-    held = all(ratios[law] <= tolerance for law in DAMPING_LAWS)
-    contrast = {law: ratios[law] > tolerance for law in REFERENCE_LAWS if law in ratios}
-    text = ", ".join(f"{law.upper()} {ratios[law]:.3f}" for law in ratios)
+    held, contrast, text, ending = _axis_verdict(ratios, tolerance, "CI and IVD do not")
     explanation = (f"off-axis / z RMS base deflection: {text} (threshold {tolerance:g}). "
                    + ("LVD and PA move the base essentially along z only" if held
-                      else "the base of LVD or PA also moves off z by more than the threshold")
-                   + ("; CI and IVD do not (the paper's contrast holds)." if contrast and all(contrast.values())
-                      else "; the contrast with CI/IVD is not seen." if contrast else "."))
+                      else "the base of LVD or PA also moves off z by more than the threshold") + ending)
     return ClaimResult("b", "Section V: for LVD and PA the disturbance moves the base only along z", held,
                        {"off_axis_ratio": ratios, "tolerance": tolerance, "others_off_axis": contrast,
                         "by_law": {law: dict(v) for law, v in base_axis_rms_m.items()}}, explanation)
@@ -160,18 +168,14 @@ def claim_c_task_error_along_z(task_position_rms_m: Mapping[str, Mapping[str, fl
     """
     _require(task_position_rms_m, DAMPING_LAWS, "task position error")
     ratios = {law: _off_axis_ratio(values, axis, f"{law} task error") for law, values in task_position_rms_m.items()}
-    held = all(ratios[law] <= tolerance for law in DAMPING_LAWS)
-    contrast = {law: ratios[law] > tolerance for law in REFERENCE_LAWS if law in ratios}
+    held, contrast, text, ending = _axis_verdict(ratios, tolerance, "for CI and IVD it is not")
     largest = {law: max(values, key=lambda k, v=values: abs(v[k])) for law, values in task_position_rms_m.items()}
-    text = ", ".join(f"{law.upper()} {ratios[law]:.3f}" for law in ratios)
     largest_text = ("z is the largest component for every law" if all(k == axis for k in largest.values())
                     else "largest component: " + ", ".join(f"{law.upper()} {k}" for law, k in largest.items()))
     explanation = (f"off-z / z RMS task position error (inertial frame): {text} (threshold {tolerance:g}; "
                    f"{largest_text}). "
                    + ("The task error of LVD and PA is mainly along z" if held
-                      else "The task error of LVD or PA is not mainly along z")
-                   + ("; for CI and IVD it is not (the paper's contrast holds)." if contrast and all(contrast.values())
-                      else "; the contrast with CI/IVD is not seen." if contrast else "."))
+                      else "The task error of LVD or PA is not mainly along z") + ending)
     return ClaimResult("c", "Section V: for LVD and PA the task error is mainly along z", held,
                        {"off_axis_ratio": ratios, "tolerance": tolerance, "others_off_axis": contrast,
                         "largest_component": largest,

@@ -391,8 +391,7 @@ class Plant:
         model, data = self.model, self.data
         t_start = self.time_s
         for k in range(self.substeps):
-            t_sub = t_start + k * self.physics_dt_s
-            data.time = t_sub
+            t_sub = t_start + k * self.physics_dt_s  # data.time already (set when this state was made)
             if (self._hold_b is not None and self._release_at_s is not None
                     and t_sub >= self._release_at_s - _TIME_EPS_S):
                 self._hold_b = None

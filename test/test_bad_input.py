@@ -315,6 +315,14 @@ class Commands:
     sent_s: list[float] = field(default_factory=list)
     tau: list[np.ndarray] = field(default_factory=list)
 
+    def take_from(self, subscription) -> None:
+        """Append every command waiting on the subscription (taken raw, with its publication info)."""
+        while (taken := subscription.handle.take_message(Float64MultiArray, True)) is not None:
+            raw, info = taken
+            self.seq.append(info["publication_sequence_number"])
+            self.sent_s.append(info["source_timestamp"] * 1e-9)
+            self.tau.append(read_float64_array(raw).copy())
+
     def since(self, index: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         return (np.array(self.seq[index:], dtype=np.int64), np.array(self.sent_s[index:]),
                 np.array(self.tau[index:]).reshape(-1, 7))
@@ -400,12 +408,7 @@ class Harness:
                 deadline = time.monotonic()  # held up: no burst to catch up
 
     def collect(self) -> None:
-        c = self.commands
-        while (taken := self.sub_commands.handle.take_message(Float64MultiArray, True)) is not None:
-            raw, info = taken
-            c.seq.append(info["publication_sequence_number"])
-            c.sent_s.append(info["source_timestamp"] * 1e-9)
-            c.tau.append(read_float64_array(raw).copy())
+        self.commands.take_from(self.sub_commands)
         while (taken := self.sub_diagnostics.handle.take_message(DiagnosticArray, False)) is not None:
             msg = taken[0]
             for st in msg.status:

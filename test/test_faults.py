@@ -59,7 +59,7 @@ from flexbase_control.estimation import EstimatorConfig
 from flexbase_control.model import RobotModel
 from flexbase_control.nodes.common import QOS_HIGH_RATE, QOS_RELIABLE
 from flexbase_control.nodes.estimator import marker_origin_from_model
-from flexbase_control.nodes.wire import PatchedMessage, read_float64_array, sentinels
+from flexbase_control.nodes.wire import PatchedMessage, sentinels
 from flexbase_control.paths import config_dir
 from flexbase_control.safety import SafetyConfig
 from flexbase_control.stiffness import LinearStiffness
@@ -179,12 +179,7 @@ class Harness:
                 deadline = time.monotonic()
 
     def collect(self) -> None:
-        c = self.commands
-        while (taken := self.sub_commands.handle.take_message(Float64MultiArray, True)) is not None:
-            raw, info = taken
-            c.seq.append(info["publication_sequence_number"])
-            c.sent_s.append(info["source_timestamp"] * 1e-9)
-            c.tau.append(read_float64_array(raw).copy())
+        self.commands.take_from(self.sub_commands)
         while (taken := self.sub_diagnostics.handle.take_message(DiagnosticArray, False)) is not None:
             msg = taken[0]
             stamp = msg.header.stamp.sec + 1e-9 * msg.header.stamp.nanosec
