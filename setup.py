@@ -23,6 +23,7 @@ RUNTIME_REQUIRES = [
     "rosbags>=0.11.9",
     "matplotlib>=3.9",
     "PyYAML>=6.0",
+    "numba>=0.68",
 ]
 
 TEST_REQUIRES = [
