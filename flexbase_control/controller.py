@@ -104,17 +104,24 @@ class _LawSet:
     """The four laws built from one set of gains, sharing one Coordinates and one Task."""
 
     def __init__(self, robot: RobotModel, stiffness: Stiffness, gains: dict[str, float], task: Task,
-                 coords: Coordinates):
+                 coords: Coordinates, backend: str):
         self.gains = gains
         self.laws: dict[str, Law] = {name: make_law(name, robot, stiffness, gains, q_desired=task.q_desired,
-                                                    coords=coords, task=task) for name in LAW_NAMES}
+                                                    coords=coords, task=task, backend=backend) for name in LAW_NAMES}
+        # the compiled laws hand their torque over as a view of the shared workspace (the guard copies it)
+        self.torque = {name: law.torque_into_work if law.backend == "compiled" else law.compute
+                       for name, law in self.laws.items()}
 
 
 class ControllerCore:
-    """The controller's cycle: ``step(...) -> tau`` at ``rate_hz``, with run-time law and gain changes."""
+    """The controller's cycle: ``step(...) -> tau`` at ``rate_hz``, with run-time law and gain changes.
+
+    ``backend`` 'compiled' (default) runs the laws and the guard through the numba kernels, compiled or
+    loaded from their cache here, before the first cycle; 'reference' runs the numpy reference.
+    """
 
     def __init__(self, robot: RobotModel, stiffness: Stiffness, params: Mapping[str, Any] | None = None,
-                 *, rate_hz: float = 3000.0):
+                 *, rate_hz: float = 3000.0, backend: str = "compiled"):
         params = flatten(params or {})
         if isinstance(rate_hz, bool) or not isinstance(rate_hz, int | float) or not (
                 math.isfinite(rate_hz) and rate_hz > 0):
@@ -126,7 +133,9 @@ class ControllerCore:
         q_desired = params.get("task.q_desired_rad", DEFAULT_Q_DESIRED_RAD)
         self.task = Task(robot, q_desired)
         self.coords = Coordinates(robot)
-        self._laws = _LawSet(robot, stiffness, gains_from(params), self.task, self.coords)
+        self.backend = backend
+        self._compiled = backend == "compiled"
+        self._laws = _LawSet(robot, stiffness, gains_from(params), self.task, self.coords, backend)
         try:
             self.safety = safety_config_from(params)
         except SafetyConfigError as exc:
@@ -145,6 +154,9 @@ class ControllerCore:
         zeros = np.zeros(robot.nb)
         self._hold_state = ControlState(0.0, np.zeros(robot.n), np.zeros(robot.n), self.b_rest.copy(),
                                         zeros.copy(), zeros.copy(), zeros.copy(), zeros.copy())
+        # the state handed to a law that uses the base, refilled each cycle rather than built anew
+        self._base_state = ControlState(0.0, np.zeros(robot.n), np.zeros(robot.n), zeros.copy(), zeros.copy(),
+                                        zeros.copy(), zeros.copy(), zeros.copy())
 
     # ------------------------------------------------------------------ configuration
     @property
@@ -175,7 +187,7 @@ class ControllerCore:
             law_name = check_law_name(changes.get("law", pending_name))
             gains = gains_from({**pending_set.gains, **{k: v for k, v in changes.items() if k != "law"}})
             law_set = pending_set if gains == pending_set.gains else _LawSet(
-                self.robot, self.stiffness, gains, self.task, self.coords)
+                self.robot, self.stiffness, gains, self.task, self.coords, self.backend)
             self._pending = (law_name, law_set)
 
     def _apply_pending(self) -> None:
@@ -210,13 +222,14 @@ class ControllerCore:
         if mode != MODE_SAFE:
             try:
                 raw = self._law_torque(mode, t_s, q_m, dq_m, base)
+                # a compiled law returns None for a torque that is not finite (its kernel checked every entry)
+                if raw is None or not (self._compiled or all_finite(raw)):
+                    self.law_failures += 1
+                    self.last_failure = "non-finite torque"
+                    raw = None
             except (np.linalg.LinAlgError, FloatingPointError, ValueError) as exc:
                 self.law_failures += 1
                 self.last_failure = f"{type(exc).__name__}: {exc}"
-                raw = None
-            if raw is not None and not all_finite(raw):
-                self.law_failures += 1
-                self.last_failure = "non-finite torque"
                 raw = None
             if raw is None:
                 mode = MODE_SAFE
@@ -233,14 +246,17 @@ class ControllerCore:
 
     def _law_torque(self, mode: str, t_s: float, q_m: np.ndarray, dq_m: np.ndarray,
                     base: BaseInput | None) -> np.ndarray:
+        laws = self._laws
         if mode == MODE_RUN:
-            law = self.law
-            if law.uses_base_state:
-                state = ControlState(t_s, q_m, dq_m, base.b, base.db, base.p, base.dp, base.ddp)
+            name = self.law_name
+            if laws.laws[name].uses_base_state:
+                state = self._base_state
+                state.t_s, state.q_m, state.dq_m = t_s, q_m, dq_m
+                state.b, state.db, state.p, state.dp, state.ddp = base.b, base.db, base.p, base.dp, base.ddp
             else:
                 state = self._base_free_state(t_s, q_m, dq_m)
-            return law.compute(state)
-        return self._laws.laws["ci"].compute(self._base_free_state(t_s, q_m, dq_m))
+            return laws.torque[name](state)
+        return laws.torque["ci"](self._base_free_state(t_s, q_m, dq_m))
 
     def _base_free_state(self, t_s: float, q_m: np.ndarray, dq_m: np.ndarray) -> ControlState:
         state = self._hold_state

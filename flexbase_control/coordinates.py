@@ -18,6 +18,7 @@ import numpy as np
 import pinocchio as pin
 from scipy.linalg.lapack import dgesv as _dgesv
 
+from flexbase_control import kernels
 from flexbase_control.model import RobotModel
 
 _LOCAL = pin.ReferenceFrame.LOCAL
@@ -41,8 +42,10 @@ class Coordinates:
     projected onto the new null space of J_r,m and re-orthonormalised, so it never flips or
     spins the way a basis recomputed from scratch can.
 
-    Written for the 3 kHz loop: a handful of pinocchio calls, then as few numpy calls as the
-    algebra allows (LAPACK directly, the base axes as row selections, Lambda only on demand).
+    Two implementations share the pinocchio calls (:meth:`update_terms`): :meth:`update` does the
+    algebra in numpy and is the readable reference; :meth:`update_compiled` does the same in one
+    compiled kernel (:mod:`flexbase_control.kernels`) and leaves its results in ``self.work``. The
+    two carry their null-space bases separately, so one object may serve both in a test.
     """
 
     #: a carried basis this far from orthonormal after projection is too stale to carry on (re-seeded)
@@ -97,30 +100,107 @@ class Coordinates:
             rows = self._axis_rows
             self._base_rows = (data.Ag[:3][rows], data.dAg[:3][rows], data.com[0][rows], base_frame.translation[rows])
         self.transform_valid = False
+        # the compiled path's results and constants (see kernels.py for the slots)
+        self.work = kernels.Workspace(nb, n)
+        self._work_seeded = False
+        self.constants = np.zeros(kernels.N_CONSTANTS)
+        c = self.constants
+        c[kernels.C_M], c[kernels.C_INV_M] = robot.m, 1.0 / robot.m
+        c[kernels.C_M_R], c[kernels.C_INV_M_R] = robot.m_r, 1.0 / robot.m_r
+        c[kernels.C_COM_RATIO], c[kernels.C_DRIFT] = self._com_ratio, self._RESEED_DRIFT
+        c[kernels.C_MINUS_WEIGHT:kernels.C_MINUS_WEIGHT + 3] = self._minus_weight
+        axes = np.zeros((3, 3))
+        axes[:, :nb] = self.S
+        c[kernels.C_S:kernels.C_S + 9] = axes.ravel()
+        c[kernels.C_R_OFFSET:kernels.C_R_OFFSET + nb] = self._r_offset
+        c[kernels.C_WEIGHT_ON_BASE:kernels.C_WEIGHT_ON_BASE + nb] = self._weight_on_base
+        self._Ag, self._dAg, self._com = data.Ag, data.dAg, data.com[0]
 
     def along_base(self, x: np.ndarray) -> np.ndarray:
         """S^T x: a world vector (3,) or matrix (3, k) expressed along the base axes."""
         return x[self._axis_rows] if self._axis_rows is not None else self.S.T @ x
 
     # ------------------------------------------------------------------ per-cycle update
-    def update(self, q: np.ndarray, dq: np.ndarray, *, with_transform: bool = True) -> None:
-        """Compute every term of this cycle at (q, dq); the transform only if asked."""
-        model, data, robot = self.model, self.data, self.robot
-        nb = self.nb
+    def update_terms(self, q: np.ndarray, dq: np.ndarray, *, with_transform: bool = True) -> None:
+        """pinocchio's terms of this cycle at (q, dq): M, J_c, the frames, the end-effector Jacobian; with the
+        transform also C and the centroidal map with its rate. Both implementations start here."""
+        model, data = self.model, self.data
         # the caller's arrays are used as they are (no copy): they must not change until the next update
         self.q, self.dq = q, dq
         pin.computeAllTerms(model, data, q, dq)
         pin.updateFramePlacements(model, data)
-        # g(q) = -(m J_c)^T g_vec for any tree: the gradient of the potential energy -m g^T c.
-        self.g = self._minus_weight @ self.Jc
-        self.J_ee_local = pin.getFrameJacobian(model, data, robot.ee_frame_id, _LOCAL)
+        self.J_ee_local = pin.getFrameJacobian(model, data, self.robot.ee_frame_id, _LOCAL)
         self.transform_valid = False
         self._lambda = None
+        if with_transform:
+            pin.computeCoriolisMatrix(model, data, q, dq)
+            pin.computeCentroidalMapTimeVariation(model, data, q, dq)
+
+    def update_compiled(self, q: np.ndarray, dq: np.ndarray) -> None:
+        """The transformation of this cycle by the compiled kernel, into ``self.work`` (see kernels.transform)."""
+        self.update_terms(q, dq, with_transform=True)
+        work = self.work
+        args = (work.mats, work.nulls, work.vecs, self.constants, self.M, self.C, self._Ag, self._dAg, self._com,
+                self.base_position, dq, self.nb)
+        self.run_kernel(lambda seeded: kernels.transform(*args, seeded))
+
+    def cycle_arguments(self, constants: np.ndarray, q: np.ndarray, dq: np.ndarray, momentum: np.ndarray,
+                        elbow: int) -> tuple:
+        """The arguments of a law's cycle kernel (kernels.pa_cycle and its siblings) that stay the same from
+        cycle to cycle: the workspace, pinocchio's result arrays, the law's constants and state buffers."""
+        work = self.work
+        return (work.mats, work.nulls, work.vecs, constants, self.M, self.C, self._Ag, self._dAg, self._com,
+                self.base_position, self.Jc, self.ee_position, self.ee_rotation, q, dq, momentum, elbow, self.nb)
+
+    def run_cycle(self, kernel, arguments: tuple, with_transform: bool) -> np.ndarray | None:
+        """Run a law's cycle kernel on this cycle's pinocchio terms: the torque (a view of the workspace), or
+        None when it is not finite. Raises LinAlgError when the transformation is singular."""
+        J_local = self.J_ee_local
+        if not with_transform:  # the impedance laws: no basis to carry
+            return None if kernel(*arguments, J_local, False) == kernels.NON_FINITE else self.work.tau
+        try:
+            status = kernel(*arguments, J_local, True) if self._work_seeded else kernels.NEEDS_SEED
+            if status == kernels.NEEDS_SEED:
+                self._seed_work_basis()
+                status = kernel(*arguments, J_local, False)
+        except np.linalg.LinAlgError:
+            status = kernels.SINGULAR
+        return self._check_status(status)
+
+    def run_kernel(self, call) -> np.ndarray | None:
+        """``call(seeded)`` with the seeding and status handling of :meth:`run_cycle`."""
+        try:
+            status = call(True) if self._work_seeded else kernels.NEEDS_SEED
+            if status == kernels.NEEDS_SEED:
+                self._seed_work_basis()
+                status = call(False)
+        except np.linalg.LinAlgError:
+            status = kernels.SINGULAR
+        return self._check_status(status)
+
+    def _seed_work_basis(self) -> None:
+        # a fresh basis, as the reference seeds it (first cycle, or the configuration jumped)
+        nb = self.nb
+        self.work.Z[:] = np.linalg.svd(self.along_base(self._Ag[:3])[:, nb:] * (1.0 / self.robot.m_r))[2][nb:]
+
+    def _check_status(self, status: int) -> np.ndarray | None:
+        self._work_seeded = status in (kernels.OK, kernels.NON_FINITE)
+        if status == kernels.SINGULAR:
+            raise np.linalg.LinAlgError("singular matrix in the coordinate transformation "
+                                        "(J_r,m lost rank: Assumption 1 of the paper violated)")
+        return None if status == kernels.NON_FINITE else self.work.tau
+
+    def update(self, q: np.ndarray, dq: np.ndarray, *, with_transform: bool = True) -> None:
+        """Compute every term of this cycle at (q, dq) in numpy (the reference); the transform only if asked."""
+        robot = self.robot
+        nb = self.nb
+        self.update_terms(q, dq, with_transform=with_transform)
+        data = self.data
+        # g(q) = -(m J_c)^T g_vec for any tree: the gradient of the potential energy -m g^T c.
+        self.g = self._minus_weight @ self.Jc
         if not with_transform:
             return
 
-        pin.computeCoriolisMatrix(model, data, q, dq)
-        pin.computeCentroidalMapTimeVariation(model, data, q, dq)
         C = self.C
         T, dT = self.T, self.dT
         # J_p = m S^T J_c: the linear rows of the centroidal map Ag are m J_c (and of dAg, m J_c_dot)
@@ -207,6 +287,7 @@ class Coordinates:
     def reset_null_space(self) -> None:
         """Forget the carried basis (after a jump in q); the next update seeds a new one."""
         self.Z = None
+        self._work_seeded = False
 
     # ------------------------------------------------------------------ quantities
     def force(self, b: np.ndarray, stiffness) -> np.ndarray:

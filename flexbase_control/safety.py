@@ -12,6 +12,8 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from flexbase_control import kernels
+
 
 class SafetyConfigError(ValueError):
     """An invalid safety setting; the message names the parameter."""
@@ -61,6 +63,7 @@ class TorqueGuard:
 
     ``apply`` never returns a non-finite value: a non-finite request is replaced by the
     previous output (held, then rate-limited as usual) and reported through ``rejected``.
+    ``apply`` runs the compiled kernel (kernels.guard); ``apply_reference`` is the same in numpy.
     """
 
     def __init__(self, effort_limits: np.ndarray, config: SafetyConfig, dt_s: float):
@@ -84,6 +87,18 @@ class TorqueGuard:
 
     def apply(self, tau: np.ndarray) -> np.ndarray:
         """The safe torque for this cycle (a new array); the guard remembers it as the previous one."""
+        if tau.shape != self.previous.shape or tau.dtype != np.float64:
+            return self.apply_reference(np.asarray(tau, dtype=float) if tau.shape == self.previous.shape else tau)
+        out = self._out
+        flags = kernels.guard(tau, self.previous, self.limits, self.max_step, out)
+        if flags:
+            self.rejected += flags & kernels.REJECTED
+            self.clamped += (flags & kernels.CLAMPED) >> 1
+            self.rate_limited += (flags & kernels.RATE_LIMITED) >> 2
+        return out.copy()
+
+    def apply_reference(self, tau: np.ndarray) -> np.ndarray:
+        """``apply`` in numpy: the readable reference of the compiled guard."""
         out, previous, limits = self._out, self.previous, self.limits
         # the sum is finite exactly when every entry is (or the entries are huge: then check one by one)
         if tau.shape != previous.shape or not all_finite(tau):

@@ -70,7 +70,8 @@ def test_pa_returns_base_and_task_and_its_lyapunov_functions_decrease(robot3d):
     v_r, v_s, r_err, power, dissipation = [], [], [], [], []
 
     def record(k, state, law):
-        c = law.coords
+        assert law.backend == "compiled"  # the physics is checked on the path the loops run
+        c = law.coords.work  # the compiled cycle's r, xi and Lambda_r
         r_d, r_dot_d, _ = law.reference(state)
         r_tilde = c.r - r_d
         r_tilde_dot = c.xi[3:6] - r_dot_d

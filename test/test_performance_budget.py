@@ -19,9 +19,10 @@ from flexbase_control.laws import LAW_NAMES
 from flexbase_control.model import RobotModel
 from flexbase_control.stiffness import LinearStiffness
 
-#: pinocchio calls per cycle: computeAllTerms, updateFramePlacements, getFrameJacobian and log3 for every
-#: law; computeCoriolisMatrix and computeCentroidalMapTimeVariation for the transformation (LVD, PA)
-PINOCCHIO_CALLS = {"ci": 4, "ivd": 4, "lvd": 6, "pa": 6}
+#: pinocchio calls per cycle: computeAllTerms, updateFramePlacements and getFrameJacobian for every law;
+#: computeCoriolisMatrix and computeCentroidalMapTimeVariation for the transformation (LVD, PA). The rotation
+#: error's log3 is part of the compiled kernel (flexbase_control/kernels.py), which the cycle calls once.
+PINOCCHIO_CALLS = {"ci": 3, "ivd": 3, "lvd": 5, "pa": 5}
 #: peak memory allocated during one cycle above what was live before it, bytes (measured: CI 1.2 kB,
 #: IVD 1.6 kB, LVD and PA 5.5 kB on numpy 2.4 -- a few dozen 10x10 temporaries at most at a time)
 PEAK_TRANSIENT_BYTES = {"ci": 2_000, "ivd": 2_500, "lvd": 6_000, "pa": 6_000}

@@ -6,7 +6,7 @@ from collections.abc import Mapping
 from typing import Any
 
 from flexbase_control.coordinates import Coordinates
-from flexbase_control.laws.base import ControlState, Law, Task
+from flexbase_control.laws.base import BACKENDS, ControlState, Law, Task
 from flexbase_control.laws.ci import CartesianImpedance
 from flexbase_control.laws.ivd import InertialVibrationDamping
 from flexbase_control.laws.lvd import LinearVibrationDamper
@@ -25,13 +25,16 @@ assert tuple(LAWS) == LAW_NAMES
 
 
 def make_law(name: str, robot: RobotModel, stiffness: Stiffness, gains: Mapping[str, Any] | None = None,
-             *, q_desired: Any, coords: Coordinates | None = None, task: Task | None = None) -> Law:
-    """The law called ``name`` ('ci' | 'ivd' | 'lvd' | 'pa') with validated gains."""
-    return LAWS[check_law_name(name)](robot, stiffness, gains, q_desired=q_desired, coords=coords, task=task)
+             *, q_desired: Any, coords: Coordinates | None = None, task: Task | None = None,
+             backend: str = "compiled") -> Law:
+    """The law called ``name`` ('ci' | 'ivd' | 'lvd' | 'pa') with validated gains; ``backend`` 'compiled' (the
+    numba kernels, default) or 'reference' (numpy)."""
+    return LAWS[check_law_name(name)](robot, stiffness, gains, q_desired=q_desired, coords=coords, task=task,
+                                      backend=backend)
 
 
 __all__ = [
-    "LAWS", "LAW_NAMES", "CartesianImpedance", "ControlState", "Coordinates", "InertialVibrationDamping",
+    "BACKENDS", "LAWS", "LAW_NAMES", "CartesianImpedance", "ControlState", "Coordinates", "InertialVibrationDamping",
     "Law", "LawParameterError", "LinearVibrationDamper", "MomentumBasedApproach", "Task", "gains_from",
     "make_law",
 ]

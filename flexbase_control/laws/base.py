@@ -10,10 +10,14 @@ from typing import Any, ClassVar
 import numpy as np
 import pinocchio as pin
 
+from flexbase_control import kernels
 from flexbase_control.coordinates import Coordinates
 from flexbase_control.laws.params import LawParameterError, gains_from
 from flexbase_control.model import RobotModel
-from flexbase_control.stiffness import Stiffness
+from flexbase_control.stiffness import CubicStiffness, LinearStiffness, Stiffness
+
+#: the implementations of a law's cycle: the compiled kernels (what the loops run) and the numpy reference
+BACKENDS = ("compiled", "reference")
 
 
 @dataclass
@@ -71,6 +75,15 @@ class Task:
         self._error = np.zeros(7)
         self._base_aligned = bool(np.array_equal(self.rotation_base, np.eye(3)))
 
+    def write_constants(self, c: np.ndarray) -> None:
+        """The task's entries of a compiled law's constants vector (see kernels.py)."""
+        nb = self.robot.nb
+        c[kernels.C_POS_D:kernels.C_POS_D + 3] = self.position_desired
+        c[kernels.C_R_D:kernels.C_R_D + 9] = self.rotation_desired.ravel()
+        c[kernels.C_R_B:kernels.C_R_B + 9] = self.rotation_base.ravel()
+        c[kernels.C_ELBOW_D] = self.elbow_desired
+        c[kernels.C_R_DESIRED:kernels.C_R_DESIRED + nb] = self.r_desired
+
     def error_and_jacobian(self, coords: Coordinates, q_m: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """(e, J_x) at the configuration coords was updated with (arrays reused between calls)."""
         nb = self.robot.nb
@@ -95,6 +108,11 @@ class Law(ABC):
 
     Each law validates its gains on construction (LawParameterError naming the parameter)
     and may share a :class:`Coordinates` object with other laws of the same controller.
+
+    ``backend`` chooses the implementation of :meth:`compute`: ``compiled`` (default, the numba
+    kernels of :mod:`flexbase_control.kernels`) or ``reference`` (numpy, :meth:`compute_reference`).
+    The test suite holds the two together; the compiled one is compiled, or loaded from its cache,
+    on construction (:meth:`warm_up`), so that the first cycle does not wait for it.
     """
 
     name: ClassVar[str]
@@ -102,9 +120,15 @@ class Law(ABC):
     uses_base_state: ClassVar[bool] = True
     #: does the law need the coordinate transformation T (and Gamma, Lambda)?
     needs_transform: ClassVar[bool] = True
+    #: the compiled cycle (a kernels.*_cycle function) and whether it reads the momentum estimate
+    cycle_kernel: ClassVar[Any]
+    uses_momentum: ClassVar[bool] = False
 
     def __init__(self, robot: RobotModel, stiffness: Stiffness, gains: Mapping[str, Any] | None = None,
-                 *, q_desired: Any, coords: Coordinates | None = None, task: Task | None = None):
+                 *, q_desired: Any, coords: Coordinates | None = None, task: Task | None = None,
+                 backend: str = "compiled"):
+        if backend not in BACKENDS:
+            raise ValueError(f"backend: expected one of {BACKENDS}, got {backend!r}")
         if stiffness.nb != robot.nb:
             raise LawParameterError(f"stiffness: spring has {stiffness.nb} axes, the base {robot.nb}")
         self.robot = robot
@@ -120,19 +144,99 @@ class Law(ABC):
         self._q = np.zeros(robot.nv)
         self._dq = np.zeros(robot.nv)
         self.configure()
+        self.backend = backend
+        self.constants = self.coords.constants.copy()
+        self.task.write_constants(self.constants)
+        self._write_spring(self.constants)
+        self.write_gains(self.constants)
+        self.constants[kernels.C_REST:kernels.C_REST + robot.nb] = self.b_rest
+        self._elbow = int(robot.elbow_index)
+        self._momentum = np.zeros((3, robot.nb))
+        self._compiled_supported = isinstance(stiffness, LinearStiffness | CubicStiffness)
+        if backend == "compiled" and not self._compiled_supported:
+            self.backend = "reference"  # a spring model the kernels do not know: numpy computes it
+        self.compute = self.compute_compiled if self.backend == "compiled" else self.compute_reference
+        self._cycle_arguments = self.coords.cycle_arguments(self.constants, self._q, self._dq, self._momentum,
+                                                            self._elbow)
+        if self.backend == "compiled":
+            self.warm_up()
 
     @abstractmethod
     def configure(self) -> None:
         """Derive the law's matrices from self.gains (called on construction)."""
 
-    def _update(self, state: ControlState) -> None:
+    def write_gains(self, c: np.ndarray) -> None:
+        """The law's gains into the compiled constants vector (C_K_X, C_D_X, C_GAIN_*; see kernels.py)."""
+        c[kernels.C_K_X:kernels.C_K_X + 7] = self.k_x
+
+    def _write_spring(self, c: np.ndarray) -> None:
+        stiffness, nb = self.stiffness, self.robot.nb
+        K = np.zeros((3, 3))
+        if isinstance(stiffness, CubicStiffness):
+            c[kernels.C_SPRING_CUBIC] = 1.0
+            K[:nb, :nb] = np.diag(stiffness.k)
+            c[kernels.C_SPRING_C:kernels.C_SPRING_C + nb] = stiffness.c
+        elif isinstance(stiffness, LinearStiffness):
+            K[:nb, :nb] = stiffness.k
+        c[kernels.C_SPRING_K:kernels.C_SPRING_K + 9] = K.ravel()
+
+    def _update_state(self, state: ControlState) -> None:
         nb = self.robot.nb
         self._q[:nb] = state.b
         self._q[nb:] = state.q_m
         self._dq[:nb] = state.db
         self._dq[nb:] = state.dq_m
+
+    def _update(self, state: ControlState) -> None:
+        self._update_state(state)
         self.coords.update(self._q, self._dq, with_transform=self.needs_transform)
 
+    def warm_up(self) -> None:
+        """Run the compiled cycle once at the task configuration, so that numba compiles (or loads from its
+        cache) every kernel this law calls with the argument types the loops pass.
+
+        It runs on coordinates of its own: the shared ones may be in use by a running cycle (a law set built
+        for a run-time gain change is warmed up beside the loop)."""
+        robot = self.robot
+        zeros = np.zeros(robot.nb)
+        state = ControlState(0.0, self.task.q_desired.copy(), np.zeros(robot.n), self.b_rest.copy(), zeros,
+                             zeros, zeros, zeros)
+        shared, shared_arguments = self.coords, self._cycle_arguments
+        self.coords = Coordinates(robot)
+        self._cycle_arguments = self.coords.cycle_arguments(self.constants, self._q, self._dq, self._momentum,
+                                                            self._elbow)
+        try:
+            self.compute_compiled(state)
+        finally:
+            self.coords, self._cycle_arguments = shared, shared_arguments
+
+    def compute_compiled(self, state: ControlState) -> np.ndarray:
+        """Joint torques (n,) for this state by the compiled kernels (a new array; NaN where not finite)."""
+        tau = self.torque_into_work(state)
+        return np.full(self.robot.n, np.nan) if tau is None else tau.copy()
+
+    def torque_into_work(self, state: ControlState) -> np.ndarray | None:
+        """The compiled cycle: joint torques (n,) as a view of the coordinates' workspace (valid until the next
+        cycle of any law sharing it), or None when they are not finite."""
+        nb = self.robot.nb
+        q, dq = self._q, self._dq
+        q[:nb] = state.b
+        q[nb:] = state.q_m
+        dq[:nb] = state.db
+        dq[nb:] = state.dq_m
+        if self.uses_momentum:
+            momentum = self._momentum
+            momentum[0] = state.p
+            momentum[1] = state.dp
+            momentum[2] = state.ddp
+        coords = self.coords
+        coords.update_terms(q, dq, with_transform=self.needs_transform)
+        return coords.run_cycle(self.cycle_kernel, self._cycle_arguments, self.needs_transform)
+
     @abstractmethod
+    def compute_reference(self, state: ControlState) -> np.ndarray:
+        """Joint torques (n,) for this state, in numpy: the readable reference of the compiled cycle."""
+
     def compute(self, state: ControlState) -> np.ndarray:
-        """Joint torques (n,) for this state."""
+        """Joint torques (n,) for this state (the backend chosen on construction; replaced per instance)."""
+        return self.compute_reference(state)

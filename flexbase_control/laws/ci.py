@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import numpy as np
 
+from flexbase_control import kernels
 from flexbase_control.laws.base import ControlState, Law
 
 
@@ -15,6 +16,7 @@ class CartesianImpedance(Law):
     """
 
     name = "ci"
+    cycle_kernel = staticmethod(kernels.ci_cycle)
     uses_base_state = False
     needs_transform = False
 
@@ -25,13 +27,18 @@ class CartesianImpedance(Law):
                             + [g["impedance.d_elbow_nms_per_rad"]])
         self.D_x = np.diag(self.d_x)
 
+    def write_gains(self, c: np.ndarray) -> None:
+        """K_x and D_x into the compiled constants."""
+        super().write_gains(c)
+        c[kernels.C_D_X:kernels.C_D_X + 7] = self.d_x
+
     def impedance_torque(self, state: ControlState) -> np.ndarray:
         """tau_imp of (23) at the configuration the coordinates were last updated with."""
         e, J_x = self.task.error_and_jacobian(self.coords, state.q_m)
         wrench = self.k_x * e + self.d_x * (J_x @ state.dq_m)
         return self.coords.g[self.robot.nb:] - J_x.T @ wrench
 
-    def compute(self, state: ControlState) -> np.ndarray:
-        """Joint torques of (23)."""
+    def compute_reference(self, state: ControlState) -> np.ndarray:
+        """Joint torques of (23), in numpy."""
         self._update(state)
         return self.impedance_torque(state)

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import numpy as np
 
+from flexbase_control import kernels
 from flexbase_control.laws.base import ControlState
 from flexbase_control.laws.ci import CartesianImpedance
 
@@ -17,6 +18,7 @@ class InertialVibrationDamping(CartesianImpedance):
     """
 
     name = "ivd"
+    cycle_kernel = staticmethod(kernels.ivd_cycle)
     uses_base_state = True
     needs_transform = False
 
@@ -25,8 +27,13 @@ class InertialVibrationDamping(CartesianImpedance):
         super().configure()
         self.D_b = self.gains["ivd.d_b_ns_per_m"]
 
-    def compute(self, state: ControlState) -> np.ndarray:
-        """Joint torques of (24)."""
+    def write_gains(self, c: np.ndarray) -> None:
+        """K_x, D_x and D_b (C_GAIN_1) into the compiled constants."""
+        super().write_gains(c)
+        c[kernels.C_GAIN_1] = self.D_b
+
+    def compute_reference(self, state: ControlState) -> np.ndarray:
+        """Joint torques of (24), in numpy."""
         self._update(state)
         nb = self.robot.nb
         M = self.coords.M

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import numpy as np
 
+from flexbase_control import kernels
 from flexbase_control.laws.base import ControlState, Law
 
 
@@ -16,6 +17,7 @@ class LinearVibrationDamper(Law):
     """
 
     name = "lvd"
+    cycle_kernel = staticmethod(kernels.lvd_cycle)
 
     def configure(self) -> None:
         """K_r, D_r, K_b, D_v from the gains."""
@@ -27,8 +29,13 @@ class LinearVibrationDamper(Law):
         self.K_b, self.D_v = self.k_b * np.eye(nb), self.d_v * np.eye(k)
         self._xi_u = np.zeros(self.robot.nv)
 
-    def compute(self, state: ControlState) -> np.ndarray:
-        """Joint torques of (25) via (17)."""
+    def write_gains(self, c: np.ndarray) -> None:
+        """K_x, then K_r, D_r, K_b, D_v as C_GAIN_1..4, into the compiled constants."""
+        super().write_gains(c)
+        c[kernels.C_GAIN_1:kernels.C_GAIN_4 + 1] = (self.k_r, self.d_r, self.k_b, self.d_v)
+
+    def compute_reference(self, state: ControlState) -> np.ndarray:
+        """Joint torques of (25) via (17), in numpy."""
         self._update(state)
         c, nb = self.coords, self.robot.nb
         xi = c.xi

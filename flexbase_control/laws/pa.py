@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import numpy as np
 
+from flexbase_control import kernels
 from flexbase_control.laws.base import ControlState, Law
 
 
@@ -18,6 +19,8 @@ class MomentumBasedApproach(Law):
     """
 
     name = "pa"
+    cycle_kernel = staticmethod(kernels.pa_cycle)
+    uses_momentum = True
 
     def configure(self) -> None:
         """K_r, D_r, D_v, K_p from the gains."""
@@ -30,13 +33,18 @@ class MomentumBasedApproach(Law):
         self._xi_f = np.zeros(self.robot.nv)
         self._xi_u = np.zeros(self.robot.nv)
 
+    def write_gains(self, c: np.ndarray) -> None:
+        """K_x, then K_r, D_r, D_v, K_p as C_GAIN_1..4, into the compiled constants."""
+        super().write_gains(c)
+        c[kernels.C_GAIN_1:kernels.C_GAIN_4 + 1] = (self.k_r, self.d_r, self.d_v, self.k_p)
+
     def reference(self, state: ControlState) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         """(r_d, r_dot_d, r_ddot_d) of (13) and its derivatives, from the momentum estimate."""
         k_p = self.k_p
         return self.task.r_desired - k_p * state.p, -k_p * state.dp, -k_p * state.ddp
 
-    def compute(self, state: ControlState) -> np.ndarray:
-        """Joint torques of (14), (16) via (17)."""
+    def compute_reference(self, state: ControlState) -> np.ndarray:
+        """Joint torques of (14), (16) via (17), in numpy."""
         self._update(state)
         c, nb = self.coords, self.robot.nb
         xi = c.xi
