@@ -68,6 +68,7 @@ from filterpy.kalman import predict as kalman_predict
 from scipy.linalg import expm
 from scipy.stats import chi2
 
+from flexbase_control import estimation_kernels as kernels
 from flexbase_control.stiffness import LinearStiffness, Stiffness
 
 KINDS = ("model", "model_free")
@@ -216,6 +217,14 @@ class BaseEstimate:
     health: str
     f_ext: np.ndarray | None = None
     cov_f_ext: np.ndarray | None = None
+
+    @classmethod
+    def _unchecked(cls, **values: Any) -> BaseEstimate:
+        """An estimate from every field by name, without the frozen dataclass's per-field ``object.__setattr__``
+        (about 2 us of a 1 kHz update); for the estimator's own use, which always passes all fields."""
+        estimate = object.__new__(cls)
+        estimate.__dict__.update(values)
+        return estimate
 
 
 def discretise(a: np.ndarray, qc: np.ndarray, dt: float,
@@ -515,7 +524,7 @@ class BaseEstimator:
     """
 
     def __init__(self, config: EstimatorConfig, *, nb: int, m_b: float, m_r: float,
-                 weight: Any, stiffness: Stiffness | None):
+                 weight: Any, stiffness: Stiffness | None, compiled: bool = True):
         if not isinstance(config, EstimatorConfig):
             raise EstimatorInputError(f"config: expected an EstimatorConfig, got {type(config).__name__}")
         if isinstance(nb, bool) or not isinstance(nb, int | np.integer) or not 1 <= nb <= 3:
@@ -557,7 +566,20 @@ class BaseEstimator:
         self._arm = _ArmComBuffer(nb, max(1024, 2 * math.ceil((config.history_s + 0.1) * 10000.0)))
         self._hjac = lambda _x: self._h
         self._hx = lambda x: x[:nb]
+        # The compiled path (estimation_kernels) covers the linear spring model, the filter of every scenario;
+        # the EKF and the model-free filter, and compiled=False, take the numpy path, which is its reference.
+        self._compiled = bool(compiled) and config.kind == "model" and self._model.linear
+        if self._compiled:
+            kernels.warm_up()
+            self._inputs = np.empty((3, nb))  # z_c, r-dot at the stamp, the step's input u
+            self._out_rows = kernels.output_rows(nb)
+            self._spring_k = np.ascontiguousarray(self.stiffness.hessian(np.zeros(nb)))
         self.reset()
+
+    @property
+    def compiled(self) -> bool:
+        """Whether the compiled kernels do the arithmetic around the filter (else the numpy reference path)."""
+        return self._compiled
 
     @property
     def filter_name(self) -> str:
@@ -659,18 +681,24 @@ class BaseEstimator:
         r_mid, _ = self._arm.at(t0 + 0.5 * dt)
         a = self._model.jacobian(x, r_mid)
         if self._model.linear:
-            key = round(dt / _DT_QUANTUM_S)
-            cached = self._dt_cache.get(key)
-            if cached is None:
-                if len(self._dt_cache) >= _DT_CACHE_SIZE:
-                    self._dt_cache.clear()
-                cached = discretise(a, self._model.qc, key * _DT_QUANTUM_S, self._model.input_matrix)
-                self._dt_cache[key] = cached
-            phi, qd, b_in = cached
+            phi, qd, b_in = self._linear_discretisation(dt)
         else:
             phi, qd, b_in = discretise(a, self._model.qc, dt, self._model.input_matrix)
         u = self._model.affine_input(x, r_mid)
         return phi, qd, (0.0 if u is None else b_in), (0.0 if u is None else u)
+
+    def _linear_discretisation(self, dt: float) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """(Phi, Qd, Gamma B) of a linear model over dt, cached per dt quantised to _DT_QUANTUM_S."""
+        key = round(dt / _DT_QUANTUM_S)
+        cached = self._dt_cache.get(key)
+        if cached is None:
+            if len(self._dt_cache) >= _DT_CACHE_SIZE:
+                self._dt_cache.clear()
+            # a linear model's Jacobian does not depend on the state or the input
+            a = self._model.jacobian(self._kf.x, np.zeros(self.nb))
+            cached = discretise(a, self._model.qc, key * _DT_QUANTUM_S, self._model.input_matrix)
+            self._dt_cache[key] = cached
+        return cached
 
     def _propagate(self, x: np.ndarray, cov: np.ndarray, t0: float, t1: float) -> tuple[np.ndarray,
                                                                                           np.ndarray]:
@@ -691,6 +719,8 @@ class BaseEstimator:
 
     def _apply_measurement(self, stamp: float, z: np.ndarray, replay: bool = False) -> str:
         """Use a measurement newer than the filter state; the state moves to its stamp."""
+        if self._compiled:
+            return self._apply_measurement_compiled(stamp, z, replay)
         r, r_dot = self._arm.at(stamp)
         z_c = z + self._model.mu * r
         lost = self._t is not None and stamp - self._last_accepted > self.config.lost_timeout_s
@@ -719,6 +749,44 @@ class BaseEstimator:
             self._last_accepted = stamp
             self._gated_since = math.inf
         self._history.push(stamp, self._kf.x, self._kf.P, z, (self._last_accepted, self._gated_since))
+        return outcome
+
+    def _apply_measurement_compiled(self, stamp: float, z: np.ndarray, replay: bool) -> str:
+        """_apply_measurement of the linear spring model with the compiled kernels around filterpy's predict and
+        update: the same steps and bookkeeping, without the numpy calls around them."""
+        kf, arm, model = self._kf, self._arm, self._model
+        t0 = stamp if self._t is None else self._t
+        inputs = self._inputs
+        kernels.measurement_inputs(arm._t, arm._rows, arm._count, stamp, t0 + 0.5 * (stamp - t0), z, kf.x,
+                                   model.weight, self._spring_k, model.mu, inputs)
+        z_c, r_dot, u = inputs  # views of the scratch rows: filterpy copies z, initial() concatenates
+        lost = self._t is not None and stamp - self._last_accepted > self.config.lost_timeout_s
+        if self._t is None or lost:
+            outcome = self._initialise(stamp, z_c, r_dot, count=lost and not replay)
+        else:
+            if stamp > self._t:  # one step: a linear model's discretisation is exact for any length
+                phi, qd, gamma_b = self._linear_discretisation(stamp - self._t)
+                kf.x, kf.P = kalman_predict(kf.x, kf.P, F=phi, Q=qd, u=u, B=gamma_b)
+                self._t = stamp
+            # filterpy's update binds new arrays to x and P: the prior needs no copy to be restored
+            x_prior, cov_prior = kf.x, kf.P
+            # H given: filterpy then skips reshaping z (for one axis a float: its copy of z is then free)
+            kf.update(float(z_c[0]) if self.nb == 1 else z_c, H=self._h)
+            y = kf.y
+            d2 = (y[0] * kf.SI[0, 0]) * y[0] if self.nb == 1 else float(y @ kf.SI @ y)  # = mahalanobis**2
+            if d2 <= self._gate:
+                outcome = ACCEPTED
+            else:
+                kf.x, kf.P = x_prior, cov_prior
+                self._gated_since = min(self._gated_since, stamp)
+                if stamp - self._gated_since >= self.config.reinit_after_gated_s:
+                    outcome = self._initialise(stamp, z_c, r_dot, count=not replay)
+                else:
+                    outcome = GATED
+        if outcome == ACCEPTED:
+            self._last_accepted = stamp
+            self._gated_since = math.inf
+        self._history.push(stamp, kf.x, kf.P, z, (self._last_accepted, self._gated_since))
         return outcome
 
     def _initialise(self, stamp: float, z_c: np.ndarray, r_dot: np.ndarray, count: bool) -> str:
@@ -792,9 +860,32 @@ class BaseEstimator:
         if t - self._t > self.config.degraded_timeout_s:
             self._commit_prediction(t - 0.5 * self.config.degraded_timeout_s)
         t_eval = max(t, self._t)
+        if self._compiled:
+            return self._estimate_compiled(t_eval, health)
         x, cov = self._propagate(self._kf.x, self._kf.P, self._t, t_eval)
         r, r_dot = self._arm.at(t_eval)
         return BaseEstimate(t_s=t_eval, health=health, **self._model.outputs(x, cov, r, r_dot))
+
+    def _estimate_compiled(self, t_eval: float, health: str) -> BaseEstimate:
+        """The linear spring model's estimate at t_eval >= the filter's time: one compiled call predicts a copy of
+        the state (with the cached Phi, Qd, Gamma B) and fills one block whose rows the estimate's arrays view."""
+        kf, arm, model, nb = self._kf, self._arm, self._model, self.nb
+        dt = t_eval - self._t
+        if dt > 0:
+            phi, qd, gamma_b = self._linear_discretisation(dt)
+        else:  # no step: placeholders of the kernel's argument types
+            phi, qd, gamma_b = kf.P, kf.P, model.input_matrix
+        out = np.empty((self._out_rows, nb))
+        kernels.query_linear_spring(kf.x, kf.P, phi, qd, gamma_b, dt > 0, arm._t, arm._rows, arm._count,
+                                    self._t + 0.5 * dt, t_eval, model.weight, self._spring_k, model.m, model.m_r,
+                                    out)
+        c = kernels.OUT_VECTORS
+        return BaseEstimate._unchecked(
+            t_s=t_eval, b=out[kernels.OUT_B], b_dot=out[kernels.OUT_B_DOT], p=out[kernels.OUT_P],
+            p_dot=out[kernels.OUT_P_DOT], p_ddot=out[kernels.OUT_P_DDOT], cov_b=out[c:c + nb],
+            cov_b_dot=out[c + nb:c + 2 * nb], cov_p=out[c + 2 * nb:c + 3 * nb], cov_p_dot=out[c + 3 * nb:c + 4 * nb],
+            cov_p_ddot=out[c + 4 * nb:c + 5 * nb], health=health, f_ext=out[kernels.OUT_F_EXT],
+            cov_f_ext=out[c + 5 * nb:c + 6 * nb])
 
     def _uninitialised_estimate(self, t: float, health: str) -> BaseEstimate:
         nb = self.nb

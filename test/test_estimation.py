@@ -788,3 +788,89 @@ def test_update_and_query_cost():
     for name, c in cost.items():
         bound_us = 250.0 if name == "model (EKF)" else 150.0
         assert c["update_us"] < bound_us and c["query_us"] < bound_us, name
+
+
+# ---------------------------------------------------------------------------- compiled path against the reference
+
+_ESTIMATE_FIELDS = ("b", "b_dot", "p", "p_dot", "p_ddot", "cov_b", "cov_b_dot", "cov_p", "cov_p_dot", "cov_p_ddot",
+                    "f_ext", "cov_f_ext")
+
+
+def _replay_all(estimator: BaseEstimator, truth, t_end: float, *, seed: int, dropped=(), corrupt=None,
+                arrival_delay=None) -> tuple[list, list, dict]:
+    """Every estimate (all fields) and outcome of _run's camera and queries, for comparing two estimators."""
+    estimates, outcomes = [], []
+
+    class Recording:
+        """Passes every call on to the estimator and keeps what it returns."""
+
+        nb = estimator.nb
+
+        def set_arm_com(self, *args):
+            return estimator.set_arm_com(*args)
+
+        def add_measurement(self, *args, **kwargs):
+            outcomes.append(estimator.add_measurement(*args, **kwargs))
+            return outcomes[-1]
+
+        def estimate(self, t):
+            estimates.append(estimator.estimate(t))
+            return estimates[-1]
+
+    _run(Recording(), truth, t_end, seed=seed, dropped=dropped, corrupt=corrupt, arrival_delay=arrival_delay)
+    return estimates, outcomes, dict(estimator.counters)
+
+
+@pytest.mark.parametrize("nb", [1, 3])
+def test_the_compiled_path_gives_the_reference_numbers(nb):
+    """The numba kernels around filterpy (linear spring model) against the numpy path they replace, on a moving
+    arm with outliers, a lasting jump (re-initialisation), a gap long enough to lose the estimate, and late and
+    out-of-order markers: the same outcomes and counters, every output equal to round-off."""
+    if nb == 1:
+        spring, weight = LinearStiffness(K_SPRING, nb=1), WEIGHT_1D
+        arm = Arm(np.array([0.1]), amplitudes_m=np.array([[0.05], [0.02]]), frequencies_hz=np.array([1.5, 4.0]))
+        offset = np.array([-AMPLITUDE_M])
+    else:
+        weight = np.array([0.0, 0.0, -M * G])
+        spring = LinearStiffness(_K3, nb=3)
+        arm = Arm(np.array([0.05, 0.0, 0.1]), amplitudes_m=np.array([[0.03, 0.0, 0.01], [0.0, 0.02, 0.02]]),
+                  frequencies_hz=np.array([1.0, 2.5]))
+        offset = np.array([0.02, -0.03, -0.05])
+    truth = IvpTruth(spring, weight, arm, b0=spring.rest_point(weight) + offset, t_end=2.0)
+    corrupt = {k: np.full(nb, 0.05) for k in (300, 301, 700)}
+    corrupt.update({k: np.full(nb, 0.03) for k in range(1600, 1700)})  # gated, then followed
+    delays = {k: 2.5e-3 for k in range(100, 600, 9)}
+    delays.update({k: 20e-3 for k in range(110, 600, 40)})
+    dropped = range(900, 1300)  # 400 ms without markers: degraded, lost, re-initialised
+    runs = {}
+    for compiled in (True, False):
+        est = BaseEstimator(EstimatorConfig(), nb=nb, m_b=M_B, m_r=M_R, weight=weight, stiffness=spring,
+                            compiled=compiled)
+        assert est.compiled is compiled
+        runs[compiled] = _replay_all(est, truth, 2.0, seed=91, dropped=dropped, corrupt=corrupt,
+                                     arrival_delay=delays)
+    (fast, fast_outcomes, fast_counters), (ref, ref_outcomes, ref_counters) = runs[True], runs[False]
+    assert fast_outcomes == ref_outcomes and fast_counters == ref_counters
+    assert {"accepted", "gated"} <= set(ref_outcomes)
+    assert ref_counters["reinitialised"] >= 2 and ref_counters["refiltered"] > 10
+    assert [e.health for e in fast] == [e.health for e in ref]
+    assert {"ok", "degraded", "lost"} <= {e.health for e in ref}
+    np.testing.assert_array_equal([e.t_s for e in fast], [e.t_s for e in ref])
+    # before the first marker both return the same shared "unknown" estimate (infinite variances, no f_ext)
+    known = [i for i, e in enumerate(ref) if e.health != "uninitialised"]
+    assert len(known) > 0.9 * len(ref)
+    for name in _ESTIMATE_FIELDS:
+        got = np.array([getattr(fast[i], name) for i in known])
+        want = np.array([getattr(ref[i], name) for i in known])
+        assert got.shape == want.shape, name
+        # round-off: relative, and near zero relative to the field's scale (off-diagonal covariances cross zero)
+        np.testing.assert_allclose(got, want, rtol=1e-10, atol=1e-13 * np.abs(want).max(), err_msg=name)
+
+
+def test_the_compiled_path_covers_the_linear_spring_model_only():
+    """The EKF (nonlinear spring) and the model-free filter take the numpy path; so does compiled=False."""
+    assert _estimator().compiled
+    assert not _estimator(stiffness=CubicStiffness(K_SPRING, 100.0, nb=1)).compiled
+    assert not _estimator("model_free").compiled
+    assert not BaseEstimator(EstimatorConfig(), nb=1, m_b=M_B, m_r=M_R, weight=WEIGHT_1D,
+                             stiffness=LinearStiffness(K_SPRING, nb=1), compiled=False).compiled
