@@ -149,6 +149,7 @@ class Harness:
         self.rng = np.random.default_rng(seed)
         self.received = Received()
         self.markers_sent: list[float] = []  # stamps of the good markers
+        self.bad_sent: dict[str | None, int] = {}  # bad markers sent, per kind of marker hook
         self.ticks = 0
         # the arm is still: the good joint state and the clock are sent pre-serialised, only their stamps
         # patched (the first field of both; little-endian CDR after a 4-byte header), to spare the CPU
@@ -185,7 +186,9 @@ class Harness:
     def run(self, duration_s: float, *, markers: bool = True, marker_hook=None, joint_hook=None) -> None:
         """Publish for duration_s; hooks return the messages to send instead of (or besides) the good one."""
         deadline = time.monotonic()
-        end = deadline + duration_s
+        # half a tick short of the end: summing TICK_S lands within round-off of it, which ran one tick more (or
+        # less) in most calls and sent a 21st marker of a kind meant to be sent 20 times
+        end = deadline + duration_s - 0.5 * TICK_S
         while deadline < end:
             now = self.now()
             stamp_now = s_to_stamp(now)
@@ -205,6 +208,9 @@ class Harness:
                     self.markers_sent.append(stamp)
                     for msg in (marker_hook(self, good, now) if marker_hook else [good]):
                         self.pub_marker.publish(msg)
+                    if marker_hook is not None:
+                        kind = getattr(marker_hook, "kind", None)
+                        self.bad_sent[kind] = self.bad_sent.get(kind, 0) + 1
                 self.drain()
             self.ticks += 1
             deadline += TICK_S
@@ -520,6 +526,7 @@ def _bad_marker(kind: str):
             "stale": lambda: h.marker(now - 5.0),
         }[kind]()
         return [good, bad]
+    hook.kind = kind  # the harness counts the bad markers it sent by this
     return hook
 
 
@@ -570,6 +577,8 @@ def test_bad_inputs_change_nothing_and_are_counted(running):
     before = h.wait_for_diagnostics(lambda d: True)
     start = h.now()
     per_kind = 20
+    h.bad_sent.clear()
+    log_start = len(_log(tmp, "wall"))  # the module's node logged earlier tests' faults before this one
     for kind in MARKER_FAULTS:
         h.run(per_kind * MARKER_EVERY * TICK_S, marker_hook=_bad_marker(kind))
     h.run(0.1)
@@ -601,9 +610,11 @@ def test_bad_inputs_change_nothing_and_are_counted(running):
     assert after["health"] == "ok"
     # a refused marker publishes nothing: one publication per accepted marker at most
     assert delta["published"] - delta["published_idle"] <= delta["accepted"] + 3
+    # counted as sent, not assumed from the run's duration (a stalled harness sends fewer)
+    assert all(0 < h.bad_sent.get(kind, 0) <= per_kind for kind in MARKER_FAULTS), h.bad_sent
     expected = {}
-    for fault in MARKER_FAULTS.values():
-        expected[fault] = expected.get(fault, 0) + per_kind
+    for kind, fault in MARKER_FAULTS.items():
+        expected[fault] = expected.get(fault, 0) + h.bad_sent[kind]
     for fault, count in expected.items():
         # good markers held up beyond history_s by a loaded machine are refused as stale too
         most = math.inf if fault == "stale_stamp" else count
@@ -616,7 +627,7 @@ def test_bad_inputs_change_nothing_and_are_counted(running):
     seen = {key.split()[-1] for key in after if key.startswith(f"fault {TOPIC_JOINT_STATES}")}
     assert seen - set(joint_faults) <= {"stale_stamp"}  # (a good one, where the machine held us up)
     # one clear, throttled line per topic and fault
-    log = _log(tmp, "wall")
+    log = _log(tmp, "wall")[log_start:]
     for topic, faults in ((TOPIC_MARKER_POSE, MARKER_FAULTS.values()), (TOPIC_JOINT_STATES, JOINT_FAULTS.values())):
         for fault in set(faults):
             lines = re.findall(rf"{re.escape(topic)}: refused input \({fault}\)", log)
