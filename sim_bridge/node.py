@@ -121,7 +121,14 @@ from flexbase_control.nodes.common import (
     s_to_stamp,
     status,
 )
-from flexbase_control.nodes.wire import PatchedMessage, sentinels
+from flexbase_control.nodes.wire import (
+    TAG_ANY,
+    TAG_NONE,
+    PatchedMessage,
+    lockstep_tag,
+    sentinels,
+    stamp_ns,
+)
 from flexbase_control.realtime import RateStats
 from sim_bridge.camera import CameraConfig
 from sim_bridge.scenario import DEFAULTS, SCENARIOS, ScenarioError, scenario_camera, scenario_plant
@@ -140,6 +147,8 @@ DIAGNOSTICS_PERIOD_S = 1.0
 #: timer slack asked of Linux for the loop thread (the default 50 us would be 15 % of a period)
 TIMER_SLACK_NS = 1000
 _PR_SET_TIMERSLACK = 29
+#: an estimate stamped this close before the step still answers it (the estimator's query grid rounds to ns)
+_ANSWER_TOLERANCE_NS = 1000
 #: floating-point tolerance of time comparisons (ages, durations)
 _TIME_EPS_S = 1e-9
 
@@ -361,7 +370,8 @@ class SimBridge(Node):
         self._joint_wire = PatchedMessage(
             JointState(name=list(self.joints), position=sentinels("position", n).tolist(),
                        velocity=sentinels("velocity", n).tolist(), effort=sentinels("effort", n).tolist()),
-            {"position": n, "velocity": n, "effort": n})
+            {"position": n, "velocity": n, "effort": n},
+            frame_id_width=len(lockstep_tag(0, 0)) if self.lockstep else 0)
         self._clock_wire = PatchedMessage(Clock(), {})
         truth = Odometry(child_frame_id="base")
         truth.header.frame_id = "world"
@@ -386,6 +396,9 @@ class SimBridge(Node):
         self._held = np.zeros(plant.n)
         self._held_at: float | None = None
         self._last_applied = plant.applied_torque
+        self._estimate_due = False
+        self._step_ns = 0
+        self._awaited_base_ns = TAG_NONE  # no estimate answered yet: the controller must use none
         self._wall_offset_s = 0.0
         self.brakes_on = True
         self.commands_received = 0
@@ -472,12 +485,15 @@ class SimBridge(Node):
                 deadline = start
             if self._emitted_step != self.step_index:
                 self._emit_state()
-            if self.duration_s > 0 and self.plant.time_s >= self.duration_s - _TIME_EPS_S:
-                return
             if in_lockstep and not self._answered:
                 self._await_command(self.command_wait_s)
             elif not in_lockstep:
                 self._take_commands()
+            if self._estimate_due:  # after the command: the two answers were computed at the same time
+                self._await_estimator()
+            # the last state's answers are waited for too: every run ends with the same messages sent
+            if self.duration_s > 0 and self.plant.time_s >= self.duration_s - _TIME_EPS_S:
+                return
             self._advance()
             deadline = time.monotonic() if in_lockstep else deadline + dt
             end = time.monotonic()
@@ -540,7 +556,12 @@ class SimBridge(Node):
             self._wall_offset_s = time.time() - self.plant.time_s
 
     def _emit_state(self) -> None:
-        """Publish the state of the current step (lockstep: with the drains and the estimator wait)."""
+        """Publish the state of the current step: /clock, the base truth, the markers and the joint state.
+
+        Lockstep: after the drain, all at once, the joint state tagged (wire.lockstep_tag) with the
+        base estimate its answer must use and the newest marker sent with it; the loop then waits for
+        both answers (_await_answers).
+        """
         plant = self.plant
         t = plant.time_s
         if self.lockstep:
@@ -552,18 +573,28 @@ class SimBridge(Node):
         if self.step_index % self.truth_every == 0:
             self._publish_truth(stamp)
         delivered = self.camera.observe(t, plant.marker_position())
+        marker_ns = TAG_NONE
         for measurement in delivered:
-            self._marker_pub.publish(self._marker_wire.render(measurement.stamp_s + self._wall_offset_s,
-                                                              position=measurement.position))
+            raw = self._marker_wire.render(measurement.stamp_s + self._wall_offset_s, position=measurement.position)
+            self._marker_pub.publish(raw)
+            marker_ns = max(marker_ns, stamp_ns(raw))
             self.markers_published += 1
-        if delivered and self.lockstep and self.wait_for_estimator and self.estimator_present:
-            self._await_estimator()
         order = self._to_msg
-        self._last_joint_bytes = self._joint_wire.render(stamp, position=plant.q_m[order], velocity=plant.dq_m[order],
-                                                         effort=self._last_applied[order])
+        tag = lockstep_tag(self._base_tag_ns(), marker_ns) if self.lockstep else None
+        self._last_joint_bytes = self._joint_wire.render(stamp, frame_id=tag, position=plant.q_m[order],
+                                                         velocity=plant.dq_m[order], effort=self._last_applied[order])
         self._joint_pub.publish(self._last_joint_bytes)
+        # the estimator's answer to these markers is stamped at this step (its prediction to now)
+        self._step_ns = stamp_ns(self._last_joint_bytes)
+        self._estimate_due = bool(delivered) and self.lockstep and self.wait_for_estimator and self.estimator_present
         self._emitted_step = self.step_index
         self._answered = False
+
+    def _base_tag_ns(self) -> int:
+        """The stamp of the estimate the answer to this step's joint state must use (tag's base field)."""
+        if not (self.wait_for_estimator and self.estimator_present):
+            return TAG_ANY  # the estimator is not waited for: which estimate the controller has is not ours to say
+        return self._awaited_base_ns
 
     def _publish_truth(self, stamp_s: float) -> None:
         plant = self.plant
@@ -629,7 +660,7 @@ class SimBridge(Node):
                 self._accept(taken[0])
             else:
                 self.stale_commands += 1
-        while self._base_state_sub.handle.take_message(Odometry, False) is not None:
+        while self._base_state_sub.handle.take_message(Odometry, True) is not None:
             if not self.estimator_present and self.wait_for_estimator and self.state == "running":
                 self.estimator_present = True
                 self.get_logger().info("lockstep: the estimator is back, waiting for it again")
@@ -657,11 +688,21 @@ class SimBridge(Node):
         return False
 
     def _await_estimator(self) -> None:
+        """Wait (wall time, bounded) for the estimator's answer to this step's markers: a base state stamped now.
+
+        Earlier stamps (predictions it published before its answer) are not the answer. The answer's
+        stamp is what the next joint states tell the controller to use.
+        """
+        self._estimate_due = False
         started = time.monotonic()
+        take = self._base_state_sub.handle.take_message
         while not self._stopping():
-            if self._base_state_sub.handle.take_message(Odometry, False) is not None:
-                self.estimator_answers += 1
-                return
+            while (taken := take(Odometry, True)) is not None:
+                answer_ns = stamp_ns(taken[0])
+                if answer_ns >= self._step_ns - _ANSWER_TOLERANCE_NS:
+                    self.estimator_answers += 1
+                    self._awaited_base_ns = answer_ns
+                    return
             waited = time.monotonic() - started
             if waited >= self.estimator_wait_s:
                 break
@@ -670,6 +711,7 @@ class SimBridge(Node):
         if not self._stopping():
             self.estimator_wait_timeouts += 1
             self.estimator_present = False
+            self._awaited_base_ns = TAG_ANY
             self.get_logger().warning(
                 f"lockstep: no answer on {TOPIC_BASE_STATE} within {self.estimator_wait_s:g} s at "
                 f"t = {self.plant.time_s:.4f} s: going on without waiting [{self.estimator_wait_timeouts} so far]",

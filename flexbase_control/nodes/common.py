@@ -193,15 +193,17 @@ class MessageWaiter:
     spin_once costs hundreds of us of Python per message.
     """
 
-    def __init__(self, subscription, context) -> None:
+    def __init__(self, subscription, context, *more) -> None:
         self.subscription = subscription
-        self._wait_set = _rclpy.WaitSet(1, 0, 0, 0, 0, 0, context.handle)
+        self._subscriptions = (subscription, *more)  # ``more``: wake on any of these too
+        self._wait_set = _rclpy.WaitSet(len(self._subscriptions), 0, 0, 0, 0, 0, context.handle)
 
     def wait(self, timeout_s: float) -> None:
-        """Return once a message is ready on the subscription, or after timeout_s (>= 0) seconds."""
+        """Return once a message is ready on a subscription, or after timeout_s (>= 0) seconds."""
         wait_set = self._wait_set
         wait_set.clear_entities()
-        wait_set.add_subscription(self.subscription.handle)
+        for subscription in self._subscriptions:
+            wait_set.add_subscription(subscription.handle)
         wait_set.wait(max(0, int(timeout_s * 1e9)))
 
 

@@ -26,6 +26,7 @@ from __future__ import annotations
 
 import math
 import os
+import struct
 import sys
 import threading
 import time
@@ -39,6 +40,7 @@ from nav_msgs.msg import Odometry
 from rcl_interfaces.msg import SetParametersResult
 from rclpy.node import Node
 from rclpy.parameter import Parameter
+from rclpy.qos import DurabilityPolicy, HistoryPolicy, QoSProfile, ReliabilityPolicy
 from rosgraph_msgs.msg import Clock
 from sensor_msgs.msg import JointState
 from std_msgs.msg import Float64MultiArray
@@ -76,17 +78,78 @@ from flexbase_control.nodes.common import (
     take_latest,
 )
 from flexbase_control.nodes.wire import (
+    TAG_ANY,
+    TAG_NONE,
     Float64ArrayWriter,
     JointStateWire,
     WireError,
+    parse_lockstep_tag,
     read_clock,
     read_odometry,
+    stamp_ns,
 )
 from flexbase_control.realtime import RateStats, run_at_rate, tune_thread
 from flexbase_control.safety import SafetyConfig, SafetyConfigError
 from flexbase_control.stiffness import StiffnessError, stiffness_from_config
 
 LOOP_MODES = ("thread", "timer", "triggered")
+#: triggered loop: estimates published while it computes must not push out the one the next joint state names
+QOS_ESTIMATES_TRIGGERED = QoSProfile(depth=10, history=HistoryPolicy.KEEP_LAST,
+                                     reliability=ReliabilityPolicy.BEST_EFFORT, durability=DurabilityPolicy.VOLATILE)
+#: triggered loop: estimates kept while no joint state asked for them (a few steps' worth is plenty)
+_ESTIMATES_KEPT = 32
+
+
+class TaggedEstimates:
+    """Triggered loop: the base states and momenta taken so far, by stamp, for the joint state that names one.
+
+    Both are kept raw (only their stamps are read here); the node reads the chosen pair as usual.
+    """
+
+    def __init__(self, sub_base, sub_momentum, context, wait_s: float):
+        self.sub_base, self.sub_momentum = sub_base, sub_momentum
+        self.wait_s = wait_s
+        self.base: dict[int, bytes] = {}
+        self.momentum: dict[int, bytes] = {}
+        self._waiter = MessageWaiter(sub_base, context, sub_momentum)
+
+    def take(self) -> None:
+        """Move every waiting message into the store (the oldest are forgotten beyond _ESTIMATES_KEPT)."""
+        for sub, store in ((self.sub_base, self.base), (self.sub_momentum, self.momentum)):
+            while (taken := sub.handle.take_message(Odometry, True)) is not None:
+                try:
+                    store[stamp_ns(taken[0])] = taken[0]
+                except struct.error:
+                    store[-1] = taken[0]  # too short for a stamp: the node's reader counts it as malformed
+                if len(store) > _ESTIMATES_KEPT:
+                    del store[min(store)]
+
+    def newest(self) -> tuple[bytes | None, bytes | None]:
+        """The newest base state and momentum at hand (each None if there is none), the store emptied."""
+        self.take()
+        pair = (self.base[max(self.base)] if self.base else None,
+                self.momentum[max(self.momentum)] if self.momentum else None)
+        self.base.clear()
+        self.momentum.clear()
+        return pair
+
+    def wait_for(self, wanted_ns: int) -> tuple[bytes, bytes] | None:
+        """The pair stamped wanted_ns, waiting up to wait_s (wall) for it; None on a timeout.
+
+        Older entries are dropped; newer ones stay for the joint states that will name them.
+        """
+        deadline = time.monotonic() + self.wait_s
+        while wanted_ns not in self.base or wanted_ns not in self.momentum:
+            remaining = deadline - time.monotonic()
+            if remaining <= 0:
+                return None
+            self._waiter.wait(min(remaining, 0.05))
+            self.take()
+        pair = self.base[wanted_ns], self.momentum[wanted_ns]
+        for store in (self.base, self.momentum):
+            for stamp in [s for s in store if s <= wanted_ns]:
+                del store[stamp]
+        return pair
 _MODE_LOG_PERIOD_S = 0.5
 _SAFETY_DEFAULTS = SafetyConfig()
 
@@ -119,6 +182,8 @@ PARAMETERS: tuple[ParamSpec, ...] = (
               "joint damping of the safe mode, N m s/rad", read_only=True),
     ParamSpec("joints", [""], "joint order of the commands (default: the model's arm joints)", read_only=True),
     ParamSpec("loop.mode", "thread", "thread | timer | triggered (one cycle per joint state)", read_only=True),
+    ParamSpec("loop.estimate_wait_s", 0.5, "triggered: longest wait (wall time) for the base estimate a lockstep "
+              "joint state names, s", read_only=True),
     ParamSpec("loop.cpu", -1, "pin the loop thread to this CPU (-1: no pinning)", read_only=True),
     ParamSpec("loop.realtime_priority", 0, "SCHED_FIFO priority of the loop thread (0: normal)", read_only=True),
     ParamSpec("base_frame_id", "world", "expected frame_id of the base estimate", read_only=True),
@@ -159,6 +224,8 @@ class ControllerNode(Node):
             raise NodeStartError(str(exc)) from None
         if values["loop.mode"] not in LOOP_MODES:
             raise NodeStartError(f"loop.mode: expected one of {LOOP_MODES}, got {values['loop.mode']!r}")
+        if not (math.isfinite(values["loop.estimate_wait_s"]) and values["loop.estimate_wait_s"] > 0):
+            raise NodeStartError(f"loop.estimate_wait_s: must be > 0 and finite, got {values['loop.estimate_wait_s']}")
         if not (math.isfinite(values["diagnostics_period_s"]) and values["diagnostics_period_s"] > 0):
             raise NodeStartError(f"diagnostics_period_s: must be > 0 and finite, got {values['diagnostics_period_s']}")
         # refused here rather than ignored (or warned about) by the loop thread once running
@@ -189,6 +256,8 @@ class ControllerNode(Node):
         self.momentum_stamp_s = -math.inf
         self.base = BaseInput(np.zeros(nb), np.zeros(nb), np.zeros(nb), np.zeros(nb), np.zeros(nb), "lost")
         self.have_base = False
+        self._applied_estimate_ns = TAG_NONE  # triggered: the stamp of the tagged estimate in use
+        self.estimate_wait_timeouts = 0
         self.clock_s: float | None = None
         self.last_mode = None
         self.internal_errors = 0
@@ -206,8 +275,14 @@ class ControllerNode(Node):
         # no executor spins the I/O node: every loop mode takes from these subscriptions itself
         self.sub_joints = self.io.create_subscription(JointState, TOPIC_JOINT_STATES, ignore_message, QOS_HIGH_RATE,
                                                       raw=True)
-        self.sub_base = self.io.create_subscription(Odometry, TOPIC_BASE_STATE, ignore_message, QOS_HIGH_RATE)
-        self.sub_momentum = self.io.create_subscription(Odometry, TOPIC_MOMENTUM, ignore_message, QOS_HIGH_RATE)
+        triggered = values["loop.mode"] == "triggered"
+        # triggered (lockstep): the estimate a joint state asks for must not be overwritten by the next one
+        # before the loop takes it, so those readers keep a few
+        estimate_qos = QOS_ESTIMATES_TRIGGERED if triggered else QOS_HIGH_RATE
+        self.sub_base = self.io.create_subscription(Odometry, TOPIC_BASE_STATE, ignore_message, estimate_qos)
+        self.sub_momentum = self.io.create_subscription(Odometry, TOPIC_MOMENTUM, ignore_message, estimate_qos)
+        self.estimates = (TaggedEstimates(self.sub_base, self.sub_momentum, self.context,
+                                          values["loop.estimate_wait_s"]) if triggered else None)
         self.sub_clock = self.io.create_subscription(Clock, TOPIC_CLOCK, ignore_message,
                                                      QOS_HIGH_RATE) if self.use_sim_time else None
         self.pub_command = self.io.create_publisher(Float64MultiArray, TOPIC_EFFORT_COMMANDS, QOS_HIGH_RATE)
@@ -333,17 +408,24 @@ class ControllerNode(Node):
         # the inputs are taken before the clock is read, so none is newer than "now": read first, a thread
         # preempted between the two (a loaded machine) refused good messages as future_stamp (issue 8 tests)
         msg = joint_msg if joint_msg is not None else take_latest(self.sub_joints, JointState, raw=True)
-        base_msg = take_latest(self.sub_base, Odometry, raw=True)
-        momentum_msg = take_latest(self.sub_momentum, Odometry, raw=True)
+        if self.estimates is None:
+            base_msg = take_latest(self.sub_base, Odometry, raw=True)
+            momentum_msg = take_latest(self.sub_momentum, Odometry, raw=True)
+        else:
+            self.estimates.take()
         now = self._now_s()
         if now is None:
             return  # simulation time has not started
+        tag = None
         if msg is not None:
-            self._read_joint_state(msg, now)
+            if self._read_joint_state(msg, now):
+                tag = parse_lockstep_tag(self.joint_wire.frame_id)
             if joint_msg is not None:
                 # triggered (lockstep): this cycle answers that joint state, so it is the time of the cycle even
                 # if its /clock has not arrived yet (the two topics need not arrive in order)
                 now = max(now, self.joint_stamp_s)
+        if self.estimates is not None:
+            base_msg, momentum_msg = self._tagged_estimates(tag)
         if base_msg is not None:
             self._read_base_state(base_msg, now)
         if momentum_msg is not None:
@@ -365,19 +447,45 @@ class ControllerNode(Node):
             self._log_mode(mode)
             self.last_mode = mode
 
-    def _read_joint_state(self, raw: bytes, now: float) -> None:
+    def _read_joint_state(self, raw: bytes, now: float) -> bool:
+        """Take the joint state in (True), or count its fault (False)."""
         try:
             stamp, names, position, velocity, _ = self.joint_wire.read(raw)
             q, dq = self.reader.read(names, position, velocity)
             self.joint_stamps.check(stamp, now)
         except WireError as exc:
             self.faults.report(TOPIC_JOINT_STATES, "malformed", str(exc))
-            return
+            return False
         except InputFault as fault:
             self.faults.report(TOPIC_JOINT_STATES, fault.kind, fault.detail)
-            return
+            return False
         self.q_m, self.dq_m = q, dq
         self.joint_stamp_s = stamp
+        return True
+
+    def _tagged_estimates(self, tag: tuple[int, int] | None) -> tuple[bytes | None, bytes | None]:
+        """Triggered loop: the base state and momentum to read for this joint state (None: keep the current).
+
+        A lockstep joint state names the estimate to use (the estimator's answer to the newest marker
+        of an earlier step): that one, waited for if it has not arrived yet, whatever else has arrived.
+        Without a tag (another source of joint states) or with TAG_ANY: the newest at hand.
+        """
+        estimates = self.estimates
+        if tag is None or tag[0] == TAG_ANY:
+            return estimates.newest()
+        if tag[0] == TAG_NONE or tag[0] == self._applied_estimate_ns:
+            return None, None  # none yet, or the one already in use
+        pair = estimates.wait_for(tag[0])
+        if pair is None:
+            self.estimate_wait_timeouts += 1
+            self.get_logger().warning(
+                f"lockstep: the base estimate stamped {tag[0] * 1e-9:.6f} s did not come within "
+                f"{estimates.wait_s:g} s: using the newest at hand [{self.estimate_wait_timeouts} so far]",
+                throttle_duration_sec=2.0)
+            self._applied_estimate_ns = tag[0]  # the joint states that name it too: no second wait
+            return estimates.newest()
+        self._applied_estimate_ns = tag[0]
+        return pair
 
     def _checked_odometry(self, raw: bytes, topic: str, guard: StampGuard, now: float,
                           fields: tuple[tuple[str, float, str], ...]) -> tuple[float, list[np.ndarray], float] | None:
@@ -475,6 +583,7 @@ class ControllerNode(Node):
         mode = core.mode
         level = OK if mode in ("run", "hold") else (WARN if mode == "fallback" else ERROR)
         values = {"law": core.law_name, "mode": mode, **summary, "law_failures": core.law_failures,
+                  "estimate_wait_timeouts": self.estimate_wait_timeouts,
                   "internal_errors": self.internal_errors,
                   "torques_clamped": core.guard.clamped, "torques_rate_limited": core.guard.rate_limited,
                   "torques_rejected": core.guard.rejected, "faults_total": self.faults.total(),

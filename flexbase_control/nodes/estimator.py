@@ -132,6 +132,7 @@ from flexbase_control.nodes.common import (
     take_all,
     take_latest,
 )
+from flexbase_control.nodes.wire import TAG_ANY, parse_lockstep_tag, zero_padded
 from flexbase_control.stiffness import StiffnessError, stiffness_from_config
 
 #: the markers queue up to history_s at 1 kHz: after a stall each is still used at its own stamp
@@ -139,6 +140,9 @@ from flexbase_control.stiffness import StiffnessError, stiffness_from_config
 QOS_MARKERS = QoSProfile(depth=50, history=HistoryPolicy.KEEP_LAST, reliability=ReliabilityPolicy.BEST_EFFORT,
                          durability=DurabilityPolicy.VOLATILE)
 
+#: lockstep: longest wait (wall time) for the joint state the bridge sent with a marker, s (as the bridge's waits)
+JOINT_TAG_WAIT_S = 1.0
+_TIME_EPS_S = 1e-9
 CHILD_FRAME_BASE = "base"
 CHILD_FRAME_MOMENTUM = "momentum"
 #: diagnostics level of each health
@@ -265,7 +269,8 @@ class OdometryWire:
         _set_vector(template.twist.twist.angular, np.full(3, fields_["angular"]))
         template.pose.covariance = np.full(36, fields_["pose_cov"])
         template.twist.covariance = np.full(36, fields_["twist_cov"])
-        self._buffer = bytearray(serialize_message(template))
+        # zero padding: rclpy's serialiser leaves whatever memory held there, and every run must send the same bytes
+        self._buffer = bytearray(zero_padded(bytes(serialize_message(template)), template))
         if self._buffer[:2] != b"\x00\x01":
             raise WireLayoutError("Odometry: expected little-endian CDR from the middleware")
         buf = bytes(self._buffer)
@@ -407,6 +412,8 @@ class EstimatorNode(Node):
         self._last_marker_stamp = -math.inf
         self._last_joint_stamp = -math.inf
         self._last_estimate: BaseEstimate | None = None
+        self._joint_seen: JointState | None = None  # the newest joint state taken and not yet used
+        self.tag_wait_timeouts = 0
         self.latency_ms = _Window()
         self.cycle_us = _Window()
         self.filter_us = _Window()
@@ -422,6 +429,7 @@ class EstimatorNode(Node):
         self.sub_joints = self.io.create_subscription(JointState, TOPIC_JOINT_STATES, ignore_message, QOS_HIGH_RATE)
         self.sub_clock = (self.io.create_subscription(Clock, TOPIC_CLOCK, ignore_message, QOS_HIGH_RATE)
                           if self.use_sim_time else None)
+        self._tag_waiter = MessageWaiter(self.sub_joints, self.context, self.sub_marker)
         self.pub_base = self.io.create_publisher(Odometry, TOPIC_BASE_STATE, QOS_HIGH_RATE)
         self.pub_momentum = self.io.create_publisher(Odometry, TOPIC_MOMENTUM, QOS_HIGH_RATE)
         try:
@@ -497,21 +505,36 @@ class EstimatorNode(Node):
         if not markers and not idle:
             return None
         # the clock is read after the inputs are taken: none of them can be newer than "now"
-        joint_msg = take_latest(self.sub_joints, JointState)
+        taken = take_latest(self.sub_joints, JointState)
+        if taken is not None:
+            self._joint_seen = taken  # kept until a marker uses it (lockstep) or used now
         now = self._now_s()
         if now is None:
             for _ in markers:
                 self.faults.report(TOPIC_MARKER_POSE, "no_clock", "no /clock received yet under use_sim_time")
             return None
+        joint_msg = None
+        if self.use_sim_time and markers and self._joint_seen is None:
+            self._wait_for_joint_state(markers)  # the first marker needs the arm's CoM: its joint state is out
+        if self.use_sim_time and _bridge_waits(self._joint_seen):
+            if not markers:
+                # lockstep: predictions go out only where the bridge waits for them (the flush below), so that
+                # when a wake-up happens in wall time decides nothing the run records
+                return None
+            markers, joint_msg = self._tagged_joint_state(markers)
+            if joint_msg is not None:
+                now = stamp_to_s(joint_msg.header.stamp)  # the step that delivered the markers: now, exactly
+                self._joint_seen = None
+                self._flush_idle(now)
+        if joint_msg is None:
+            joint_msg, self._joint_seen = self._joint_seen, None
         if joint_msg is not None:
             # before the gate below: a joint state taken is used, or the next marker would lack its arm CoM
             self._use_joint_state(joint_msg, now)
         if idle and not markers and self.use_sim_time and (
                 self._last_marker_stamp == -math.inf or now - self._last_published_stamp < self.idle_period_s):
-            # under simulation time "no marker for a while" is simulated time (a lockstep bridge runs slower than
-            # the wall clock, and a prediction between its markers would answer a marker not yet filtered), and
-            # before the first marker there is nothing to predict: when the first wake-up comes in simulated
-            # time would otherwise decide what a lockstep run records
+            # under simulation time "no marker for a while" is simulated time (a bridge may run slower than
+            # the wall clock), and before the first marker there is nothing to predict
             return None
         t0 = time.perf_counter()
         used = 0
@@ -544,6 +567,65 @@ class EstimatorNode(Node):
         published_at = now if self.use_sim_time else time.time()
         self.latency_ms.add((published_at - newest_stamp) * 1e3)
         return _PUBLISHED_MARKERS
+
+    def _wait_for_joint_state(self, markers: list[PoseStamped]) -> None:
+        """Simulation time, no joint state yet: wait (bounded) for one, so the first marker is not refused for it."""
+        deadline = time.monotonic() + JOINT_TAG_WAIT_S
+        while self._joint_seen is None and time.monotonic() < deadline and not self._stop.is_set():
+            self._tag_waiter.wait(min(deadline - time.monotonic(), 0.05))
+            self._joint_seen = take_latest(self.sub_joints, JointState)
+
+    def _tagged_joint_state(self, markers: list[PoseStamped]) -> tuple[list[PoseStamped], JointState | None]:
+        """Lockstep: the markers of this step and the joint state the bridge sent with the newest of them.
+
+        The bridge tags each joint state with the newest marker it published with it (wire.lockstep_tag):
+        waiting (bounded, wall time) for that joint state, and for any marker it names that has not been
+        taken yet, makes the inputs of this answer the same in every run. None for the joint state: it
+        did not come, or the bridge stopped waiting for this node (its tags say TAG_ANY); the caller then
+        uses what it has.
+        """
+        newest = max(_stamp_ns(m) for m in markers)
+        deadline = time.monotonic() + JOINT_TAG_WAIT_S
+        while not self._stop.is_set():
+            latest = self._joint_seen
+            tag = parse_lockstep_tag(latest.header.frame_id) if latest is not None else None
+            if tag is None or tag[0] == TAG_ANY:
+                return markers, None
+            if tag[1] == newest:
+                return markers, latest
+            if tag[1] > newest:  # a marker sent with it is still on its way
+                more = take_all(self.sub_marker, PoseStamped)
+                if more:
+                    markers = markers + more
+                    newest = max(newest, *(_stamp_ns(m) for m in more))
+                    continue
+            remaining = deadline - time.monotonic()
+            if remaining <= 0:
+                break
+            self._tag_waiter.wait(min(remaining, 0.05))
+            taken = take_latest(self.sub_joints, JointState)
+            if taken is not None:
+                self._joint_seen = taken
+        self.tag_wait_timeouts += 1
+        self.get_logger().warning(f"lockstep: the joint state sent with the marker stamped {newest * 1e-9:.6f} s did "
+                                  f"not come within {JOINT_TAG_WAIT_S:g} s [{self.tag_wait_timeouts} so far]",
+                                  throttle_duration_sec=2.0)
+        return markers, None
+
+    def _flush_idle(self, now: float) -> None:
+        """Lockstep: the predictions of a marker gap, on the grid last published + n idle_publish_period_s before now.
+
+        Published when the gap ends (the next marker), in stamp order before its answer: the same
+        messages in every run, and a gap still shows as degraded and then lost in the record.
+        """
+        if self._last_marker_stamp == -math.inf:
+            return
+        while self._last_published_stamp + self.idle_period_s < now - _TIME_EPS_S:
+            estimate = self.estimator.estimate(self._last_published_stamp + self.idle_period_s)
+            if not self._publish(estimate):
+                return
+            self._note_health(estimate.health)
+            self.published_idle += 1
 
     def _query_time(self, now: float) -> float:
         """now, rounded up to the query grid counted from the filter's time.
@@ -704,6 +786,7 @@ class EstimatorNode(Node):
             values.update({f"arm_{key}": counters[f"arm_{key}"] for key in ARM_OUTCOMES})
             values.update(reinitialised=counters["reinitialised"], refiltered=counters["refiltered"],
                           clock_resets=self.clock_resets, internal_errors=self.internal_errors,
+                          tag_wait_timeouts=self.tag_wait_timeouts,
                           **{f"entered_{h}": n for h, n in self.health_entries.items()},
                           faults_total=self.faults.total(), **self.faults.as_values())
             if est is not None and est.f_ext is not None:
@@ -727,6 +810,17 @@ class EstimatorNode(Node):
         self._stop.set()
         self._thread.join(timeout=2.0)
         self.io.destroy_node()
+
+
+def _stamp_ns(msg) -> int:
+    """A message's header stamp in integer nanoseconds (as the lockstep tags give stamps)."""
+    return msg.header.stamp.sec * 1_000_000_000 + msg.header.stamp.nanosec
+
+
+def _bridge_waits(joint_state: JointState | None) -> bool:
+    """Whether this joint state comes from a lockstep bridge that waits for this node's answers (its tag)."""
+    tag = parse_lockstep_tag(joint_state.header.frame_id) if joint_state is not None else None
+    return tag is not None and tag[0] != TAG_ANY
 
 
 def _set_vector(target, values: np.ndarray) -> None:

@@ -72,12 +72,14 @@ class JointStateWire:
     def __init__(self) -> None:
         self._names_bytes: bytes | None = None
         self._names: list[str] = []
+        #: header.frame_id of the last message read (a lockstep bridge's tag, see lockstep_tag)
+        self.frame_id = ""
 
     def read(self, raw: bytes) -> tuple[float, list[str], np.ndarray, np.ndarray, np.ndarray]:
         """(stamp_s, names, position, velocity, effort); the arrays are read-only views of ``raw``."""
         try:
             buf = _check(raw)
-            stamp, _, offset = _header(buf)
+            stamp, self.frame_id, offset = _header(buf)
             start = _align(offset, 4)
             cached = self._names_bytes
             if cached is not None and buf[start:start + len(cached)] == cached:
@@ -188,6 +190,38 @@ class Float64ArrayWriter:
         return bytes(self._buffer)
 
 
+#: lockstep: the sim bridge's joint states carry, in header.frame_id, which base estimate the controller
+#: must use and which marker went out with them (sim_bridge.node, "lockstep protocol"); fixed width, so the
+#: serialised joint state keeps one layout
+LOCKSTEP_TAG_PREFIX = "lockstep;base="
+#: a tag's stamp fields: an estimate or marker stamp in ns, or one of these
+TAG_NONE = -1  # base: no estimate to use yet; marker: no marker went out with this joint state
+TAG_ANY = -2  # base: the bridge does not wait for the estimator: use the newest estimate at hand
+_TAG_FIELD = 21  # "+" / "-" and 20 digits
+
+
+def lockstep_tag(base_ns: int, marker_ns: int) -> str:
+    """The frame_id of a lockstep joint state: the base estimate stamp to use and the marker sent with it (ns)."""
+    return f"{LOCKSTEP_TAG_PREFIX}{base_ns:+0{_TAG_FIELD}d};marker={marker_ns:+0{_TAG_FIELD}d}"
+
+
+def parse_lockstep_tag(frame_id: str) -> tuple[int, int] | None:
+    """(base_ns, marker_ns) of a lockstep joint state's frame_id, or None for any other frame_id."""
+    if not frame_id.startswith(LOCKSTEP_TAG_PREFIX):
+        return None
+    try:
+        base, marker = frame_id[len(LOCKSTEP_TAG_PREFIX):].split(";marker=")
+        return int(base), int(marker)
+    except ValueError:
+        return None
+
+
+def stamp_ns(raw: bytes | memoryview) -> int:
+    """The header stamp of a stamped message's CDR bytes, in integer nanoseconds (no rounding)."""
+    sec, nanosec = _STAMP.unpack_from(raw, 4)
+    return sec * 1_000_000_000 + nanosec
+
+
 class PatchedMessage:
     """A message of fixed layout published as bytes: serialised once, then its stamp and doubles patched.
 
@@ -196,14 +230,20 @@ class PatchedMessage:
     microseconds instead of rclpy's per-publish conversion of the Python message.
     """
 
-    def __init__(self, msg: object, fields: dict[str, int], *, stamped: bool = True):
+    def __init__(self, msg: object, fields: dict[str, int], *, stamped: bool = True, frame_id_width: int = 0):
         from rclpy.serialization import serialize_message
 
-        data = bytes(serialize_message(msg))
+        if frame_id_width:
+            # a placeholder of the width the patched frame ids will have: the layout stays fixed
+            msg.header.frame_id = "#" * frame_id_width
+        data = zero_padded(bytes(serialize_message(msg)), msg)
         if data[:4] != _HEADER:
             raise WireError("expected a little-endian CDR message")
         self._buffer = bytearray(data)
         self._stamped = stamped
+        self._frame_id_width = frame_id_width
+        # header: stamp (8 bytes), then the frame_id's length (4) and characters
+        self._frame_id_offset = 16
         self._views = {}
         for name, count in fields.items():
             pattern = np.asarray(sentinels(name, count), dtype="<f8").tobytes()
@@ -212,14 +252,40 @@ class PatchedMessage:
                 raise WireError(f"{name}: cannot locate the field in the serialised message")
             self._views[name] = np.frombuffer(self._buffer, dtype="<f8", count=count, offset=offset)
 
-    def render(self, stamp_s: float | None = None, **values: np.ndarray) -> bytes:
-        """The message's bytes with this header stamp (at the start of every stamped message) and values."""
+    def render(self, stamp_s: float | None = None, frame_id: str | None = None, **values: np.ndarray) -> bytes:
+        """The message's bytes with this header stamp (at the start of every stamped message) and values.
+
+        ``frame_id`` (only with ``frame_id_width``) must have exactly that many ASCII characters.
+        """
         if self._stamped and stamp_s is not None:
             sec = int(stamp_s // 1)
             _STAMP.pack_into(self._buffer, 4, sec, min(999_999_999, round((stamp_s - sec) * 1e9)))
+        if frame_id is not None:
+            encoded = frame_id.encode("ascii")
+            if len(encoded) != self._frame_id_width:
+                raise WireError(f"frame_id: expected {self._frame_id_width} characters, got {len(encoded)}")
+            start = self._frame_id_offset
+            self._buffer[start:start + len(encoded)] = encoded
         for name, value in values.items():
             self._views[name][:] = value
         return bytes(self._buffer)
+
+
+def zero_padded(data: bytes, msg: object) -> bytes:
+    """The same message re-serialised by rosbags, whose alignment padding is zeros.
+
+    rclpy's serialiser leaves the padding bytes as it found the memory: the same message could
+    go out as different bytes from two processes (two lockstep runs would not record the same bytes).
+    """
+    from flexbase_control.bag import jazzy_typestore
+
+    module = type(msg).__module__.split(".")
+    msgtype = f"{module[0]}/{module[1]}/{type(msg).__name__}"
+    store = jazzy_typestore()
+    padded = bytes(store.serialize_cdr(store.deserialize_cdr(data, msgtype), msgtype))
+    if len(padded) != len(data):
+        raise WireError(f"{msgtype}: rosbags and rclpy serialise it to different lengths")
+    return padded
 
 
 def sentinels(name: str, count: int) -> np.ndarray:
