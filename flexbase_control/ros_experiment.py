@@ -104,8 +104,11 @@ def _stop(proc: subprocess.Popen, timeout_s: float = 15.0) -> int | None:
 
 
 def run_ros(scenario: Scenario, law: str, out_dir: Path, *, duration_s: float, state_source: str = "estimated",
-            pacing: str = "lockstep", progress=None) -> RunResult:
-    """One law through one scenario over DDS; the bag at ``out_dir/<law>/bag``, logs at ``out_dir/<law>/logs``."""
+            pacing: str = "lockstep", progress=None, node_parameters: dict[str, dict] | None = None) -> RunResult:
+    """One law through one scenario over DDS; the bag at ``out_dir/<law>/bag``, logs at ``out_dir/<law>/logs``.
+
+    ``node_parameters`` ({node: {name: value}}) adds to, or overrides, the run's parameters of those nodes.
+    """
     from flexbase_control.bag import update_custom_data
     from flexbase_control.model import RobotModel
     from flexbase_control.stiffness import stiffness_from_config
@@ -122,7 +125,10 @@ def run_ros(scenario: Scenario, law: str, out_dir: Path, *, duration_s: float, s
     log_dir = run_dir / "logs"
     log_dir.mkdir(parents=True, exist_ok=True)
     run_params = run_dir / "run_parameters.yaml"
-    run_params.write_text(yaml.safe_dump(_run_parameters(law, bag, duration_s, pacing), sort_keys=False))
+    per_run = _run_parameters(law, bag, duration_s, pacing)
+    for node, extra in (node_parameters or {}).items():
+        per_run.setdefault(node, {"ros__parameters": {}})["ros__parameters"].update(extra)
+    run_params.write_text(yaml.safe_dump(per_run, sort_keys=False))
     params = [arg for path in (*scenario.files, run_params) for arg in ("--params-file", str(path))]
     env = ros_environment()
     processes: dict[str, subprocess.Popen] = {}

@@ -23,6 +23,7 @@ from flexbase_control.bag import (
     TOPIC_EFFORT_COMMANDS,
     TOPIC_JOINT_STATES,
     TOPIC_MARKER_POSE,
+    TOPIC_MOMENTUM,
     bag_custom_data,
     read_bag,
 )
@@ -63,31 +64,53 @@ def test_four_nodes_run_the_release_scenario(tmp_path, isolated):
     assert facts["transport"] == "ros" and facts["law"] == "pa" and facts["pacing"] == "lockstep"
 
 
-def _contents(bag):
-    data = read_bag(bag)
-    return {topic: data[topic] for topic in (TOPIC_JOINT_STATES, TOPIC_EFFORT_COMMANDS, TOPIC_MARKER_POSE,
-                                             TOPIC_BASE_STATE, TOPIC_BASE_TRUTH)}
+#: the contract topics whose bytes two lockstep runs must repeat (none of them holds a receive time)
+REPEATED_TOPICS = (TOPIC_JOINT_STATES, TOPIC_MARKER_POSE, TOPIC_BASE_STATE, TOPIC_MOMENTUM, TOPIC_EFFORT_COMMANDS,
+                   TOPIC_BASE_TRUTH, "/clock")
 
 
-def test_lockstep_runs_with_the_same_seed_record_the_same_messages(tmp_path, isolated):
-    """Two lockstep runs: the same stamps and the same values (to round-off) on every contract topic."""
+def _raw_messages(bag) -> dict[str, list[bytes]]:
+    """The CDR bytes of every message of REPEATED_TOPICS in a bag, per topic, in the order recorded."""
+    from rosbags.highlevel import AnyReader
+
+    from flexbase_control.bag import jazzy_typestore
+
+    with AnyReader([bag], default_typestore=jazzy_typestore()) as reader:
+        connections = [c for c in reader.connections if c.topic in REPEATED_TOPICS]
+        # (log time, position in the file) order: per topic that is the order the recorder took them in
+        messages: dict[str, list[bytes]] = {}
+        for conn, _t, raw in reader.messages(connections=connections):
+            messages.setdefault(conn.topic, []).append(bytes(raw))
+    return messages
+
+
+def test_lockstep_runs_with_the_same_seed_record_the_same_bytes(tmp_path, isolated):
+    """Two lockstep runs of the release scenario: byte-identical CDR on every contract topic, message for message.
+
+    1.6 s of simulated time holds the rope's release (0.5 s) and the law's enabling at -7.0 cm shortly
+    after, checked from the bag. Nothing here depends on the machine's speed: lockstep content must not.
+    """
     scenario = Scenario.load("release")
-    scenario.bridge["release.time_s"] = 0.1  # the release and the law's enabling happen within the run
-    runs = [_contents(run_ros(scenario, "pa", tmp_path / f"run{i}", duration_s=0.4, pacing="lockstep").bag)
-            for i in range(2)]
-    for topic in runs[0]:
+    record = {"recorder": {"topics": [*REPEATED_TOPICS, "/diagnostics"]}}
+    bags = [run_ros(scenario, "pa", tmp_path / f"run{i}", duration_s=1.6, pacing="lockstep",
+                    node_parameters=record).bag for i in range(2)]
+    runs = [_raw_messages(bag) for bag in bags]
+    assert set(runs[0]) == set(runs[1]) == set(REPEATED_TOPICS)
+    for topic in REPEATED_TOPICS:
         first, second = runs[0][topic], runs[1][topic]
-        assert len(first) == len(second) > 0, topic
-        if topic != TOPIC_EFFORT_COMMANDS:  # its t_s is the recorder's receive time: no header to compare
-            np.testing.assert_array_equal(first.t_s, second.t_s, err_msg=topic)
-        for name, values in first.fields.items():
-            # identical to floating-point round-off: the estimator's filter may reach the same instant by
-            # a different sequence of prediction steps, which changes the last bits only
-            if values.dtype.kind == "f":
-                np.testing.assert_allclose(values, second.fields[name], rtol=1e-12, atol=1e-14,
-                                           err_msg=f"{topic} {name}")
-            else:
-                np.testing.assert_array_equal(values, second.fields[name], err_msg=f"{topic} {name}")
+        assert len(first) == len(second) > 1000, topic
+        for i, (a, b) in enumerate(zip(first, second, strict=True)):
+            assert a == b, f"{topic}: message {i} of {len(first)} differs"
+    # the interesting part happened inside the runs: the base was released and passed the enabling threshold
+    truth = read_bag(bags[0], [TOPIC_BASE_TRUTH])[TOPIC_BASE_TRUTH]
+    estimates = read_bag(bags[0], [TOPIC_BASE_STATE])[TOPIC_BASE_STATE]
+    z = truth["position"][:, 2]
+    t = truth.t_s
+    assert np.ptp(z[t < 0.49]) < 1e-6 < np.ptp(z[(t > 0.5) & (t < 0.6)])  # held, then released at 0.5 s
+    rest = z[t < 0.49][0] + 0.075  # held 7.5 cm below the rest point
+    enabled = t[(t > 0.5) & (z - rest > -0.07)]
+    assert len(enabled) and enabled[0] < 1.0, "the base never passed -7.0 cm: the law was not enabled in the run"
+    assert len(estimates) > 1000
 
 
 def test_killing_the_sim_bridge_puts_the_controller_in_safe_mode(tmp_path, isolated):
