@@ -36,33 +36,44 @@ latest that arrived by t_k, one period of delay as on hardware. A loop more than
 resynchronises its deadlines instead of bursting (counted as ``resyncs``). An executor in the main
 thread serves only the parameter services.
 
-``lockstep`` protocol (each step waits for its answers, so a run is repeatable and may run faster
-than real time; it needs ``sim_time: true``). Step k:
+``lockstep`` protocol (each step waits for its answers, so a run repeats bit for bit and may run faster
+than real time; it needs ``sim_time: true``). One round trip per step. Step k:
 
 1. take and discard whatever commands and base states are waiting (answers to earlier steps,
    counted as ``stale_commands``);
-2. publish /clock = t_k, the base truth when due, and the marker samples the camera delivers at t_k;
-3. if a marker was published and ``lockstep.wait_for_estimator`` is true: wait (at most
-   ``lockstep.estimator_wait_s`` of wall time) for a message on /flexbase/base_state received after
-   that marker, i.e. the estimator's answer to it;
-4. publish /joint_states for t_k;
-5. wait (at most ``lockstep.command_wait_s`` of wall time) for the first valid command received
+2. publish the marker samples the camera delivers at t_k, then /joint_states for t_k, tagged (below),
+   then /clock = t_k and the base truth when due (the partners need only the first two to answer);
+3. wait (at most ``lockstep.command_wait_s`` of wall time) for the first valid command received
    after that publish: it is the controller's answer to state k and acts over [t_k, t_k+1];
-6. step the physics to t_k+1.
+4. if a marker was published and ``lockstep.wait_for_estimator`` is true: wait (at most
+   ``lockstep.estimator_wait_s``) for the estimator's answer, a /flexbase/base_state stamped t_k (its
+   prediction to the step that delivered the marker; earlier stamps are not the answer);
+5. step the physics to t_k+1.
 
-So the controller must answer every joint state it receives with one command, computed from that
-state and the latest base state (which, after step 3, is the estimator's answer to this step's
-marker); the estimator should answer every marker with one base state. Neither should stamp its
-output with its own node clock (/clock and the data travel on different topics and may arrive in
-either order): use the stamps of the messages they answer. Start-up: the bridge waits until
-/joint_states has a subscriber and /effort_controller/commands a publisher (and, with
+The tag. In lockstep the joint state's header.frame_id is
+``lockstep;base=<+ns>;marker=<+ns>`` (flexbase_control.nodes.wire.lockstep_tag, fixed width): ``base``
+is the stamp of the estimator's newest answer the bridge received before step k (-1: none yet; -2:
+the bridge is not waiting for the estimator, use the newest you have), ``marker`` the capture stamp
+of the newest marker sent with this joint state (-1: none). From it each partner knows, whatever
+order the topics arrive in, which inputs its answer must use, and waits (bounded, wall time) for
+exactly those:
+
+- the controller (``loop.mode: triggered``) answers joint state k with the base estimate and momentum
+  stamped ``base``, the estimate of a marker of an earlier step (on hardware, too, the estimate of
+  a marker taken in the same period is never there yet: the camera's latency is 1 ms);
+- the estimator answers a marker with the joint state tagged with it: its stamp t_k is the
+  estimator's "now" (the prediction's stamp) and its arm CoM the filter's input.
+
+A run then depends on nothing but the seed: two runs record the same bytes on every contract topic.
+Start-up: the bridge waits until /joint_states has a subscriber and /effort_controller/commands a publisher (and, with
 ``wait_for_estimator``, /flexbase/base_state a publisher), lets discovery settle for
 STARTUP_SETTLE_S, publishes the state of t = 0 and waits for its answer as long as it takes,
 repeating the joint state every ``lockstep.command_wait_s``. When an answer or the estimator does
 not come in time the bridge counts it (``command_wait_timeouts``, ``estimator_wait_timeouts``),
 steps on with the held command (which the timeout, in simulation time, turns into zero torque after
 ``command_timeout_s``) and stops waiting for that partner, pacing itself in real time, until it
-hears from it again; such a run is no longer repeatable.
+hears from it again; such a run is no longer repeatable. After ``duration_s`` the bridge still waits
+for the answers to the last state, so every run ends with the same messages sent.
 
 ``start_on_command`` (default true) holds a realtime run at t = 0 too, repeating the initial
 state every 0.1 s, until the first valid command: the arm does not fall while the controller
@@ -558,20 +569,17 @@ class SimBridge(Node):
     def _emit_state(self) -> None:
         """Publish the state of the current step: /clock, the base truth, the markers and the joint state.
 
-        Lockstep: after the drain, all at once, the joint state tagged (wire.lockstep_tag) with the
-        base estimate its answer must use and the newest marker sent with it; the loop then waits for
-        both answers (_await_answers).
+        Lockstep: after the drain, all at once: the markers, the joint state tagged (wire.lockstep_tag)
+        with the base estimate its answer must use and the newest marker sent with it, then /clock and
+        the truth; the loop then waits for both answers (_await_command, _await_estimator).
         """
         plant = self.plant
         t = plant.time_s
         if self.lockstep:
             self._drain_stale()
         stamp = t + self._wall_offset_s
-        if self._clock_pub is not None:
-            self._last_clock_bytes = self._clock_wire.render(stamp)
-            self._clock_pub.publish(self._last_clock_bytes)
-        if self.step_index % self.truth_every == 0:
-            self._publish_truth(stamp)
+        if not self.lockstep:  # realtime: the clock first, so no stamp is ahead of the others' now
+            self._publish_clock_and_truth(stamp)
         delivered = self.camera.observe(t, plant.marker_position())
         marker_ns = TAG_NONE
         for measurement in delivered:
@@ -584,11 +592,23 @@ class SimBridge(Node):
         self._last_joint_bytes = self._joint_wire.render(stamp, frame_id=tag, position=plant.q_m[order],
                                                          velocity=plant.dq_m[order], effort=self._last_applied[order])
         self._joint_pub.publish(self._last_joint_bytes)
+        if self.lockstep:
+            # the partners' answers need only the markers and the joint state: they compute while these go out
+            # (their times come from the joint state's stamp and tag, not from /clock)
+            self._publish_clock_and_truth(stamp)
         # the estimator's answer to these markers is stamped at this step (its prediction to now)
         self._step_ns = stamp_ns(self._last_joint_bytes)
         self._estimate_due = bool(delivered) and self.lockstep and self.wait_for_estimator and self.estimator_present
         self._emitted_step = self.step_index
         self._answered = False
+
+    def _publish_clock_and_truth(self, stamp: float) -> None:
+        """/clock (with sim_time) and, when due, the base truth of the current step."""
+        if self._clock_pub is not None:
+            self._last_clock_bytes = self._clock_wire.render(stamp)
+            self._clock_pub.publish(self._last_clock_bytes)
+        if self.step_index % self.truth_every == 0:
+            self._publish_truth(stamp)
 
     def _base_tag_ns(self) -> int:
         """The stamp of the estimate the answer to this step's joint state must use (tag's base field)."""

@@ -496,20 +496,25 @@ def _lockstep_run(tmp_path: Path, name: str, params: dict[str, Any], stop_answer
                 time.sleep(estimator_delay_s)  # a slow estimator: the bridge must wait for it
                 answer = probe.Odometry()
                 answer.header = msg.header
+                # stamped at the step that delivered the marker (capture + the camera's 1 ms latency), as the
+                # estimator's prediction to now is: that is the answer the bridge waits for
+                delivered_ns = msg.header.stamp.sec * 1_000_000_000 + msg.header.stamp.nanosec + 1_000_000
+                answer.header.stamp.sec, answer.header.stamp.nanosec = divmod(delivered_ns, 1_000_000_000)
                 answer.pose.pose.position = msg.pose.position
-                events.append(("base_state", time.time_ns()))  # before: the bridge may answer within publish()
+                # before: the bridge may answer within publish()
+                events.append(("base_state", time.time_ns(), delivered_ns * 1e-9))
                 probe.base_state_pub.publish(answer)
             for msg, info in probe.take("/joint_states"):
                 busy = True
                 t = stamp_s(msg)
-                events.append(("joint_state", info["source_timestamp"]))
+                events.append(("joint_state", info["source_timestamp"], t))
                 if t in answers:
                     continue  # a repeat of the initial state: answered already
                 q, dq = np.asarray(msg.position), np.asarray(msg.velocity)
                 joints.append((t, *q, *dq, *msg.effort))
                 if t < stop_answering_at_s:
                     answers[t] = -30.0 * (q - q0) - 1.0 * dq + 0.5
-                    events.append(("command", time.time_ns()))
+                    events.append(("command", time.time_ns(), t))
                     probe.command(answers[t])
                 first = first or time.monotonic()
                 last = time.monotonic()
@@ -537,14 +542,16 @@ def test_lockstep_steps_on_each_answer_and_repeats_exactly(tmp_path):
         for k in range(len(joints) - 1):
             expected = np.clip(run["answers"][joints[k, 0]], -limits, limits)
             np.testing.assert_array_equal(joints[k + 1, 15:22], expected)
-        # a slow estimator is waited for: no joint state is sent between a marker and its answer
+        # one round trip per step: the joint state of a marker's step goes out with the marker, and a slow
+        # estimator is waited for: no later step's joint state is sent before its answer
         events = run["events"]
-        for i, (kind, _t) in enumerate(events):
+        sent = {t: ts for kind, ts, t in events if kind == "joint_state"}
+        for kind, answered_ns, delivered in events:
             if kind == "base_state":
-                later = [t for k2, t in events[i + 1:] if k2 == "joint_state"]
-                earlier = [t for k2, t in events[:i] if k2 == "joint_state"]
-                assert not later or later[0] > events[i][1], "a joint state left before the estimator answered"
-                assert not earlier or earlier[-1] < events[i][1]
+                step = min(sent, key=lambda t: abs(t - delivered))
+                assert abs(step - delivered) < 1e-6, "no joint state went out with the marker"
+                later = [ts for t, ts in sent.items() if t > step + 1e-6]
+                assert not later or min(later) > answered_ns, "a joint state left before the estimator answered"
         assert len(run["markers"]) == round(0.2 / 1e-3)  # captures at 0..199 ms, each delivered 1 ms later
         print(f"lockstep: {len(joints)} steps in {run['wall_s']:.2f} s wall, "
               f"real-time factor {0.2 / run['wall_s']:.2f}")

@@ -15,7 +15,10 @@ Loop modes (parameter ``loop.mode``):
   so the loop and the executor thread that serves parameters and diagnostics do not
   compete for the GIL at 3 kHz.
 - ``timer``: an rclpy timer at ``rate_hz`` on the node's executor.
-- ``triggered``: one cycle per received joint state, for the sim bridge's ``lockstep`` pacing.
+- ``triggered``: one cycle per received joint state, for the sim bridge's ``lockstep`` pacing. A
+  lockstep joint state names (in its frame_id tag, sim_bridge.node) the base estimate its answer
+  must use; the loop keeps the estimates it has taken by stamp and waits, at most
+  ``loop.estimate_wait_s`` of wall time, for the one named, so every run answers alike.
 
 Base estimate health: the estimator marks a ``lost`` estimate with pose covariance[0] = -1
 (the ROS convention for "no estimate"); stale or lost estimates make the laws that need

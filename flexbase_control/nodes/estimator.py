@@ -52,6 +52,12 @@ extra (a reordered set is reordered by name), a wrong frame_id, huge values, sta
 future, going backwards, repeated or older than ``history_s``) is dropped before the filter,
 counted per topic and fault on /diagnostics and logged, throttled, naming the topic.
 
+Lockstep (joint states tagged by a lockstep sim bridge, see sim_bridge.node): the answer to a
+marker uses the joint state the bridge sent with it (waited for, at most JOINT_TAG_WAIT_S of wall
+time): its stamp is "now" and its arm CoM the filter's input, so the answer does not depend on which
+messages happened to have arrived. Predictions during a marker gap are not published at wall-clock
+wake-ups but when the gap ends, on the grid last published + n ``idle_publish_period_s``.
+
 Time: the system clock, or under ``use_sim_time`` the newest /clock (nothing is processed
 before the first). A clock that jumps backwards by more than ``clock_jump_tolerance_s`` (a
 restarted simulation) resets the filter and the stamp checks instead of predicting over a
