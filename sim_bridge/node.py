@@ -36,33 +36,44 @@ latest that arrived by t_k, one period of delay as on hardware. A loop more than
 resynchronises its deadlines instead of bursting (counted as ``resyncs``). An executor in the main
 thread serves only the parameter services.
 
-``lockstep`` protocol (each step waits for its answers, so a run is repeatable and may run faster
-than real time; it needs ``sim_time: true``). Step k:
+``lockstep`` protocol (each step waits for its answers, so a run repeats bit for bit and may run faster
+than real time; it needs ``sim_time: true``). One round trip per step. Step k:
 
 1. take and discard whatever commands and base states are waiting (answers to earlier steps,
    counted as ``stale_commands``);
-2. publish /clock = t_k, the base truth when due, and the marker samples the camera delivers at t_k;
-3. if a marker was published and ``lockstep.wait_for_estimator`` is true: wait (at most
-   ``lockstep.estimator_wait_s`` of wall time) for a message on /flexbase/base_state received after
-   that marker, i.e. the estimator's answer to it;
-4. publish /joint_states for t_k;
-5. wait (at most ``lockstep.command_wait_s`` of wall time) for the first valid command received
+2. publish the marker samples the camera delivers at t_k, then /joint_states for t_k, tagged (below),
+   then /clock = t_k and the base truth when due (the partners need only the first two to answer);
+3. wait (at most ``lockstep.command_wait_s`` of wall time) for the first valid command received
    after that publish: it is the controller's answer to state k and acts over [t_k, t_k+1];
-6. step the physics to t_k+1.
+4. if a marker was published and ``lockstep.wait_for_estimator`` is true: wait (at most
+   ``lockstep.estimator_wait_s``) for the estimator's answer, a /flexbase/base_state stamped t_k (its
+   prediction to the step that delivered the marker; earlier stamps are not the answer);
+5. step the physics to t_k+1.
 
-So the controller must answer every joint state it receives with one command, computed from that
-state and the latest base state (which, after step 3, is the estimator's answer to this step's
-marker); the estimator should answer every marker with one base state. Neither should stamp its
-output with its own node clock (/clock and the data travel on different topics and may arrive in
-either order): use the stamps of the messages they answer. Start-up: the bridge waits until
-/joint_states has a subscriber and /effort_controller/commands a publisher (and, with
+The tag. In lockstep the joint state's header.frame_id is
+``lockstep;base=<+ns>;marker=<+ns>`` (flexbase_control.nodes.wire.lockstep_tag, fixed width): ``base``
+is the stamp of the estimator's newest answer the bridge received before step k (-1: none yet; -2:
+the bridge is not waiting for the estimator, use the newest you have), ``marker`` the capture stamp
+of the newest marker sent with this joint state (-1: none). From it each partner knows, whatever
+order the topics arrive in, which inputs its answer must use, and waits (bounded, wall time) for
+exactly those:
+
+- the controller (``loop.mode: triggered``) answers joint state k with the base estimate and momentum
+  stamped ``base``, the estimate of a marker of an earlier step (on hardware, too, the estimate of
+  a marker taken in the same period is never there yet: the camera's latency is 1 ms);
+- the estimator answers a marker with the joint state tagged with it: its stamp t_k is the
+  estimator's "now" (the prediction's stamp) and its arm CoM the filter's input.
+
+A run then depends on nothing but the seed: two runs record the same bytes on every contract topic.
+Start-up: the bridge waits until /joint_states has a subscriber and /effort_controller/commands a publisher (and, with
 ``wait_for_estimator``, /flexbase/base_state a publisher), lets discovery settle for
 STARTUP_SETTLE_S, publishes the state of t = 0 and waits for its answer as long as it takes,
 repeating the joint state every ``lockstep.command_wait_s``. When an answer or the estimator does
 not come in time the bridge counts it (``command_wait_timeouts``, ``estimator_wait_timeouts``),
 steps on with the held command (which the timeout, in simulation time, turns into zero torque after
 ``command_timeout_s``) and stops waiting for that partner, pacing itself in real time, until it
-hears from it again; such a run is no longer repeatable.
+hears from it again; such a run is no longer repeatable. After ``duration_s`` the bridge still waits
+for the answers to the last state, so every run ends with the same messages sent.
 
 ``start_on_command`` (default true) holds a realtime run at t = 0 too, repeating the initial
 state every 0.1 s, until the first valid command: the arm does not fall while the controller
@@ -121,7 +132,14 @@ from flexbase_control.nodes.common import (
     s_to_stamp,
     status,
 )
-from flexbase_control.nodes.wire import PatchedMessage, sentinels
+from flexbase_control.nodes.wire import (
+    TAG_ANY,
+    TAG_NONE,
+    PatchedMessage,
+    lockstep_tag,
+    sentinels,
+    stamp_ns,
+)
 from flexbase_control.realtime import RateStats
 from sim_bridge.camera import CameraConfig
 from sim_bridge.scenario import DEFAULTS, SCENARIOS, ScenarioError, scenario_camera, scenario_plant
@@ -140,6 +158,8 @@ DIAGNOSTICS_PERIOD_S = 1.0
 #: timer slack asked of Linux for the loop thread (the default 50 us would be 15 % of a period)
 TIMER_SLACK_NS = 1000
 _PR_SET_TIMERSLACK = 29
+#: an estimate stamped this close before the step still answers it (the estimator's query grid rounds to ns)
+_ANSWER_TOLERANCE_NS = 1000
 #: floating-point tolerance of time comparisons (ages, durations)
 _TIME_EPS_S = 1e-9
 
@@ -361,7 +381,8 @@ class SimBridge(Node):
         self._joint_wire = PatchedMessage(
             JointState(name=list(self.joints), position=sentinels("position", n).tolist(),
                        velocity=sentinels("velocity", n).tolist(), effort=sentinels("effort", n).tolist()),
-            {"position": n, "velocity": n, "effort": n})
+            {"position": n, "velocity": n, "effort": n},
+            frame_id_width=len(lockstep_tag(0, 0)) if self.lockstep else 0)
         self._clock_wire = PatchedMessage(Clock(), {})
         truth = Odometry(child_frame_id="base")
         truth.header.frame_id = "world"
@@ -386,6 +407,9 @@ class SimBridge(Node):
         self._held = np.zeros(plant.n)
         self._held_at: float | None = None
         self._last_applied = plant.applied_torque
+        self._estimate_due = False
+        self._step_ns = 0
+        self._awaited_base_ns = TAG_NONE  # no estimate answered yet: the controller must use none
         self._wall_offset_s = 0.0
         self.brakes_on = True
         self.commands_received = 0
@@ -472,12 +496,15 @@ class SimBridge(Node):
                 deadline = start
             if self._emitted_step != self.step_index:
                 self._emit_state()
-            if self.duration_s > 0 and self.plant.time_s >= self.duration_s - _TIME_EPS_S:
-                return
             if in_lockstep and not self._answered:
                 self._await_command(self.command_wait_s)
             elif not in_lockstep:
                 self._take_commands()
+            if self._estimate_due:  # after the command: the two answers were computed at the same time
+                self._await_estimator()
+            # the last state's answers are waited for too: every run ends with the same messages sent
+            if self.duration_s > 0 and self.plant.time_s >= self.duration_s - _TIME_EPS_S:
+                return
             self._advance()
             deadline = time.monotonic() if in_lockstep else deadline + dt
             end = time.monotonic()
@@ -540,30 +567,54 @@ class SimBridge(Node):
             self._wall_offset_s = time.time() - self.plant.time_s
 
     def _emit_state(self) -> None:
-        """Publish the state of the current step (lockstep: with the drains and the estimator wait)."""
+        """Publish the state of the current step: /clock, the base truth, the markers and the joint state.
+
+        Lockstep: after the drain, all at once: the markers, the joint state tagged (wire.lockstep_tag)
+        with the base estimate its answer must use and the newest marker sent with it, then /clock and
+        the truth; the loop then waits for both answers (_await_command, _await_estimator).
+        """
         plant = self.plant
         t = plant.time_s
         if self.lockstep:
             self._drain_stale()
         stamp = t + self._wall_offset_s
+        if not self.lockstep:  # realtime: the clock first, so no stamp is ahead of the others' now
+            self._publish_clock_and_truth(stamp)
+        delivered = self.camera.observe(t, plant.marker_position())
+        marker_ns = TAG_NONE
+        for measurement in delivered:
+            raw = self._marker_wire.render(measurement.stamp_s + self._wall_offset_s, position=measurement.position)
+            self._marker_pub.publish(raw)
+            marker_ns = max(marker_ns, stamp_ns(raw))
+            self.markers_published += 1
+        order = self._to_msg
+        tag = lockstep_tag(self._base_tag_ns(), marker_ns) if self.lockstep else None
+        self._last_joint_bytes = self._joint_wire.render(stamp, frame_id=tag, position=plant.q_m[order],
+                                                         velocity=plant.dq_m[order], effort=self._last_applied[order])
+        self._joint_pub.publish(self._last_joint_bytes)
+        if self.lockstep:
+            # the partners' answers need only the markers and the joint state: they compute while these go out
+            # (their times come from the joint state's stamp and tag, not from /clock)
+            self._publish_clock_and_truth(stamp)
+        # the estimator's answer to these markers is stamped at this step (its prediction to now)
+        self._step_ns = stamp_ns(self._last_joint_bytes)
+        self._estimate_due = bool(delivered) and self.lockstep and self.wait_for_estimator and self.estimator_present
+        self._emitted_step = self.step_index
+        self._answered = False
+
+    def _publish_clock_and_truth(self, stamp: float) -> None:
+        """/clock (with sim_time) and, when due, the base truth of the current step."""
         if self._clock_pub is not None:
             self._last_clock_bytes = self._clock_wire.render(stamp)
             self._clock_pub.publish(self._last_clock_bytes)
         if self.step_index % self.truth_every == 0:
             self._publish_truth(stamp)
-        delivered = self.camera.observe(t, plant.marker_position())
-        for measurement in delivered:
-            self._marker_pub.publish(self._marker_wire.render(measurement.stamp_s + self._wall_offset_s,
-                                                              position=measurement.position))
-            self.markers_published += 1
-        if delivered and self.lockstep and self.wait_for_estimator and self.estimator_present:
-            self._await_estimator()
-        order = self._to_msg
-        self._last_joint_bytes = self._joint_wire.render(stamp, position=plant.q_m[order], velocity=plant.dq_m[order],
-                                                         effort=self._last_applied[order])
-        self._joint_pub.publish(self._last_joint_bytes)
-        self._emitted_step = self.step_index
-        self._answered = False
+
+    def _base_tag_ns(self) -> int:
+        """The stamp of the estimate the answer to this step's joint state must use (tag's base field)."""
+        if not (self.wait_for_estimator and self.estimator_present):
+            return TAG_ANY  # the estimator is not waited for: which estimate the controller has is not ours to say
+        return self._awaited_base_ns
 
     def _publish_truth(self, stamp_s: float) -> None:
         plant = self.plant
@@ -629,7 +680,7 @@ class SimBridge(Node):
                 self._accept(taken[0])
             else:
                 self.stale_commands += 1
-        while self._base_state_sub.handle.take_message(Odometry, False) is not None:
+        while self._base_state_sub.handle.take_message(Odometry, True) is not None:
             if not self.estimator_present and self.wait_for_estimator and self.state == "running":
                 self.estimator_present = True
                 self.get_logger().info("lockstep: the estimator is back, waiting for it again")
@@ -657,11 +708,21 @@ class SimBridge(Node):
         return False
 
     def _await_estimator(self) -> None:
+        """Wait (wall time, bounded) for the estimator's answer to this step's markers: a base state stamped now.
+
+        Earlier stamps (predictions it published before its answer) are not the answer. The answer's
+        stamp is what the next joint states tell the controller to use.
+        """
+        self._estimate_due = False
         started = time.monotonic()
+        take = self._base_state_sub.handle.take_message
         while not self._stopping():
-            if self._base_state_sub.handle.take_message(Odometry, False) is not None:
-                self.estimator_answers += 1
-                return
+            while (taken := take(Odometry, True)) is not None:
+                answer_ns = stamp_ns(taken[0])
+                if answer_ns >= self._step_ns - _ANSWER_TOLERANCE_NS:
+                    self.estimator_answers += 1
+                    self._awaited_base_ns = answer_ns
+                    return
             waited = time.monotonic() - started
             if waited >= self.estimator_wait_s:
                 break
@@ -670,6 +731,7 @@ class SimBridge(Node):
         if not self._stopping():
             self.estimator_wait_timeouts += 1
             self.estimator_present = False
+            self._awaited_base_ns = TAG_ANY
             self.get_logger().warning(
                 f"lockstep: no answer on {TOPIC_BASE_STATE} within {self.estimator_wait_s:g} s at "
                 f"t = {self.plant.time_s:.4f} s: going on without waiting [{self.estimator_wait_timeouts} so far]",
