@@ -17,36 +17,15 @@ flat vector whose slots are named below, rather than passed one by one.
 Compilation: the kernels are compiled with numba's on-disk cache (``cache=True``) when a law is
 built (``Law.warm_up``, called by ControllerCore before its first cycle), never inside a loop. numba writes its cache
 beside this file, or, where the install location is read-only, under the user's cache
-directory (``NUMBA_CACHE_DIR`` overrides both).
+directory (chosen in ``flexbase_control/__init__.py``; ``NUMBA_CACHE_DIR`` overrides both).
 """
 
 from __future__ import annotations
 
 import math
-import os
-from pathlib import Path
 
 import numpy as np
-
-
-def _choose_cache_dir() -> None:
-    """Point numba at a writable cache directory when the package's own folder is read-only."""
-    if "NUMBA_CACHE_DIR" in os.environ:
-        return
-    here = Path(__file__).resolve().parent
-    if os.access(here, os.W_OK):
-        return  # numba's default: __pycache__ beside this file
-    fallback = Path(os.environ.get("XDG_CACHE_HOME", Path.home() / ".cache")) / "flexbase_control" / "numba"
-    try:
-        fallback.mkdir(parents=True, exist_ok=True)
-    except OSError:
-        return  # numba then caches nothing and compiles in each process (slower start, same results)
-    os.environ["NUMBA_CACHE_DIR"] = str(fallback)
-
-
-_choose_cache_dir()
-
-from numba import njit  # noqa: E402  (after the cache directory is chosen: numba reads it on import)
+from numba import njit
 
 _JIT = {"cache": True, "nogil": True, "error_model": "numpy"}
 

@@ -11,6 +11,24 @@ from flexbase_control.model import RobotModel
 MODEL_FILES = ["miro_flexbase_3d.xml", "miro_linear_guide.xml"]
 
 
+@pytest.fixture(scope="session", autouse=True)
+def compiled_kernels() -> None:
+    """Compile the numba kernels once (or load them from the on-disk cache) before any test runs.
+
+    The nodes the tests start load the cache this writes (a fraction of a second); on a fresh
+    checkout, without it, each would compile for itself (about half a minute) inside its test's
+    start-up deadline.
+    """
+    from flexbase_control import estimation_kernels
+    from flexbase_control.controller import ControllerCore
+    from flexbase_control.stiffness import LinearStiffness
+
+    for name in MODEL_FILES:
+        robot = RobotModel(name)
+        ControllerCore(robot, LinearStiffness(2260.0, robot.nb))
+    estimation_kernels.warm_up()
+
+
 @pytest.fixture(scope="session", params=MODEL_FILES)
 def robot(request) -> RobotModel:
     return RobotModel(request.param)

@@ -217,17 +217,18 @@ def test_runs_at_3_khz_with_finite_torques_within_limits(running):
     # Absolute deadlines: a window of the diagnostics (50 ms) in which no cycle missed its deadline ran every
     # period, 3 kHz; a machine too busy for that shows as missed deadlines, never as a silently lower rate.
     # (A cycle held up is counted missed when it ends, maybe in the next window: no miss in either, then.)
-    # And never faster than the deadlines.
+    # And never faster than the deadlines over the run: absolute deadlines run a held-up cycle's successors back
+    # to back, so one window may count more than 3 kHz while the run as a whole cannot.
     windows = [values for _, values in harness.diagnostics[seen:]]
     assert len(windows) >= 3, "no diagnostics during the run"
     met = 0
     for previous, window, following in zip(windows, windows[1:], windows[2:], strict=False):
         rate = float(window["rate_hz"])
-        assert rate <= 3000.0 * 1.03, window
         if float(following["deadline_misses"]) == float(previous["deadline_misses"]):
             assert rate >= 2900.0, window
             met += 1
     print(f"\n{met} of {len(windows) - 2} diagnostics windows without a missed deadline")
+    assert float(windows[-1]["rate_hz_run"]) <= 3000.0 * 1.001, windows[-1]
     torques = np.array([tau for _, tau, _ in harness.commands])
     assert np.all(np.isfinite(torques))
     assert np.all(np.abs(torques) <= harness.robot.effort_limits + 1e-9)
