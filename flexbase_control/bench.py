@@ -9,14 +9,19 @@ Figures (all from this run, on this machine; the JSON has exactly these keys):
 - ``laws``: per law, one full controller cycle (ControllerCore.step: mode, law, guard)
   timed over >= 20,000 states of a real closed-loop trajectory (the release scenario, run
   first and replayed), p50 / p99 / max and the p99's ratio to the floor;
-- ``estimator``: one marker update (add_measurement + estimate) p50 / p99 on that trajectory;
+- ``estimator``: one marker update (add_measurement + estimate) p50 / p99 on that trajectory, the arm's
+  CoM fed every cycle as in a run;
 - ``loop``: the controller node at 3 kHz for 30 s (10 s with --quick) beside the sim bridge
   (realtime pacing), the estimator and the recorder, all on this machine: achieved rate,
   p99 of |period - 333.3 us|, fraction of missed deadlines, CPU use of each process;
 - ``lockstep_rtf``: real-time factor of the whole loop over DDS with lockstep pacing while it steps
   (the sim bridge's step rate over 3 kHz; the processes' start-up left out);
 - ``offline_rtf``: real-time factor of the offline experiment, bags written, measured in a new
-  process (as ``flexbase-experiment`` starts) from the start of its worker processes.
+  process (as ``flexbase-experiment`` starts) from the start of its worker processes;
+- ``loop_floor``: the machine's own floor, measured in the same run: the controller's deadline loop
+  with an empty cycle and nothing beside it (rate, period jitter p99, missed fraction), against
+  which the ``loop`` figures are judged;
+- ``machine``: the CPU model and the number of cores that produced the figures.
 
 ``--compare-loops`` runs only the loop figure, once per loop mode; ``--loop-floor`` runs the
 controller's deadline loop with an empty cycle and nothing beside it: what the machine itself
@@ -114,7 +119,12 @@ def law_cycle_times(states: list[tuple], scenario_name: str) -> dict[str, dict[s
 
 
 def estimator_update_times(states: list[tuple], scenario_name: str, marker_origin: np.ndarray) -> dict[str, float]:
-    """add_measurement + estimate per marker (us) on the trajectory's markers."""
+    """add_measurement + estimate per marker (us) on the trajectory's markers.
+
+    The arm's CoM is fed every cycle, untimed, as the offline loop and the estimator node feed it, so that
+    the timed update interpolates a moving arm's input as it does in a run.
+    """
+    from flexbase_control.coordinates import ArmCom
     from flexbase_control.experiment import Scenario, build_estimator
     from flexbase_control.model import RobotModel
     from flexbase_control.stiffness import stiffness_from_config
@@ -122,11 +132,14 @@ def estimator_update_times(states: list[tuple], scenario_name: str, marker_origi
     scenario = Scenario.load(scenario_name)
     robot = RobotModel(scenario.model_file)
     estimator = build_estimator(scenario, robot, stiffness_from_config(scenario.stiffness_config, robot.nb))
+    arm_com = ArmCom(robot)
     origin = marker_origin
     S = robot.base_axes
     clock = time.perf_counter_ns
     samples = []
-    for t, _, _, _, markers in states:
+    for t, q_m, dq_m, _, markers in states:
+        r, r_dot = arm_com(q_m, dq_m)
+        estimator.set_arm_com(t, r, r_dot)
         for meas in markers:
             t0 = clock()
             estimator.add_measurement(meas.stamp_s, S.T @ (meas.position - origin), now_s=t)
@@ -349,27 +362,38 @@ def run(quick: bool = False) -> dict[str, Any]:
     laws = law_cycle_times(states, "release")
     for figures in laws.values():
         figures["ratio_to_floor"] = figures["p99_us"] / floor
+    duration = 10.0 if quick else 30.0
     return {
         "kernel_floor_us": floor,
         "laws": laws,
         "estimator": estimator_update_times(states, "release", marker_origin),
-        "loop": loop_figures(10.0 if quick else 30.0),
+        "loop": loop_figures(duration),
+        "loop_floor": loop_floor(duration),
         "lockstep_rtf": lockstep_rtf(3.0 if quick else 10.0),
         "offline_rtf": offline_rtf_fresh(1.0 if quick else 3.0),
+        "machine": machine_figures(),
     }
+
+
+def machine_figures() -> dict[str, Any]:
+    """The CPU model and core count of this machine, as the JSON gives them beside every figure."""
+    return {"cpu": cpu_model(), "cores": os.cpu_count() or 1}
+
+
+def cpu_model() -> str:
+    """The CPU's model name (Linux /proc/cpuinfo), or the platform's processor string."""
+    try:
+        for line in Path("/proc/cpuinfo").read_text().splitlines():
+            if line.startswith("model name"):
+                return line.split(":", 1)[1].strip()
+    except OSError:
+        pass
+    return platform.processor() or "unknown CPU"
 
 
 def machine() -> str:
     """A one-line description of this machine."""
-    cpu = "unknown CPU"
-    try:
-        for line in Path("/proc/cpuinfo").read_text().splitlines():
-            if line.startswith("model name"):
-                cpu = line.split(":", 1)[1].strip()
-                break
-    except OSError:
-        pass
-    return (f"{os.cpu_count()} cores, {cpu}, {platform.system()} {platform.release()}, "
+    return (f"{os.cpu_count()} cores, {cpu_model()}, {platform.system()} {platform.release()}, "
             f"Python {platform.python_version()}")
 
 
@@ -382,11 +406,14 @@ def render(figures: dict[str, Any]) -> str:
                      f"{f['max_us']:.1f} us ({f['ratio_to_floor']:.1f} x floor at p99) |")
     e = figures["estimator"]
     lines.append(f"| estimator update p50 / p99 | {e['p50_us']:.1f} / {e['p99_us']:.1f} us |")
-    loop = figures["loop"]
+    loop, floor = figures["loop"], figures["loop_floor"]
     cpu = ", ".join(f"{k} {v:.0f} %" for k, v in loop["cpu_percent"].items())
     lines += [f"| loop rate | {loop['rate_hz']:.1f} Hz |",
               f"| loop period jitter p99 | {loop['period_jitter_p99_us']:.0f} us |",
               f"| loop missed deadlines | {100 * loop['missed_ratio']:.3f} % |",
+              f"| machine's loop floor (empty cycle): rate, jitter p99, missed | "
+              f"{floor['rate_hz']:.1f} Hz, {floor['period_jitter_p99_us']:.0f} us, "
+              f"{100 * floor['missed_ratio']:.3f} % |",
               f"| CPU per process | {cpu} |",
               f"| lockstep real-time factor | {figures['lockstep_rtf']:.2f} |",
               f"| offline real-time factor (bags written) | {figures['offline_rtf']:.2f} |"]

@@ -220,7 +220,10 @@ class ControllerNode(Node):
             self.stiffness = stiffness_from_config(spring, self.robot.nb)
             core_params = {name: value for name, value in values.items()
                            if name in RUNTIME_PARAMETERS or name.split(".")[0] in ("task", "enable", "safety")}
+            # the laws' compiled kernels are compiled here, or loaded from numba's cache, before any cycle runs
+            started = time.monotonic()
             self.core = ControllerCore(self.robot, self.stiffness, core_params, rate_hz=values["rate_hz"])
+            self.kernel_load_s = time.monotonic() - started
         except StiffnessError as exc:
             raise NodeStartError(_stiffness_message(exc)) from None
         except (ControllerConfigError, LawParameterError, SafetyConfigError) as exc:
@@ -307,6 +310,7 @@ class ControllerNode(Node):
             self._thread = threading.Thread(target=self._run_triggered, name="control-loop", daemon=True)
             self._thread.start()
         self.get_logger().info(
+            f"ready: kernels compiled or loaded in {self.kernel_load_s:.2f} s; "
             f"law {self.core.law_name} at {values['rate_hz']:.0f} Hz ({values['loop.mode']} loop) on "
             f"{self.robot.path.name}; enable: {self.core.enable.mode}; commands on {TOPIC_EFFORT_COMMANDS}")
 
@@ -585,7 +589,8 @@ class ControllerNode(Node):
         core = self.core
         mode = core.mode
         level = OK if mode in ("run", "hold") else (WARN if mode == "fallback" else ERROR)
-        values = {"law": core.law_name, "mode": mode, **summary, "law_failures": core.law_failures,
+        values = {"ready": "true", "kernel_load_s": round(self.kernel_load_s, 3), "law": core.law_name,
+                  "mode": mode, **summary, "law_failures": core.law_failures,
                   "estimate_wait_timeouts": self.estimate_wait_timeouts,
                   "internal_errors": self.internal_errors,
                   "torques_clamped": core.guard.clamped, "torques_rate_limited": core.guard.rate_limited,

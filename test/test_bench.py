@@ -1,0 +1,58 @@
+"""flexbase-bench's pieces on short inputs: the JSON's keys, the machine it names, the figures' sanity.
+
+The timings themselves are the benchmark's to measure (a unit test on a shared machine cannot judge
+them); these tests check that every figure is produced, positive and ordered as percentiles are.
+"""
+
+from __future__ import annotations
+
+import json
+
+import numpy as np
+import pytest
+
+from flexbase_control import bench
+from flexbase_control.laws import LAW_NAMES
+
+
+@pytest.fixture(scope="module")
+def trajectory():
+    return bench._trajectory("release", 600)
+
+
+def test_machine_names_the_cpu_and_its_cores():
+    figures = bench.machine_figures()
+    assert isinstance(figures["cpu"], str) and figures["cpu"]
+    assert isinstance(figures["cores"], int) and figures["cores"] >= 1
+    json.dumps(figures)
+
+
+def test_law_and_estimator_figures_are_percentiles_of_real_cycles(trajectory):
+    states, origin = trajectory
+    laws = bench.law_cycle_times(states, "release")
+    assert set(laws) == set(LAW_NAMES)
+    for figures in laws.values():
+        assert 0 < figures["p50_us"] <= figures["p99_us"] <= figures["max_us"]
+    estimator = bench.estimator_update_times(states, "release", origin)
+    assert 0 < estimator["p50_us"] <= estimator["p99_us"]
+
+
+def test_the_loop_floor_runs_the_deadline_loop():
+    floor = bench.loop_floor(0.3)
+    assert set(floor) == {"rate_hz", "period_jitter_p99_us", "missed_ratio"}
+    # an empty cycle can never run faster than its deadlines, and the 0.3 s run has ~900 cycles
+    assert 0 < floor["rate_hz"] <= bench.CONTROL_RATE_HZ * 1.001
+    assert 0.0 <= floor["missed_ratio"] <= 1.0 and floor["period_jitter_p99_us"] >= 0
+
+
+def test_render_shows_every_figure():
+    laws = {law: {"p50_us": 10.0, "p99_us": 20.0, "max_us": 30.0, "ratio_to_floor": 2.0} for law in LAW_NAMES}
+    figures = {"kernel_floor_us": 10.0, "laws": laws, "estimator": {"p50_us": 1.0, "p99_us": 2.0},
+               "loop": {"rate_hz": 2999.0, "period_jitter_p99_us": 50.0, "missed_ratio": 0.001,
+                        "cpu_percent": {"controller": 40.0}},
+               "loop_floor": {"rate_hz": 3000.0, "period_jitter_p99_us": 14.0, "missed_ratio": 0.0001},
+               "lockstep_rtf": 0.5, "offline_rtf": 3.0, "machine": bench.machine_figures()}
+    text = bench.render(figures)
+    for piece in ("PA cycle", "loop floor", "14 us", "lockstep real-time factor | 0.50", "2999.0 Hz"):
+        assert piece in text, piece
+    assert np.isfinite(figures["kernel_floor_us"])
