@@ -271,3 +271,23 @@ class ControllerCore:
         coords.update(self.robot.full_q(self.b_rest, q_m), np.concatenate([np.zeros(self.robot.nb), dq_m]),
                       with_transform=False)
         return coords.g[self.robot.nb:] - self.safety.safe_mode_damping_nms_per_rad * dq_m
+
+
+def compile_kernels(model_files: tuple[str, ...] = ("miro_linear_guide.xml", "miro_flexbase_3d.xml")) -> float:
+    """Compile every numba kernel of the control laws and the estimator (or load them from numba's on-disk
+    cache) for the shipped models; the seconds it took.
+
+    A process that builds a ControllerCore compiles the laws' kernels itself; this warms the cache once, so
+    that processes started afterwards (the nodes of an experiment, a test session's nodes) only load it.
+    """
+    import time
+
+    from flexbase_control import estimation_kernels
+    from flexbase_control.stiffness import LinearStiffness
+
+    started = time.perf_counter()
+    for name in model_files:
+        robot = RobotModel(name)
+        ControllerCore(robot, LinearStiffness(2260.0, robot.nb))
+    estimation_kernels.warm_up()
+    return time.perf_counter() - started

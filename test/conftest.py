@@ -19,14 +19,9 @@ def compiled_kernels() -> None:
     checkout, without it, each would compile for itself (about half a minute) inside its test's
     start-up deadline.
     """
-    from flexbase_control import estimation_kernels
-    from flexbase_control.controller import ControllerCore
-    from flexbase_control.stiffness import LinearStiffness
+    from flexbase_control.controller import compile_kernels
 
-    for name in MODEL_FILES:
-        robot = RobotModel(name)
-        ControllerCore(robot, LinearStiffness(2260.0, robot.nb))
-    estimation_kernels.warm_up()
+    compile_kernels(tuple(MODEL_FILES))
 
 
 @pytest.fixture(scope="session", params=MODEL_FILES)
