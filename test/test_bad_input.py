@@ -34,6 +34,7 @@ from __future__ import annotations
 
 import contextlib
 import inspect
+import itertools
 import math
 import re
 import struct
@@ -76,8 +77,6 @@ MAX_STEP_NM = MAX_RATE_NM_PER_S / RATE_HZ
 JOINT_TIMEOUT_S = 0.05
 BASE_TIMEOUT_S = 0.1
 WINDOW_S = 0.3
-#: the mode's torque is reached this long after the bad messages start (timeout + rate-limited ramp)
-SETTLED_AFTER_S = 0.2
 DIAGNOSTICS_PERIOD_S = 0.05
 THROTTLE_S = inspect.signature(FaultLog).parameters["throttle_s"].default
 TICK_S = 1.0 / 3000.0
@@ -354,6 +353,57 @@ def check_commands(seq: np.ndarray, tau: np.ndarray, limits: np.ndarray, max_ste
     return float(single.max()) if single.size else 0.0
 
 
+MODES = ("safe", "hold", "fallback", "run")
+#: cycles a /diagnostics read of the mode counters may be off by (the control loop runs on while it reads them)
+READ_SKEW_CYCLES = 30
+
+
+def cycle_windows(statuses: list[dict[str, str]]) -> list[tuple[int, int, frozenset[str]]]:
+    """(first, last publication sequence number, modes) of the commands between consecutive control-loop statuses.
+
+    The controller counts every cycle in ``cycles_in_<mode>`` and publishes exactly one command per cycle, so
+    the sum of the counters is the sequence number of the last command sent before the status: the commands
+    in between were computed in the modes whose counters grew -- what the controller says, not what a loaded
+    harness could infer from when it got to them.
+    """
+    windows = []
+    for before, after in itertools.pairwise(statuses):
+        counts_before = [int(before[f"cycles_in_{m}"]) for m in MODES]
+        counts_after = [int(after[f"cycles_in_{m}"]) for m in MODES]
+        grew = frozenset(m for m, a, b in zip(MODES, counts_before, counts_after, strict=True) if b > a)
+        if grew:
+            windows.append((sum(counts_before) + 1, sum(counts_after), grew))
+    return windows
+
+
+def in_mode(windows: list[tuple[int, int, frozenset[str]]], seq: np.ndarray, mode: str,
+            settle_cycles: int) -> np.ndarray:
+    """Which commands (by sequence number) the controller computed in ``mode`` alone, settled.
+
+    Only runs of consecutive windows in which no other mode's counter grew count, from settle_cycles after
+    the run's first cycle (the rate-limited ramp from the mode before, plus the counters' read skew) to
+    READ_SKEW_CYCLES before its last.
+    """
+    keep = np.zeros(len(seq), dtype=bool)
+    start = None
+    for index, (first, last, grew) in enumerate(windows):
+        if grew != {mode}:
+            start = None
+            continue
+        if start is None:
+            start = first
+        ends_run = index + 1 == len(windows) or windows[index + 1][2] != {mode}
+        top = last - READ_SKEW_CYCLES if ends_run else last
+        keep |= (seq >= max(first, start + settle_cycles)) & (seq <= top)
+    return keep
+
+
+def ramp_cycles(*torques: np.ndarray) -> int:
+    """Cycles the rate limit needs between the most different of these torques, plus the read skew."""
+    largest = max(float(np.abs(a - b).max()) for a in torques for b in torques)
+    return math.ceil(largest / MAX_STEP_NM) + READ_SKEW_CYCLES
+
+
 class Harness:
     """The robot and the estimator for the controller: good messages by default, a case's bad ones on demand."""
 
@@ -544,11 +594,33 @@ def run_case(r: Running, case: Case) -> None:
     run_torque = r.torque[RUN](Q_HELD)
     assert h.settle(run_torque), f"not running {LAW} on the good input before the row"
     before = h.diagnostics_after(h.now())
-    first = len(h.commands.seq)
+    first, first_status = len(h.commands.seq), len(h.diagnostics)
     sent = [0]
     wall_start = time.time()
-    h.run(WINDOW_S, bad={case.topic: bad_producer(h, case, sent)})
+    bad = {case.topic: bad_producer(h, case, sent)}
+    target = r.torque[case.mode](np.array(case.q) if case.q is not None else Q_HELD)
+    settle_cycles = ramp_cycles(target, *(r.torque[m](Q_HELD) for m in (SAFE, FALLBACK, RUN)))
+
+    def judged(until: float = math.inf) -> np.ndarray:
+        """The commands sent from wall_start to until that the controller computed in the case's mode alone."""
+        seq, sent_s, tau = h.commands.since(first)
+        windows = cycle_windows([values for _, values in h.diagnostics[max(first_status - 1, 0):]])
+        during = sent_s >= wall_start
+        if not during.any():
+            return tau[:0]
+        # settled from the start of the bad input too: a valid one (reordered) changes the torque within a mode
+        settled = seq >= seq[during][0] + settle_cycles
+        return tau[in_mode(windows, seq, case.mode, settle_cycles) & during & settled & (sent_s < until)]
+
+    h.run(WINDOW_S, bad=bad)
+    # a starved harness or controller may spend part of the window in another mode (a late joint state is
+    # rightly the safe mode): go on sending the bad input until the controller reports the case's mode
+    # long enough to judge its torque (generous deadline)
+    deadline = time.monotonic() + 20.0
+    while len(judged()) < 30 and time.monotonic() < deadline:
+        h.run(0.05, bad=bad)
     wall_end, t_end = time.time(), h.now()
+    h.diagnostics_after(t_end)  # the status that closes the last window of the bad input
     recovered = h.settle(run_torque)
     recovered_s = time.time() - wall_end
     after = h.diagnostics_after(max(t_end, h.now()))
@@ -557,11 +629,12 @@ def run_case(r: Running, case: Case) -> None:
     assert r.proc.poll() is None, f"the controller died:\n{log[-3000:]}"
     assert "Traceback" not in log, log[-3000:]
 
-    seq, sent_s, tau = h.commands.since(first)
+    seq, _, tau = h.commands.since(first)
     largest_step = check_commands(seq, tau, r.limits)
-    target = r.torque[case.mode](np.array(case.q) if case.q is not None else Q_HELD)
-    settled = tau[(sent_s >= wall_start + SETTLED_AFTER_S) & (sent_s < wall_end)]
-    assert len(settled) > 0, "no command while the bad input flowed"
+    # by what the controller reports per cycle: while the bad input flowed, every command of the case's mode
+    # (past the rate-limited ramp into it) is that mode's torque
+    settled = judged(wall_end)
+    assert len(settled) > 0, "no command of the case's mode while the bad input flowed"
     error = np.abs(settled - target).max()
     assert error <= ATOL_NM, (f"not the torque of the {case.mode} mode while {case.id} arrived on {case.topic}: "
                               f"off by {error:.3g} N m")
@@ -579,7 +652,9 @@ def run_case(r: Running, case: Case) -> None:
         lines = fault_lines(log, case.topic, case.fault)
         in_window = lines[(lines >= wall_start) & (lines <= wall_end + 0.5)]
         covering = lines[(lines >= wall_start - THROTTLE_S - 0.05) & (lines <= wall_end + 0.5)]
-        assert len(in_window) <= 1 and len(covering) >= 1, (case.id, lines - wall_start)
+        # one line per throttle period (the window is longer than WINDOW_S where the controller was slow to judge)
+        most = 1 + math.floor((wall_end - wall_start) / THROTTLE_S)
+        assert len(in_window) <= most and len(covering) >= 1, (case.id, lines - wall_start)
         assert np.all(np.diff(lines) >= THROTTLE_S - 0.01), f"log lines closer than {THROTTLE_S} s: {np.diff(lines)}"
     mode_cycles = {m: int(after[f"cycles_in_{m}"]) - int(before[f"cycles_in_{m}"]) for m in (SAFE, FALLBACK, RUN)}
     if case.mode != RUN:

@@ -21,8 +21,10 @@ from dataclasses import dataclass, field
 import numpy as np
 import pytest
 import scipy.linalg
+from filterpy.kalman import ExtendedKalmanFilter, KalmanFilter
 from scipy.integrate import solve_ivp
 
+from flexbase_control import estimation
 from flexbase_control.estimation import (
     BaseEstimator,
     EstimatorConfig,
@@ -773,21 +775,48 @@ def test_model_free_p_ddot_needs_a_spring():
     np.testing.assert_allclose(trace.p_ddot, -K_SPRING * trace.b_dot, rtol=1e-12)
 
 
-def test_update_and_query_cost():
-    """The estimator shares 2 cores with a 3 kHz controller: an update and a query must stay cheap."""
+def test_update_and_query_cost(monkeypatch):
+    """The estimator shares 2 cores with a 3 kHz controller: an update and a query must stay cheap.
+
+    Counted, not timed (a unit test must not depend on how busy the machine is): the costly steps per
+    call -- matrix exponentials (discretisations), filterpy predicts and updates, re-filtering of the
+    history -- for 1 s of camera at 1 kHz and queries at 3 kHz. Each call does at most one predict and
+    a marker one update; the linear filters discretise each distinct step length once (a handful in
+    all, however long the run); the EKF at most once per predict (its Jacobian moves with b).
+    """
+    calls: dict[str, int] = {}
+
+    def counted(owner, name: str, key: str) -> None:
+        original = getattr(owner, name)
+
+        def wrapper(*args, **kwargs):
+            calls[key] = calls.get(key, 0) + 1
+            return original(*args, **kwargs)
+        monkeypatch.setattr(owner, name, wrapper)
+
+    counted(estimation, "expm", "expm")
+    counted(estimation, "kalman_predict", "predict")
+    counted(KalmanFilter, "predict", "predict")
+    counted(ExtendedKalmanFilter, "predict", "predict")
+    counted(KalmanFilter, "update", "update")
+    counted(ExtendedKalmanFilter, "update", "update")
     truth = OscillationTruth()
     cost = {}
     for kind, spring in (("model", None), ("model_free", None), ("model", CubicStiffness(K_SPRING, 100.0, nb=1))):
-        trace = _run(_estimator(kind, stiffness=spring), truth, t_end=1.0, seed=81)
+        calls.clear()
+        estimator = _estimator(kind, stiffness=spring)
+        trace = _run(estimator, truth, t_end=1.0, seed=81)
         name = kind if spring is None else "model (EKF)"
-        cost[name] = {"update_us": 1e6 * float(np.median(trace.update_s)),
-                      "query_us": 1e6 * float(np.median(trace.query_s))}
-    _report("median cost per call", cost)
-    # generous bounds for a shared CI machine (the figures measured here are about a third of
-    # them); they catch a regression such as re-filtering the history on every call
-    for name, c in cost.items():
-        bound_us = 250.0 if name == "model (EKF)" else 150.0
-        assert c["update_us"] < bound_us and c["query_us"] < bound_us, name
+        updates, queries = len(trace.update_s), len(trace.query_s)
+        cost[name] = {**calls, "updates": updates, "queries": queries,
+                      "refiltered": estimator.counters["refiltered"]}
+        assert updates >= 990 and queries == 3000, cost[name]  # the run did what it says
+        assert calls.get("update", 0) <= updates, cost[name]
+        assert calls.get("predict", 0) <= updates + queries, cost[name]
+        assert estimator.counters["refiltered"] == 0, cost[name]  # the markers arrive in order
+        most_expm = updates + queries if name == "model (EKF)" else 10
+        assert calls.get("expm", 0) <= most_expm, cost[name]
+    _report("costly steps in 1 s (1 kHz camera, 3 kHz queries)", cost)
 
 
 # ---------------------------------------------------------------------------- compiled path against the reference
