@@ -77,6 +77,9 @@ MAX_STEP_NM = MAX_RATE_NM_PER_S / RATE_HZ
 JOINT_TIMEOUT_S = 0.05
 BASE_TIMEOUT_S = 0.1
 WINDOW_S = 0.3
+#: the mode's torque is reached this long after the bad messages start (timeout + rate-limited ramp; a valid
+#: reordered joint state moves the arm's task error: PA takes this long to settle on its new torque)
+SETTLED_AFTER_S = 0.2
 DIAGNOSTICS_PERIOD_S = 0.05
 THROTTLE_S = inspect.signature(FaultLog).parameters["throttle_s"].default
 TICK_S = 1.0 / 3000.0
@@ -605,12 +608,9 @@ def run_case(r: Running, case: Case) -> None:
         """The commands sent from wall_start to until that the controller computed in the case's mode alone."""
         seq, sent_s, tau = h.commands.since(first)
         windows = cycle_windows([values for _, values in h.diagnostics[max(first_status - 1, 0):]])
-        during = sent_s >= wall_start
-        if not during.any():
-            return tau[:0]
-        # settled from the start of the bad input too: a valid one (reordered) changes the torque within a mode
-        settled = seq >= seq[during][0] + settle_cycles
-        return tau[in_mode(windows, seq, case.mode, settle_cycles) & during & settled & (sent_s < until)]
+        # settled since the bad input started too (a valid one, reordered, changes the torque within a mode)
+        during = sent_s >= wall_start + SETTLED_AFTER_S
+        return tau[in_mode(windows, seq, case.mode, settle_cycles) & during & (sent_s < until)]
 
     h.run(WINDOW_S, bad=bad)
     # a starved harness or controller may spend part of the window in another mode (a late joint state is
