@@ -36,7 +36,15 @@ from rosutil import test_context as ros_context
 from sensor_msgs.msg import JointState
 
 from flexbase_control.bag import TOPIC_BASE_STATE, TOPIC_JOINT_STATES, TOPIC_MARKER_POSE, TOPIC_MOMENTUM
-from flexbase_control.estimation import MEASUREMENT_OUTCOMES, EstimatorConfig
+from flexbase_control.estimation import (
+    HEALTH_DEGRADED,
+    HEALTH_LOST,
+    HEALTH_OK,
+    HEALTH_UNINITIALISED,
+    MEASUREMENT_OUTCOMES,
+    BaseEstimate,
+    EstimatorConfig,
+)
 from flexbase_control.model import RobotModel
 from flexbase_control.nodes import estimator as estimator_node
 from flexbase_control.nodes.common import QOS_HIGH_RATE, QOS_RELIABLE, TOPIC_CLOCK, TOPIC_DIAGNOSTICS, s_to_stamp
@@ -45,6 +53,7 @@ from flexbase_control.nodes.estimator import (
     EstimatorNode,
     OdometryMessage,
     OdometryWire,
+    covariance_6x6,
     estimator_config,
     marker_origin_from_model,
 )
@@ -331,6 +340,77 @@ def test_odometry_wire_reads_back_as_the_plain_message():
             assert got.header.frame_id == "world" and got.child_frame_id == child
             assert _stamp(got) == pytest.approx(args[0], abs=1e-9)
             np.testing.assert_array_equal(got.twist.covariance, args[5])
+
+
+def _publish_reference(wire_momentum: OdometryWire, wire_base: OdometryWire, S: np.ndarray,
+                       est: BaseEstimate) -> list[bytes]:
+    """The bytes EstimatorNode._publish sent before it patched the covariance blocks in place (its former body)."""
+    known = est.health != HEALTH_UNINITIALISED
+    base_pose_cov = covariance_6x6(S, est.cov_b if known else None)
+    momentum_pose_cov = covariance_6x6(S, est.cov_p if known else None)
+    if est.health in (HEALTH_LOST, HEALTH_UNINITIALISED):
+        base_pose_cov[0] = -1.0
+        momentum_pose_cov[0] = -1.0
+    return [wire_momentum.write(est.t_s, S @ est.p, S @ est.p_dot, S @ est.p_ddot, momentum_pose_cov,
+                                covariance_6x6(S, est.cov_p_dot if known else None,
+                                               est.cov_p_ddot if known else None)),
+            wire_base.write(est.t_s, S @ est.b, S @ est.b_dot, None, base_pose_cov,
+                            covariance_6x6(S, est.cov_b_dot if known else None))]
+
+
+@pytest.mark.parametrize("model_file", ["miro_flexbase_3d.xml", "miro_linear_guide.xml"])
+def test_publish_sends_the_same_bytes_as_the_plain_computation(model_file):
+    """_publish writes S cov S^T by a precomputed S (x) S into the serialised messages, one stamp for both:
+    byte for byte what covariance_6x6 and OdometryWire.write sent, for every health in turn (a block cleared
+    when an uninitialised estimate follows a known one), and the message the plain fallback publishes."""
+    rng = np.random.default_rng(11)
+    with ros_context(fresh_domain_id()) as context:
+        node = EstimatorNode(context=context, parameter_overrides=[
+            rclpy.parameter.Parameter("model_file", value=model_file)])
+        try:
+            node._stop.set()  # this test calls _publish itself
+            node._thread.join(5.0)
+            node._last_published_stamp = -math.inf  # (the loop may have published an idle prediction already)
+            sent: list[bytes] = []
+
+            class Recorder:
+                """Stands in for a publisher: keeps the bytes."""
+
+                def publish(self, raw):
+                    sent.append(raw)
+
+            node.pub_momentum = node.pub_base = Recorder()
+            S, nb = node.S, node.robot.nb
+            # the reference writes through the node's own wires: rclpy leaves the CDR padding of each template
+            # unset, so two wires differ there; it rewrites every field, leaving what _publish would have left
+            reference = (node.wire_momentum, node.wire_base)
+            plain = (OdometryMessage("world", "momentum", S), OdometryMessage("world", "base", S))
+            expected: list[bytes] = []
+            healths = [HEALTH_OK, HEALTH_DEGRADED, HEALTH_LOST, HEALTH_UNINITIALISED, HEALTH_OK, HEALTH_UNINITIALISED,
+                       HEALTH_LOST, HEALTH_OK] * 3
+            t = 1_700_000_000.0
+            for index, health in enumerate(healths):
+                t += float(rng.uniform(1e-4, 2e-3)) if index != 5 else 0.9999999996  # a stamp that rounds up
+                def cov():
+                    a = rng.normal(size=(nb, nb))
+                    return a @ a.T
+                est = BaseEstimate(t, *rng.normal(size=(5, nb)), cov(), cov(), cov(), cov(), cov(), health)
+                assert node._publish(est)
+                expected += _publish_reference(*reference, S, est)
+                assert expected[-2:] == sent[-2:], f"estimate {index} ({health})"
+                known, lost = health != HEALTH_UNINITIALISED, health in (HEALTH_LOST, HEALTH_UNINITIALISED)
+                stamp = estimator_node.stamp_parts(t)
+                assert stamp == (s_to_stamp(t).sec, s_to_stamp(t).nanosec)
+                for wire, args in ((plain[0], (est.p, est.p_dot, est.p_ddot, est.cov_p, est.cov_p_dot, est.cov_p_ddot)),
+                                   (plain[1], (est.b, est.b_dot, None, est.cov_b, est.cov_b_dot, None))):
+                    vectors, covs = args[:3], [c if known else None for c in args[3:]]
+                    msg = wire.write_estimate(stamp, *vectors, *covs, lost)
+                    # (as messages: rclpy leaves the CDR padding bytes unset, so they differ between serialisations)
+                    assert deserialize_message(sent[-2 if wire is plain[0] else -1], Odometry) == msg
+            assert len(sent) == len(expected) == 2 * len(healths)
+        finally:
+            node.close()
+            node.destroy_node()
 
 
 def test_marker_origin_parameter_replaces_the_models():

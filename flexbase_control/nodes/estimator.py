@@ -217,6 +217,15 @@ def covariance_6x6(S: np.ndarray, upper: np.ndarray | None, lower: np.ndarray | 
     return out.reshape(36)
 
 
+def stamp_parts(t_s: float) -> tuple[int, int]:
+    """(sec, nanosec) of the header stamp of t_s >= 0, rounded as common.s_to_stamp does, without its Time message."""
+    sec = math.floor(t_s)
+    nanosec = round((t_s - sec) * 1e9)
+    if nanosec >= 1_000_000_000:
+        sec, nanosec = sec + 1, nanosec - 1_000_000_000
+    return int(sec), int(nanosec)
+
+
 class WireLayoutError(RuntimeError):
     """The middleware serialises Odometry in a layout OdometryWire does not recognise."""
 
@@ -224,8 +233,9 @@ class WireLayoutError(RuntimeError):
 class OdometryMessage:
     """The plain way to publish what OdometryWire does, where the middleware's layout is not the expected one."""
 
-    def __init__(self, frame_id: str, child_frame_id: str):
+    def __init__(self, frame_id: str, child_frame_id: str, axes: np.ndarray | None = None):
         self._msg = Odometry()
+        self._S = np.eye(3) if axes is None else np.asarray(axes, dtype=float)
         self._msg.header.frame_id = frame_id
         self._msg.child_frame_id = child_frame_id
 
@@ -242,6 +252,19 @@ class OdometryMessage:
         msg.twist.covariance = twist_covariance
         return msg
 
+    def write_estimate(self, stamp: tuple[int, int], position: np.ndarray, linear: np.ndarray,
+                       angular: np.ndarray | None, pose_cov: np.ndarray | None, twist_cov: np.ndarray | None,
+                       twist_cov_lower: np.ndarray | None, no_estimate: bool) -> Odometry:
+        """What OdometryWire.write_estimate writes, as a message (see there)."""
+        S = self._S
+        pose_covariance = covariance_6x6(S, pose_cov)
+        if no_estimate:
+            pose_covariance[0] = -1.0
+        msg = self.write(0.0, S @ position, S @ linear, None if angular is None else S @ angular, pose_covariance,
+                         covariance_6x6(S, twist_cov, twist_cov_lower))
+        msg.header.stamp.sec, msg.header.stamp.nanosec = stamp
+        return msg
+
 
 class OdometryWire:
     """An Odometry kept serialised (CDR): the node patches its numbers in place and publishes the bytes.
@@ -252,7 +275,7 @@ class OdometryWire:
     checked by deserialising a written message.
     """
 
-    def __init__(self, frame_id: str, child_frame_id: str):
+    def __init__(self, frame_id: str, child_frame_id: str, axes: np.ndarray | None = None):
         template = Odometry()
         template.header.frame_id = frame_id
         template.child_frame_id = child_frame_id
@@ -278,6 +301,13 @@ class OdometryWire:
         for view in self._views.values():
             view[:] = 0.0
         self._check(template)
+        # write_estimate: S cov S^T straight into the 3x3 blocks of the covariances, by one product with the
+        # precomputed S (x) S (vec(S A S^T) = (S (x) S) vec(A), row-major), instead of building a 6x6 array each
+        self._S = np.eye(3) if axes is None else np.asarray(axes, dtype=float)
+        self._SS = np.kron(self._S, self._S)
+        pose_cov, twist_cov = self._views["pose_cov"].reshape(6, 6), self._views["twist_cov"].reshape(6, 6)
+        self._blocks = (pose_cov[:3, :3], twist_cov[:3, :3], twist_cov[3:, 3:])
+        self._block_set = [False, False, False]  # whether a block may hold non-zeros (else no need to clear it)
 
     def write(self, t_s: float, position: np.ndarray, linear: np.ndarray, angular: np.ndarray | None,
               pose_covariance: np.ndarray, twist_covariance: np.ndarray) -> bytes:
@@ -291,6 +321,32 @@ class OdometryWire:
             views["angular"][:] = angular
         views["pose_cov"][:] = pose_covariance
         views["twist_cov"][:] = twist_covariance
+        return bytes(self._buffer)
+
+    def write_estimate(self, stamp: tuple[int, int], position: np.ndarray, linear: np.ndarray,
+                       angular: np.ndarray | None, pose_cov: np.ndarray | None, twist_cov: np.ndarray | None,
+                       twist_cov_lower: np.ndarray | None, no_estimate: bool) -> bytes:
+        """The bytes of write(t_s, S position, S linear, S angular, covariance_6x6(S, pose_cov) (covariance[0] -1
+        if no_estimate), covariance_6x6(S, twist_cov, twist_cov_lower)), stamp = stamp_parts(t_s) (computed once
+        for both messages), S the axes of this wire; the vectors are (nb,) and the covariances (nb, nb) in base
+        coordinates, None: zeros."""
+        self._stamp[0], self._stamp[1] = stamp
+        S, views = self._S, self._views
+        np.matmul(S, position, out=views["position"])
+        np.matmul(S, linear, out=views["linear"])
+        if angular is not None:
+            np.matmul(S, angular, out=views["angular"])
+        SS, blocks, block_set = self._SS, self._blocks, self._block_set
+        for index, cov in enumerate((pose_cov, twist_cov, twist_cov_lower)):
+            if cov is not None:
+                blocks[index][:] = (SS @ cov.reshape(-1)).reshape(3, 3)
+                block_set[index] = True
+            elif block_set[index]:
+                blocks[index][:] = 0.0
+                block_set[index] = False
+        if no_estimate:
+            views["pose_cov"][0] = -1.0
+            block_set[0] = True
         return bytes(self._buffer)
 
     def _check(self, template: Odometry) -> None:
@@ -425,12 +481,12 @@ class EstimatorNode(Node):
         self.pub_base = self.io.create_publisher(Odometry, TOPIC_BASE_STATE, QOS_HIGH_RATE)
         self.pub_momentum = self.io.create_publisher(Odometry, TOPIC_MOMENTUM, QOS_HIGH_RATE)
         try:
-            self.wire_base = OdometryWire(self.base_frame_id, CHILD_FRAME_BASE)
-            self.wire_momentum = OdometryWire(self.base_frame_id, CHILD_FRAME_MOMENTUM)
+            self.wire_base = OdometryWire(self.base_frame_id, CHILD_FRAME_BASE, self.S)
+            self.wire_momentum = OdometryWire(self.base_frame_id, CHILD_FRAME_MOMENTUM, self.S)
         except WireLayoutError as exc:
             self.get_logger().warning(f"{exc}: publishing plain messages (slower)")
-            self.wire_base = OdometryMessage(self.base_frame_id, CHILD_FRAME_BASE)
-            self.wire_momentum = OdometryMessage(self.base_frame_id, CHILD_FRAME_MOMENTUM)
+            self.wire_base = OdometryMessage(self.base_frame_id, CHILD_FRAME_BASE, self.S)
+            self.wire_momentum = OdometryMessage(self.base_frame_id, CHILD_FRAME_MOMENTUM, self.S)
         self.pub_diagnostics = self.create_publisher(DiagnosticArray, TOPIC_DIAGNOSTICS, QOS_RELIABLE)
         if self.use_sim_time:
             drop_clock_subscription(self)
@@ -605,8 +661,15 @@ class EstimatorNode(Node):
         """(stamp, b) of one marker message, or InputFault."""
         check_frame(msg.header.frame_id, self.marker_frame_id)
         p, o = msg.pose.position, msg.pose.orientation
-        position = check_vector((p.x, p.y, p.z), HUGE_DISTANCE_M, "the marker position")
-        if not all(math.isfinite(v) for v in (o.x, o.y, o.z, o.w)):
+        x, y, z = p.x, p.y, p.z
+        isfinite = math.isfinite
+        # the usual marker checked with plain floats (numpy's per-call overhead was most of this function);
+        # anything else goes through check_vector, which raises the fault with its usual detail
+        if isfinite(x) and isfinite(y) and isfinite(z) and max(abs(x), abs(y), abs(z)) <= HUGE_DISTANCE_M:
+            position = np.array((x, y, z))
+        else:
+            position = check_vector((x, y, z), HUGE_DISTANCE_M, "the marker position")
+        if not (isfinite(o.x) and isfinite(o.y) and isfinite(o.z) and isfinite(o.w)):
             raise InputFault("non_finite", "NaN or Inf in the marker orientation")
         stamp = stamp_to_s(msg.header.stamp)
         self._check_age(stamp, now)
@@ -632,22 +695,19 @@ class EstimatorNode(Node):
         """Both estimates at est.t_s; False (nothing sent) when that stamp is not newer than the last sent."""
         if est.t_s <= self._last_published_stamp:
             return False
-        S = self.S
         known = est.health != HEALTH_UNINITIALISED
-        # an uninitialised estimate has infinite variances: send none rather than Inf
-        base_pose_cov = covariance_6x6(S, est.cov_b if known else None)
-        momentum_pose_cov = covariance_6x6(S, est.cov_p if known else None)
-        if est.health in (HEALTH_LOST, HEALTH_UNINITIALISED):
-            base_pose_cov[0] = -1.0
-            momentum_pose_cov[0] = -1.0
+        # an uninitialised estimate has infinite variances: send none rather than Inf; lost or uninitialised is
+        # ROS's "no estimate", pose covariance[0] = -1
+        no_estimate = est.health in (HEALTH_LOST, HEALTH_UNINITIALISED)
+        stamp = stamp_parts(est.t_s)  # one stamp for both messages
         # momentum first: a lockstep bridge goes on when it sees the base state, and the controller's answer
         # to the next joint state must find this step's momentum already sent
-        self.pub_momentum.publish(self.wire_momentum.write(
-            est.t_s, S @ est.p, S @ est.p_dot, S @ est.p_ddot, momentum_pose_cov,
-            covariance_6x6(S, est.cov_p_dot if known else None, est.cov_p_ddot if known else None)))
-        self.pub_base.publish(self.wire_base.write(
-            est.t_s, S @ est.b, S @ est.b_dot, None, base_pose_cov,
-            covariance_6x6(S, est.cov_b_dot if known else None)))
+        self.pub_momentum.publish(self.wire_momentum.write_estimate(
+            stamp, est.p, est.p_dot, est.p_ddot, est.cov_p if known else None,
+            est.cov_p_dot if known else None, est.cov_p_ddot if known else None, no_estimate))
+        self.pub_base.publish(self.wire_base.write_estimate(
+            stamp, est.b, est.b_dot, None, est.cov_b if known else None, est.cov_b_dot if known else None, None,
+            no_estimate))
         self._last_published_stamp = est.t_s
         self._last_estimate = est
         self.published += 1
