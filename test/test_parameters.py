@@ -514,7 +514,7 @@ def test_a_refused_start_exits_with_code_2_naming_the_parameter(tmp_path):
                                               env=ros_env(fresh_domain_id()), cwd=tmp_path, stdout=subprocess.PIPE,
                                               stderr=subprocess.PIPE, text=True)))
     for named, proc in procs:
-        out, err = proc.communicate(timeout=60)
+        out, err = proc.communicate(timeout=180)  # generous: eight processes start at once on a busy machine
         assert proc.returncode == 2, f"{named}: exit code {proc.returncode}\n{out}\n{err}"
         assert re.search(rf"\[FATAL\] cannot start: {re.escape(named)}:", err), f"{named} not named:\n{err}"
     assert not any(tmp_path.glob("bag*")), "a refused recorder leaves no bag behind"

@@ -7,6 +7,7 @@ from __future__ import annotations
 
 import json
 import os
+import re
 import signal
 import subprocess
 import sys
@@ -90,6 +91,12 @@ def test_lockstep_runs_with_the_same_seed_record_the_same_messages(tmp_path, iso
                 np.testing.assert_array_equal(values, second.fields[name], err_msg=f"{topic} {name}")
 
 
+def _last_mode_line(log) -> str | None:
+    """Which of the controller's mode lines it logged last (SAFE MODE, holding the pose, FALLBACK, running)."""
+    found = re.findall(r"\]: (SAFE MODE|holding the pose|FALLBACK|running)", log.read_text())
+    return found[-1] if found else None
+
+
 def test_killing_the_sim_bridge_puts_the_controller_in_safe_mode(tmp_path, isolated):
     """The robot goes away: the controller's watchdog switches to the safe mode and says so."""
     from flexbase_control.paths import config_dir
@@ -105,7 +112,8 @@ def test_killing_the_sim_bridge_puts_the_controller_in_safe_mode(tmp_path, isola
                                "-p", "pacing:=realtime"], env=env, stdout=logs["sim_bridge"], stderr=subprocess.STDOUT)
     try:
         log = tmp_path / "controller.log"
-        deadline = time.monotonic() + 30
+        # generous: the first controller after a change compiles the laws (tens of seconds, longer beside a hog)
+        deadline = time.monotonic() + 180
         while "holding the pose with CI" not in log.read_text() and time.monotonic() < deadline:
             assert controller.poll() is None and bridge.poll() is None, log.read_text()
             time.sleep(0.2)
@@ -113,10 +121,13 @@ def test_killing_the_sim_bridge_puts_the_controller_in_safe_mode(tmp_path, isola
         time.sleep(1.0)
         bridge.send_signal(signal.SIGKILL)
         bridge.wait(10)
-        deadline = time.monotonic() + 5
-        while "SAFE MODE" not in log.read_text() and time.monotonic() < deadline:
+        # the mode it ends up in, by its latest mode line: on a busy machine a bridge paced by the wall clock may
+        # have been late before the kill (a safe-mode episode, rightly), so a SAFE MODE line anywhere would not do
+        deadline = time.monotonic() + 10
+        while _last_mode_line(log) != "SAFE MODE" and time.monotonic() < deadline:
             time.sleep(0.1)
-        assert "SAFE MODE" in log.read_text(), log.read_text()
+        time.sleep(0.5)  # and it stays there without joint states
+        assert _last_mode_line(log) == "SAFE MODE", log.read_text()
         assert controller.poll() is None  # the controller survives the loss of its robot
     finally:
         for proc in (bridge, controller):
