@@ -480,11 +480,14 @@ def test_the_sim_bridge_killed_and_restarted_puts_the_controller_in_safe_mode_an
     largest = check_commands(seq, tau, mujoco_effort_limits("miro_linear_guide.xml"))
     assert mode_without_bridge and set(mode_without_bridge) == {SAFE}, mode_without_bridge
     assert safe_lines, "no SAFE MODE line after the bridge was killed"
-    # when it entered the safe mode: from its cycle counters and the commands' send times (the log line may be
-    # throttled behind the line of a safe-mode episode of a bridge held up by a busy machine)
     assert safe_window is not None, "no safe-mode cycle after the bridge was killed"
-    latency = safe_window[1] - killed  # the first safe cycle was sent by then (at most one status period late)
-    assert latency <= 0.2 + 0.05, f"safe mode {latency:.3f} s after the bridge was killed"
+    # The first safe cycle was sent by the end of the first run of commands (between two statuses) that had one,
+    # and before the SAFE MODE line (logged in a later cycle, or later still behind the log throttle: never
+    # earlier). Both bounds: under stress-ng this process once received no command and no status for 2 s after the
+    # SIGKILL (one window spanning 2 s; likely Fast DDS's shared memory, as in the estimator-killed test), and the
+    # line alone is late whenever a safe-mode episode of a bridge held up by the load was logged just before.
+    latency = min(safe_window[1], safe_lines[0]) - killed
+    assert latency <= 0.2 + 0.05, f"safe mode {latency:.3f} s after the bridge was killed ({safe_window}, {safe_lines})"
     assert held_again, "the controller did not hold the pose again with the new bridge"
     # mostly holding over the last second (a loaded machine may still delay a joint state beyond the timeout)
     grown = {mode: int(last_status[f"cycles_in_{mode}"]) - int(first_status[f"cycles_in_{mode}"])
@@ -550,9 +553,20 @@ def test_marker_dropouts_fall_back_to_ci_only_once_the_estimate_is_lost(system, 
         gap = h.markers_sent[h.markers_sent.index(last_marker) + 1] - last_marker
         resumed = last_marker + gap
         fallback_cycles = int(after["cycles_in_fallback"]) - int(before["cycles_in_fallback"])
-        if gap < LOST_TIMEOUT_S - 0.02:
+        # markers the estimator refused as too old for its history: it was held up (a busy machine), and what it
+        # accepted may then be further apart than what this harness sent
+        late = sum(int(estimator_after.get(key, 0)) - int(estimator_before.get(key, 0))
+                   for key in ("fault /base_marker/pose stale_stamp", "late_dropped"))
+        published = [t for t, _, _ in h.base_states if last_marker <= t <= resumed + 0.1]
+        stall = max(np.diff(published), default=0.0)
+        if gap < LOST_TIMEOUT_S - 0.02 and entered["lost"] and (late or gap + stall > LOST_TIMEOUT_S):
+            # the estimator held up past history_s or lost_timeout_s - gap: lost rightly (no marker accepted for
+            # lost_timeout_s), so the short dropout cannot be judged as one
+            figures.append(f"{1e3 * gap:.0f} ms gap: estimator held up ({late} markers refused as late, "
+                           f"{1e3 * stall:.0f} ms without a publication): lost, not judged")
+        elif gap < LOST_TIMEOUT_S - 0.02:
             # short of lost_timeout_s the estimate is only degraded: the law keeps running
-            assert entered["degraded"] >= 1 and entered["lost"] == 0, entered
+            assert entered["degraded"] >= 1 and entered["lost"] == 0, (entered, late, stall)
             sent = [cov0 for t, _, cov0 in h.base_states if last_marker <= t <= resumed]
             assert sent and min(sent) >= 0.0, "a lost base estimate was published during a short dropout"
             # the controller falls back on a degraded estimate only where the estimator was held up past
