@@ -41,8 +41,11 @@ than real time; it needs ``sim_time: true``). One round trip per step. Step k:
 
 1. take and discard whatever commands and base states are waiting (answers to earlier steps,
    counted as ``stale_commands``);
-2. publish the marker samples the camera delivers at t_k, then /joint_states for t_k, tagged (below),
-   then /clock = t_k and the base truth when due (the partners need only the first two to answer);
+2. publish /joint_states for t_k, tagged (below), then the marker samples the camera delivers at t_k,
+   then /clock = t_k and the base truth when due (the partners need only the first two to answer). The
+   joint state goes first: it is the critical path (the controller answers it at once), and the
+   estimator, woken by the marker, then usually finds the joint state tagged with it already taken
+   in instead of waking a second time for it (the order of arrival decides nothing, see the tag);
 3. wait (at most ``lockstep.command_wait_s`` of wall time) for the first valid command received
    after that publish: it is the controller's answer to state k and acts over [t_k, t_k+1];
 4. if a marker was published and ``lockstep.wait_for_estimator`` is true: wait (at most
@@ -58,8 +61,8 @@ of the newest marker sent with this joint state (-1: none). From it each partner
 order the topics arrive in, which inputs its answer must use, and waits (bounded, wall time) for
 exactly those:
 
-- the controller (``loop.mode: triggered``) answers joint state k with the base estimate and momentum
-  stamped ``base``, the estimate of a marker of an earlier step (on hardware, too, the estimate of
+- the controller (``loop.mode: triggered``, which takes its time from the joint state it answers
+  and does not read /clock) answers joint state k with the base estimate and momentum stamped ``base``, the estimate of a marker of an earlier step (on hardware, too, the estimate of
   a marker taken in the same period is never there yet: the camera's latency is 1 ms);
 - the estimator answers a marker with the joint state tagged with it: its stamp t_k is the
   estimator's "now" (the prediction's stamp) and its arm CoM the filter's input.
@@ -569,8 +572,8 @@ class SimBridge(Node):
     def _emit_state(self) -> None:
         """Publish the state of the current step: /clock, the base truth, the markers and the joint state.
 
-        Lockstep: after the drain, all at once: the markers, the joint state tagged (wire.lockstep_tag)
-        with the base estimate its answer must use and the newest marker sent with it, then /clock and
+        Lockstep: after the drain, all at once: the joint state tagged (wire.lockstep_tag) with the base
+        estimate its answer must use and the newest marker sent with it, the markers, then /clock and
         the truth; the loop then waits for both answers (_await_command, _await_estimator).
         """
         plant = self.plant
@@ -582,17 +585,22 @@ class SimBridge(Node):
             self._publish_clock_and_truth(stamp)
         delivered = self.camera.observe(t, plant.marker_position())
         marker_ns = TAG_NONE
+        markers = []
         for measurement in delivered:
             raw = self._marker_wire.render(measurement.stamp_s + self._wall_offset_s, position=measurement.position)
-            self._marker_pub.publish(raw)
+            markers.append(raw)
             marker_ns = max(marker_ns, stamp_ns(raw))
-            self.markers_published += 1
+        if not self.lockstep:  # realtime: the markers first, as the camera delivered them before this state
+            self._publish_markers(markers)
         order = self._to_msg
         tag = lockstep_tag(self._base_tag_ns(), marker_ns) if self.lockstep else None
         self._last_joint_bytes = self._joint_wire.render(stamp, frame_id=tag, position=plant.q_m[order],
                                                          velocity=plant.dq_m[order], effort=self._last_applied[order])
         self._joint_pub.publish(self._last_joint_bytes)
         if self.lockstep:
+            # lockstep: the joint state first, the critical path (the controller answers it at once); the
+            # estimator, woken by the marker, then finds the joint state tagged with it already there
+            self._publish_markers(markers)
             # the partners' answers need only the markers and the joint state: they compute while these go out
             # (their times come from the joint state's stamp and tag, not from /clock)
             self._publish_clock_and_truth(stamp)
@@ -601,6 +609,11 @@ class SimBridge(Node):
         self._estimate_due = bool(delivered) and self.lockstep and self.wait_for_estimator and self.estimator_present
         self._emitted_step = self.step_index
         self._answered = False
+
+    def _publish_markers(self, markers: list[bytes]) -> None:
+        for raw in markers:
+            self._marker_pub.publish(raw)
+            self.markers_published += 1
 
     def _publish_clock_and_truth(self, stamp: float) -> None:
         """/clock (with sim_time) and, when due, the base truth of the current step."""
