@@ -18,7 +18,9 @@ Loop modes (parameter ``loop.mode``):
 - ``triggered``: one cycle per received joint state, for the sim bridge's ``lockstep`` pacing. A
   lockstep joint state names (in its frame_id tag, sim_bridge.node) the base estimate its answer
   must use; the loop keeps the estimates it has taken by stamp and waits, at most
-  ``loop.estimate_wait_s`` of wall time, for the one named, so every run answers alike.
+  ``loop.estimate_wait_s`` of wall time, for the one named, so every run answers alike. Under
+  ``use_sim_time`` its time is the stamp of the joint state it answers (in lockstep /clock is never
+  ahead of it): it does not subscribe to /clock, so the 3 kHz clock does not wake the process.
 
 Base estimate health: the estimator marks a ``lost`` estimate with pose covariance[0] = -1
 (the ROS convention for "no estimate"); stale or lost estimates make the laws that need
@@ -286,8 +288,11 @@ class ControllerNode(Node):
         self.sub_momentum = self.io.create_subscription(Odometry, TOPIC_MOMENTUM, ignore_message, estimate_qos)
         self.estimates = (TaggedEstimates(self.sub_base, self.sub_momentum, self.context,
                                           values["loop.estimate_wait_s"]) if triggered else None)
-        self.sub_clock = self.io.create_subscription(Clock, TOPIC_CLOCK, ignore_message,
-                                                     QOS_HIGH_RATE) if self.use_sim_time else None
+        # triggered under simulation time: the joint state answered gives the time (lockstep publishes /clock
+        # after it and never ahead of it), so /clock, one more delivery and wake-up per step, is not read
+        self._time_from_joint_states = triggered and self.use_sim_time
+        self.sub_clock = self.io.create_subscription(Clock, TOPIC_CLOCK, ignore_message, QOS_HIGH_RATE) \
+            if self.use_sim_time and not self._time_from_joint_states else None
         self.pub_command = self.io.create_publisher(Float64MultiArray, TOPIC_EFFORT_COMMANDS, QOS_HIGH_RATE)
         self.command = Float64ArrayWriter(self.robot.n, "joints")
         self.joint_wire = JointStateWire()
@@ -396,7 +401,12 @@ class ControllerNode(Node):
 
     # ------------------------------------------------------------------ one cycle
     def _now_s(self) -> float | None:
-        """ROS time: the newest /clock under use_sim_time (None before the first), else the system clock."""
+        """ROS time: the newest /clock under use_sim_time (None before the first), else the system clock.
+
+        Triggered under use_sim_time: the stamp of the joint state being answered (set by _cycle).
+        """
+        if self._time_from_joint_states:
+            return self.clock_s
         if self.sub_clock is not None:
             taken = take_latest(self.sub_clock, Clock, raw=True)
             if taken is not None:
@@ -416,6 +426,15 @@ class ControllerNode(Node):
             momentum_msg = take_latest(self.sub_momentum, Odometry, raw=True)
         else:
             self.estimates.take()
+        if self._time_from_joint_states and joint_msg is not None:
+            try:
+                stamp = read_clock(joint_msg)  # the header stamp, read as /clock would be
+            except (WireError, struct.error):
+                stamp = None  # malformed: the reader below counts it; the time stays
+            # as the bridge's /clock, time steps on by a period (or jumps back on a restart); a stamp further ahead
+            # than the future check allows does not move it, so the joint-state guard still refuses that state
+            if stamp is not None and (self.clock_s is None or stamp <= self.clock_s + self.joint_stamps.max_future_s):
+                self.clock_s = stamp
         now = self._now_s()
         if now is None:
             return  # simulation time has not started
