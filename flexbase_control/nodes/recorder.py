@@ -44,14 +44,15 @@ How much a stop can lose:
 - SIGKILL: the MCAP file has no summary, which :func:`recover_bag` rebuilds (``recover_main`` is its
   command line). What survives is every complete chunk. A chunk is completed every
   ``flush_interval_s`` (and whenever it reaches 1 MiB), so a SIGKILL loses at most the messages
-  received since the last completed flush: ``flush_interval_s`` plus the flush timer's lateness (a
-  few ms when the executor keeps up). At the default 0.5 s and the contract rates (3 + 3 + 1 + 1 +
+  received since the last completed flush: ``flush_interval_s`` plus the flush timer's lateness (at
+  most about 20 ms, the executor's period, when it keeps up). At the default 0.5 s and the contract rates (3 + 3 + 1 + 1 +
   1 + 1 kHz, about 10,000 messages/s) that is at most about 0.5 s, 5,000 messages. The kernel keeps
   what was handed to it, so this holds for a killed process, not for a power cut (no fsync).
 
 Cost: the subscriptions are not run by an executor; the recording loop takes every waiting
 message itself (``take_message``, raw) every millisecond and writes the batch with one clock reading,
-and serves its executor (timers, lost-message events, parameter services) every 5 ms. Beside the
+and serves its executor (timers, lost-message events, parameter services) every 20 ms (each pass
+rebuilds a wait set in Python, about 100 us, on the cores a lockstep loop shares). Beside the
 running system at the contract rates (about 10,000 messages/s) the recorder uses about a quarter of a
 core on this 2-core machine (flexbase-bench); with an executor callback per message it used 42 %.
 """
@@ -163,7 +164,7 @@ _DRAIN_IDLE_S = 0.02
 #: nothing is lost meanwhile; about ten messages per take at the contract rates) and serves the
 #: executor (timers, lost-message events, parameter services) every _SPIN_PERIOD_S
 _POLL_S = 0.001
-_SPIN_PERIOD_S = 0.005
+_SPIN_PERIOD_S = 0.02
 
 
 # ---------------------------------------------------------------------------------------------
