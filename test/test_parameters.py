@@ -254,6 +254,7 @@ CONTROLLER_MEANING: dict[str, list[Value]] = {
     "loop.cpu": [bad("below -1 (-1: no pinning)", -2),
                  ok("a CPU the machine lacks: warned, runs unpinned (README)", 4096)],
     "loop.realtime_priority": [bad("negative", -1), bad("above SCHED_FIFO's 99", 100)],
+    "loop.estimate_wait_s": positive(),
     "base_frame_id": [ok("empty: the frame of the base estimate is not checked", "")],
     "diagnostics_period_s": positive(),
 }
