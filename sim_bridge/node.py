@@ -62,8 +62,9 @@ order the topics arrive in, which inputs its answer must use, and waits (bounded
 exactly those:
 
 - the controller (``loop.mode: triggered``, which takes its time from the joint state it answers
-  and does not read /clock) answers joint state k with the base estimate and momentum stamped ``base``, the estimate of a marker of an earlier step (on hardware, too, the estimate of
-  a marker taken in the same period is never there yet: the camera's latency is 1 ms);
+  and does not read /clock) answers joint state k with the base estimate and momentum stamped
+  ``base``, the estimate of a marker of an earlier step (on hardware, too, the estimate of a
+  marker taken in the same period is never there yet: the camera's latency is 1 ms);
 - the estimator answers a marker with the joint state tagged with it: its stamp t_k is the
   estimator's "now" (the prediction's stamp) and its arm CoM the filter's input.
 

@@ -3,7 +3,8 @@
 Every law is run on both implementations on the same states: 10,000 random states per law over
 both shipped models and both spring models, a third of them within 2 % of a joint limit and a
 third near the stretched arm, plus random walks on which the null-space basis is carried from
-cycle to cycle. The torques must agree to 1e-10 relative to their size. The guard, log3 and the
+cycle to cycle. The torques must agree to 1e-10 relative to their size (or to cond * eps where IVD's
+own singularity makes its inverse ill-conditioned, see _conditioning). The guard, log3 and the
 transformation's own identities are checked on the compiled path too.
 """
 
@@ -63,7 +64,8 @@ def _random_states(robot: RobotModel, count: int, rng: np.random.Generator):
 
 
 def _compare(compiled, reference, state) -> float:
-    """The relative difference of the two laws' torques at ``state`` (both fresh: no basis carried)."""
+    """The difference of the two laws' torques at ``state``, relative to their size and to the round-off the
+    state's conditioning allows (see _conditioning); <= 1 passes."""
     try:
         expected = reference.compute(state)
     except np.linalg.LinAlgError:
@@ -71,12 +73,27 @@ def _compare(compiled, reference, state) -> float:
             compiled.compute(state)
         return 0.0
     got = compiled.compute(state)
-    return float(np.abs(got - expected).max() / max(np.abs(expected).max(), 1.0))
+    relative = float(np.abs(got - expected).max() / max(np.abs(expected).max(), 1.0))
+    return relative / max(RTOL, _conditioning(reference) * np.finfo(float).eps)
+
+
+def _conditioning(law) -> float:
+    """How much the law's own algebra amplifies round-off at the state it was last computed at.
+
+    IVD inverts M_2 M_2^T (24), which loses rank where the arm cannot move the base's mass (the arm stretched
+    out along a base axis: IVD's own singularity, cond 1e6-1e9 in the stretched-arm samples); any two
+    implementations differ there by up to cond * eps. The other laws' systems stay well conditioned.
+    """
+    if law.name != "ivd":
+        return 1.0
+    nb = law.robot.nb
+    M2 = law.coords.M[:nb, nb:]
+    return float(np.linalg.cond(M2 @ M2.T))
 
 
 @pytest.mark.parametrize("law_name", LAW_NAMES)
 def test_compiled_laws_match_the_reference_on_random_states(robots, law_name):
-    rng = np.random.default_rng(abs(hash(law_name)) % 2**32)
+    rng = np.random.default_rng(LAW_NAMES.index(law_name))
     worst = 0.0
     for model, spring_kind in CASES:
         robot = robots[model]
@@ -88,7 +105,7 @@ def test_compiled_laws_match_the_reference_on_random_states(robots, law_name):
             compiled.coords.reset_null_space()
             reference.coords.reset_null_space()
             worst = max(worst, _compare(compiled, reference, state))
-    assert worst <= RTOL, worst
+    assert worst <= 1.0, f"{worst * RTOL:.2e} relative"
 
 
 @pytest.mark.parametrize("law_name", ["lvd", "pa"])
@@ -111,7 +128,7 @@ def test_compiled_laws_match_the_reference_with_the_basis_carried(robots, law_na
             worst = max(worst, _compare(compiled, reference, state))
         # the carried bases agree too (the reference's Z is what the compiled one must track)
         np.testing.assert_allclose(compiled.coords.work.Z, reference.coords.Z, rtol=0, atol=1e-10)
-    assert worst <= RTOL, worst
+    assert worst <= 1.0, f"{worst * RTOL:.2e} relative"
 
 
 def test_a_jump_in_the_configuration_reseeds_the_basis_in_both(robots):
@@ -122,7 +139,7 @@ def test_a_jump_in_the_configuration_reseeds_the_basis_in_both(robots):
     rng = np.random.default_rng(3)
     states = list(_random_states(robot, 2, rng))
     for state in states:  # the second state is far from the first: the carried basis drifts past the limit
-        assert _compare(compiled, reference, state) <= RTOL
+        assert _compare(compiled, reference, state) <= 1.0
     np.testing.assert_allclose(compiled.coords.work.Z, reference.coords.Z, atol=1e-10)
 
 

@@ -45,8 +45,9 @@ How much a stop can lose:
   command line). What survives is every complete chunk. A chunk is completed every
   ``flush_interval_s`` (and whenever it reaches 1 MiB), so a SIGKILL loses at most the messages
   received since the last completed flush: ``flush_interval_s`` plus the flush timer's lateness (at
-  most about 20 ms, the executor's period, when it keeps up). At the default 0.5 s and the contract rates (3 + 3 + 1 + 1 +
-  1 + 1 kHz, about 10,000 messages/s) that is at most about 0.5 s, 5,000 messages. The kernel keeps
+  most about 20 ms, the executor's period, when it keeps up). At the default 0.5 s and the contract
+  rates (3 + 3 + 1 + 1 + 1 + 1 kHz, about 10,000 messages/s) that is at most about 0.5 s, 5,000
+  messages. The kernel keeps
   what was handed to it, so this holds for a killed process, not for a power cut (no fsync).
 
 Cost: the subscriptions are not run by an executor; the recording loop takes every waiting
