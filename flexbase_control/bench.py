@@ -152,9 +152,11 @@ def estimator_update_times(states: list[tuple], scenario_name: str, marker_origi
 def offline_rtf(duration_s: float) -> float:
     """Simulated seconds per wall second of flexbase-experiment --transport offline (bags written), all laws,
     one worker process per core (``--jobs`` = the number of cores)."""
+    from flexbase_control.controller import compile_kernels
     from flexbase_control.experiment import _offline_task
     from flexbase_control.sweep import Workers
 
+    compile_kernels()  # loading the compiled kernels is start-up, as Workers does it before its workers start
     with tempfile.TemporaryDirectory() as tmp:
         wall0 = time.perf_counter()
         with Workers(os.cpu_count() or 1) as workers:

@@ -375,7 +375,14 @@ class Workers:
 
     def __enter__(self) -> Workers:
         if self.jobs > 1:
-            context = multiprocessing.get_context(worker_start_method())
+            method = worker_start_method()
+            if method == "fork":
+                # the compiled kernels, loaded here once, are inherited by every forked worker (each would
+                # otherwise load numba's cache itself, about half a second, inside the run)
+                from flexbase_control.controller import compile_kernels
+
+                compile_kernels()
+            context = multiprocessing.get_context(method)
             self._pool = ProcessPoolExecutor(max_workers=self.jobs, mp_context=context)
         return self
 
