@@ -742,14 +742,3 @@ def guard(tau, previous, limits, max_step, out):
     for i in range(n):
         previous[i] = out[i]
     return flags
-
-
-@njit(**_JIT)
-def gravity_and_damping(c, Jc, dq_m, damping, nb, out):
-    """The safe mode's torque, g_m(q) - damping dq_m, into ``out``."""
-    nv = Jc.shape[1]
-    for j in range(nb, nv):
-        s = 0.0
-        for i in range(3):
-            s += c[C_MINUS_WEIGHT + i] * Jc[i, j]
-        out[j - nb] = s - damping * dq_m[j - nb]
