@@ -10,7 +10,7 @@ Reading: :func:`read_bag` turns the contract topics of any rosbag2 bag that rosb
 ``ros2 bag record`` on a real robot) into numpy arrays, one :class:`TopicData` per topic,
 decoding each message with the type recorded in the bag.
 
-Topic contract (design.md part 2, plus the momentum topic of the estimator):
+Topic contract (README.md, "Topics", plus the momentum topic of the estimator):
 
 - ``/joint_states`` sensor_msgs/msg/JointState: arm joint position, velocity, effort;
 - ``/effort_controller/commands`` std_msgs/msg/Float64MultiArray: commanded joint torques, N m;

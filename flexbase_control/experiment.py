@@ -6,7 +6,7 @@ Two transports run the same law objects (flexbase_control.controller.ControllerC
   estimator and the controller directly; deterministic and faster than real time;
 - ``ros``: the sim bridge, estimator, controller and recorder nodes as separate processes over DDS.
 
-Each law gets ``DIR/<law>/bag`` with the contract topics (design.md part 2), stamped in
+Each law gets ``DIR/<law>/bag`` with the contract topics (README.md, "Topics"), stamped in
 simulation time; ``DIR/metrics.json`` is then computed from the bags by flexbase_control.analysis.
 """
 

@@ -2,7 +2,7 @@
 
 ``ros2 run flexbase_control sim_bridge --ros-args --params-file config/scenario_release.yaml``
 (or ``python -m sim_bridge.node ...``). It stands in for the robot, the linear guide and the
-motion-capture camera (design.md parts 1 and 2):
+motion-capture camera (README.md, "The nodes" and "Topics"):
 
 - publishes ``/joint_states`` (sensor_msgs/JointState: the arm joints in the order of the
   ``joints`` parameter; effort = the torque actually applied over the period that led to this

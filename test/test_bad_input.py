@@ -1,4 +1,4 @@
-"""Bad input on every topic the controller subscribes to, sent over DDS while it runs (issue 8, item 1).
+"""Bad input on every topic the controller subscribes to, sent over DDS while it runs.
 
 The controller runs as a process (law PA on the linear guide, Table II gains, wall clock; a second
 one under ``use_sim_time`` for the /clock cases). A harness node in this process plays the robot

@@ -1,4 +1,4 @@
-"""Faults of the running system, one test each (issue 8, item 4), over DDS with the nodes as processes.
+"""Faults of the running system, one test each, over DDS with the nodes as processes.
 
 - A simulation clock that jumps back by several seconds (controller and estimator under
   ``use_sim_time``, a harness publishing /clock, joint states and markers): both survive, the

@@ -1,4 +1,4 @@
-"""Every kind of invalid value for every parameter of every node, at start-up and at run time (issue 8 item 2).
+"""Every kind of invalid value for every parameter of every node, at start-up and at run time.
 
 The table is generated from the nodes' own declarations: the controller's and the estimator's
 PARAMETERS, the sim bridge's parameter_specs() and SPRING_SPECS (plus ``joints``, which it

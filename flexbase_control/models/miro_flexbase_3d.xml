@@ -17,7 +17,7 @@
       <joint name="base_z" type="slide" axis="0 0 1"/>
       <geom type="box" size="0.15 0.15 0.05" rgba="0.3 0.3 0.35 1"/>
       <!-- ===== MIRO-like 7-DoF SRS arm (identical in every base variant) =====
-           Axes z-y-z-y-z-y-z (design.md part 6).  Source of the numbers:
+           Axes z-y-z-y-z-y-z (README.md, "The robot models").  Source of the numbers:
            * link lengths: KUKA LBR iiwa 14 (MuJoCo Menagerie kuka_iiwa_14) scaled by 0.8,
              giving 0.288 / 0.336 / 0.320 / 0.101 m shoulder / upper arm / forearm / flange;
            * link masses: iiwa 14 (Menagerie) scaled by 8.2 / 25.61 = 0.320187 so the arm
@@ -25,7 +25,7 @@
            * CoM offsets: iiwa 14 (Menagerie, rotated into these world-aligned link frames) x 0.8;
            * inertias: iiwa 14 (Menagerie, same rotation) x 0.320187 (mass) x 0.64 (length^2);
            * joint ranges: iiwa 14 data sheet (+-170, +-120, +-170, +-120, +-170, +-120, +-175 deg);
-           * torque limits: iiwa 14 (320, 320, 176, 176, 110, 40, 40 N m) x 0.256, i.e. design.md's
+           * torque limits: iiwa 14 (320, 320, 176, 176, 110, 40, 40 N m) x 0.256, i.e. about
              [82, 82, 45, 45, 28, 10, 10] N m;
            * armature (reflected rotor inertia): assumption, MIRO data are not public; it keeps
              the 3 kHz torque loop well-posed at the wrist; pinocchio adds it to M like MuJoCo.

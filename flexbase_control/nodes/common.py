@@ -24,7 +24,7 @@ from rclpy.impl.implementation_singleton import rclpy_implementation as _rclpy
 from rclpy.node import Node
 from rclpy.qos import DurabilityPolicy, HistoryPolicy, QoSProfile, ReliabilityPolicy
 
-#: high-rate topics: the latest sample is all that matters (design.md part 2)
+#: high-rate topics: the latest sample is all that matters (README.md, "Topics")
 QOS_HIGH_RATE = QoSProfile(depth=1, history=HistoryPolicy.KEEP_LAST, reliability=ReliabilityPolicy.BEST_EFFORT,
                            durability=DurabilityPolicy.VOLATILE)
 #: configuration and diagnostics: nothing may be lost

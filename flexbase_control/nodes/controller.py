@@ -251,7 +251,7 @@ class ControllerNode(Node):
         self.reader = JointStateReader(self.robot.arm_joint_names)
         self.joint_stamps = StampGuard()
         self.base_stamps = StampGuard()
-        self.momentum_stamps = StampGuard()  # issue 8 tests: momentum stamps were checked for the future only
+        self.momentum_stamps = StampGuard()  # a repeated or backwards momentum is refused like a base state
         self.base_frame_id = values["base_frame_id"]
         S = self.robot.base_axes
         self._S_T = S.T
@@ -358,8 +358,7 @@ class ControllerNode(Node):
         try:
             self._cycle()
         except Exception as exc:
-            # SIGINT/SIGTERM shut the context down under a publish: not a failure (issue 8 tests saw its
-            # traceback at shutdown)
+            # SIGINT/SIGTERM shut the context down under a publish: not a failure, and no traceback at shutdown
             if self._stop.is_set() or not self.context.ok():
                 self._stop.set()
                 return
@@ -423,7 +422,7 @@ class ControllerNode(Node):
 
     def _cycle(self, joint_msg: bytes | None = None) -> None:
         # the inputs are taken before the clock is read, so none is newer than "now": read first, a thread
-        # preempted between the two (a loaded machine) refused good messages as future_stamp (issue 8 tests)
+        # preempted between the two (a loaded machine) refused good messages as future_stamp
         msg = joint_msg if joint_msg is not None else take_latest(self.sub_joints, JointState, raw=True)
         if self.estimates is None:
             base_msg = take_latest(self.sub_base, Odometry, raw=True)
@@ -459,7 +458,7 @@ class ControllerNode(Node):
         joint_age = now - self.joint_stamp_s
         base_age = now - min(self.base_stamp_s, self.momentum_stamp_s)
         # a stamp further ahead of now than the guards accept dates from before the clock jumped back (a restarted
-        # simulation): stale, not fresh (issue 8 tests: the old timeline's last joint state was used as fresh)
+        # simulation): stale, not fresh (else the old timeline's last joint state would pass as fresh)
         if joint_age < -self.joint_stamps.max_future_s:
             joint_age = math.inf
         if base_age < -self.base_stamps.max_future_s:

@@ -12,7 +12,7 @@ topics from ``ros2 bag record`` feeds the same analysis.
 Parameters (units in the names):
 
 - ``output_dir`` (string): bag directory to create; must not exist. Empty: ``./flexbase_<UTC time>``.
-- ``topics`` (string array): topics to record; default the contract topics (design.md part 2, plus
+- ``topics`` (string array): topics to record; default the contract topics (README.md, "Topics", plus
   the momentum topic and /diagnostics). Their types are known up front; any other topic's type is
   taken from the ROS graph once a publisher appears (ROS 2 Jazzy message types only: their
   definitions come from rosbags, not from installed packages).
@@ -139,7 +139,7 @@ from flexbase_control.nodes.common import (
 
 DIAGNOSTIC_ARRAY = "diagnostic_msgs/msg/DiagnosticArray"
 
-#: the contract topics and their types (design.md part 2), recorded by default
+#: the contract topics and their types (README.md, "Topics"), recorded by default
 CONTRACT_TOPIC_TYPES: dict[str, str] = {
     TOPIC_JOINT_STATES: JOINT_STATE,
     TOPIC_EFFORT_COMMANDS: FLOAT64_MULTI_ARRAY,
