@@ -134,8 +134,9 @@ class ControllerCore:
         self.task = Task(robot, q_desired)
         self.coords = Coordinates(robot)
         self.backend = backend
-        self._compiled = backend == "compiled"
         self._laws = _LawSet(robot, stiffness, gains_from(params), self.task, self.coords, backend)
+        # a spring model the kernels do not know runs the reference laws, which leave the finite check to the core
+        self._compiled = self._laws.laws["ci"].backend == "compiled"
         try:
             self.safety = safety_config_from(params)
         except SafetyConfigError as exc:

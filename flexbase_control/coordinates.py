@@ -158,17 +158,11 @@ class Coordinates:
         J_local = self.J_ee_local
         if not with_transform:  # the impedance laws: no basis to carry
             return None if kernel(*arguments, J_local, False) == kernels.NON_FINITE else self.work.tau
-        try:
-            status = kernel(*arguments, J_local, True) if self._work_seeded else kernels.NEEDS_SEED
-            if status == kernels.NEEDS_SEED:
-                self._seed_work_basis()
-                status = kernel(*arguments, J_local, False)
-        except np.linalg.LinAlgError:
-            status = kernels.SINGULAR
-        return self._check_status(status)
+        return self.run_kernel(lambda seeded: kernel(*arguments, J_local, seeded))
 
     def run_kernel(self, call) -> np.ndarray | None:
-        """``call(seeded)`` with the seeding and status handling of :meth:`run_cycle`."""
+        """``call(seeded)``, a transform kernel, with the null-space basis carried (seeded=True) or seeded anew
+        where it must be; the torque (None when not finite). Raises LinAlgError for a singular transformation."""
         try:
             status = call(True) if self._work_seeded else kernels.NEEDS_SEED
             if status == kernels.NEEDS_SEED:

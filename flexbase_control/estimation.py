@@ -736,20 +736,8 @@ class BaseEstimator:
                 kf.update(z_c, self._hjac, self._hx)
             # filterpy's update has the innovation and its covariance at hand: gate on them and
             # take the update back for an outlier
-            if kf.mahalanobis**2 <= self._gate:
-                outcome = ACCEPTED
-            else:
-                kf.x, kf.P = x_prior, cov_prior
-                self._gated_since = min(self._gated_since, stamp)
-                if stamp - self._gated_since >= self.config.reinit_after_gated_s:
-                    outcome = self._initialise(stamp, z_c, r_dot, count=not replay)
-                else:
-                    outcome = GATED
-        if outcome == ACCEPTED:
-            self._last_accepted = stamp
-            self._gated_since = math.inf
-        self._history.push(stamp, self._kf.x, self._kf.P, z, (self._last_accepted, self._gated_since))
-        return outcome
+            outcome = self._judge(stamp, kf.mahalanobis**2, (x_prior, cov_prior), z_c, r_dot, replay)
+        return self._record(stamp, z, outcome)
 
     def _apply_measurement_compiled(self, stamp: float, z: np.ndarray, replay: bool) -> str:
         """_apply_measurement of the linear spring model with the compiled kernels around filterpy's predict and
@@ -774,19 +762,27 @@ class BaseEstimator:
             kf.update(float(z_c[0]) if self.nb == 1 else z_c, H=self._h)
             y = kf.y
             d2 = (y[0] * kf.SI[0, 0]) * y[0] if self.nb == 1 else float(y @ kf.SI @ y)  # = mahalanobis**2
-            if d2 <= self._gate:
-                outcome = ACCEPTED
-            else:
-                kf.x, kf.P = x_prior, cov_prior
-                self._gated_since = min(self._gated_since, stamp)
-                if stamp - self._gated_since >= self.config.reinit_after_gated_s:
-                    outcome = self._initialise(stamp, z_c, r_dot, count=not replay)
-                else:
-                    outcome = GATED
+            outcome = self._judge(stamp, d2, (x_prior, cov_prior), z_c, r_dot, replay)
+        return self._record(stamp, z, outcome)
+
+    def _judge(self, stamp: float, d2: float, prior: tuple[np.ndarray, np.ndarray], z_c: np.ndarray,
+               r_dot: np.ndarray, replay: bool) -> str:
+        """The outcome of an update whose squared Mahalanobis distance is d2: ACCEPTED within the gate; else the
+        filter goes back to ``prior`` and the outcome is GATED, or a re-initialisation once gated for long."""
+        if d2 <= self._gate:
+            return ACCEPTED
+        self._kf.x, self._kf.P = prior
+        self._gated_since = min(self._gated_since, stamp)
+        if stamp - self._gated_since >= self.config.reinit_after_gated_s:
+            return self._initialise(stamp, z_c, r_dot, count=not replay)
+        return GATED
+
+    def _record(self, stamp: float, z: np.ndarray, outcome: str) -> str:
+        """Book a measurement's outcome and the filter's state after it in the replay history."""
         if outcome == ACCEPTED:
             self._last_accepted = stamp
             self._gated_since = math.inf
-        self._history.push(stamp, kf.x, kf.P, z, (self._last_accepted, self._gated_since))
+        self._history.push(stamp, self._kf.x, self._kf.P, z, (self._last_accepted, self._gated_since))
         return outcome
 
     def _initialise(self, stamp: float, z_c: np.ndarray, r_dot: np.ndarray, count: bool) -> str:

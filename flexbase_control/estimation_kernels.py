@@ -18,6 +18,8 @@ from __future__ import annotations
 import numpy as np
 from numba import njit
 
+from flexbase_control.kernels import matmul, matmul_bt, matvec
+
 #: rows of the output block of :func:`query_linear_spring`: six vectors (nb,), then six (nb, nb) covariances
 OUT_B, OUT_B_DOT, OUT_P, OUT_P_DOT, OUT_P_DDOT, OUT_F_EXT = range(6)
 OUT_VECTORS = 6
@@ -110,7 +112,6 @@ def query_linear_spring(x, cov, phi, qd, gamma_b, step, arm_t, arm_rows, count, 
     p-ddot = -K b-dot, f_ext, and their covariances (``_SpringMomentumModel.outputs``).
     """
     nb = weight.shape[0]
-    n = x.shape[0]
     mu = m_r / m
     r = np.empty(nb)
     r_dot = np.empty(nb)
@@ -118,29 +119,8 @@ def query_linear_spring(x, cov, phi, qd, gamma_b, step, arm_t, arm_rows, count, 
         u = np.empty(nb)
         _arm_at(arm_t, arm_rows, count, t_mid, nb, r, r_dot)
         _linear_input(x, r, nb, weight, k, mu, u)
-        xs = np.empty(n)
-        for i in range(n):
-            s = 0.0
-            for j in range(n):
-                s += phi[i, j] * x[j]
-            g = 0.0
-            for j in range(nb):
-                g += gamma_b[i, j] * u[j]
-            xs[i] = s + g
-        fp = np.empty((n, n))
-        for i in range(n):
-            for j in range(n):
-                s = 0.0
-                for q in range(n):
-                    s += phi[i, q] * cov[q, j]
-                fp[i, j] = s
-        ps = np.empty((n, n))
-        for i in range(n):
-            for j in range(n):
-                s = 0.0
-                for q in range(n):
-                    s += fp[i, q] * phi[j, q]
-                ps[i, j] = s + qd[i, j]
+        xs = matvec(phi, x) + matvec(gamma_b, u)  # filterpy's predict: x' = Phi x + Gamma B u
+        ps = matmul_bt(matmul(phi, cov), phi) + qd
     else:
         xs = x
         ps = cov

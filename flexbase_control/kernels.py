@@ -89,8 +89,9 @@ class Workspace:
 
 # ---------------------------------------------------------------------------------------------- helpers
 @njit(**_JIT)
-def _mm(A, B):
-    """A @ B for any memory layout (numba's @ wants contiguous operands)."""
+def matmul(A, B):
+    """A @ B for any memory layout (numba's @ wants contiguous operands); A.T @ B and A.T @ x below pass
+    transposed views, which sum in the same order."""
     p, q = A.shape
     r = B.shape[1]
     out = np.zeros((p, r))
@@ -103,8 +104,9 @@ def _mm(A, B):
 
 
 @njit(**_JIT)
-def _mmT(A, B):
-    """A @ B.T."""
+def matmul_bt(A, B):
+    """A @ B.T, as row-by-row dot products (both operands read along their rows: the null-space algebra's most
+    frequent product runs about a tenth faster so than through a transposed view)."""
     p, q = A.shape
     r = B.shape[0]
     out = np.zeros((p, r))
@@ -118,22 +120,14 @@ def _mmT(A, B):
 
 
 @njit(**_JIT)
-def _mTm(A, B):
+def matmul_at(A, B):
     """A.T @ B."""
-    q, p = A.shape
-    r = B.shape[1]
-    out = np.zeros((p, r))
-    for h in range(q):
-        for i in range(p):
-            a = A[h, i]
-            for j in range(r):
-                out[i, j] += a * B[h, j]
-    return out
+    return matmul(A.T, B)
 
 
 @njit(**_JIT)
-def _mv(A, x):
-    """A @ x."""
+def matvec(A, x):
+    """A @ x for any memory layout."""
     p, q = A.shape
     out = np.zeros(p)
     for i in range(p):
@@ -145,15 +139,9 @@ def _mv(A, x):
 
 
 @njit(**_JIT)
-def _mTv(A, x):
+def matvec_at(A, x):
     """A.T @ x."""
-    q, p = A.shape
-    out = np.zeros(p)
-    for h in range(q):
-        xh = x[h]
-        for i in range(p):
-            out[i] += A[h, i] * xh
-    return out
+    return matvec(A.T, x)
 
 
 @njit(**_JIT)
@@ -280,8 +268,8 @@ def _lu_solve_transposed(lu, swaps, b):
 def _gamma_times(lu, swaps, M, C, dT, x):
     """Gamma x = T^-T (C - M T^-1 T_dot) T^-1 x (8a), by solves with T's factors instead of forming Gamma."""
     y = _lu_solve(lu, swaps, x)
-    y_dot = _lu_solve(lu, swaps, _mv(dT, y))
-    return _lu_solve_transposed(lu, swaps, _mv(C, y) - _mv(M, y_dot))
+    y_dot = _lu_solve(lu, swaps, matvec(dT, y))
+    return _lu_solve_transposed(lu, swaps, matvec(C, y) - matvec(M, y_dot))
 
 
 @njit(**_JIT)
@@ -294,7 +282,7 @@ def _lambda_r(lu, swaps, M, nb):
         unit[nb + a] = 1.0
         cols[:, a] = _lu_solve(lu, swaps, unit)
         unit[nb + a] = 0.0
-    return _mTm(cols, _mm(M, cols))
+    return matmul_at(cols, matmul(M, cols))
 
 
 @njit(**_JIT)
@@ -388,11 +376,11 @@ def _transform_core(mats, nulls, vecs, c, M, C, Ag, dAg, com, base_t, dq, nb, se
         for j in range(n):
             minus_pinv_T[0, j] = J[0, j] * (-1.0 / norm2)
     else:
-        minus_pinv_T = -_solve(_mmT(J, J), J)
+        minus_pinv_T = -_solve(matmul_bt(J, J), J)
     Z = nulls[Z_SLOT]
     if seeded:
-        Zp = Z + _mm(_mmT(Z, J), minus_pinv_T)
-        gram = _mmT(Zp, Zp)
+        Zp = Z + matmul(matmul_bt(Z, J), minus_pinv_T)
+        gram = matmul_bt(Zp, Zp)
         trace = 0.0
         for i in range(k):
             trace += gram[i, i]
@@ -401,9 +389,9 @@ def _transform_core(mats, nulls, vecs, c, M, C, Ag, dAg, com, base_t, dq, nb, se
         W = -0.5 * gram
         for i in range(k):
             W[i, i] += 1.5
-        Z[:, :] = _mm(W, Zp)
+        Z[:, :] = matmul(W, Zp)
     dZ = nulls[DZ_SLOT]
-    dZ[:, :] = _mm(_mmT(Z, dJ), minus_pinv_T)
+    dZ[:, :] = matmul(matmul_bt(Z, dJ), minus_pinv_T)
     # N_r,m = (Z M_m Z^T)^-1 Z M_m (27), with the plain arm block (see coordinates.py); the arm blocks are
     # copied once into contiguous arrays, on which the products below run about a third faster
     M_mm = np.empty((n, n))
@@ -412,16 +400,16 @@ def _transform_core(mats, nulls, vecs, c, M, C, Ag, dAg, com, base_t, dq, nb, se
         for j in range(n):
             M_mm[i, j] = M[nb + i, nb + j]
             Mdot_mm[i, j] = C[nb + i, nb + j] + C[nb + j, nb + i]
-    ZM = _mm(Z, M_mm)
-    A = _mmT(ZM, Z)
-    dZM = _mm(dZ, M_mm) + _mm(Z, Mdot_mm)
-    dA = _mmT(dZM, Z) + _mmT(ZM, dZ)
+    ZM = matmul(Z, M_mm)
+    A = matmul_bt(ZM, Z)
+    dZM = matmul(dZ, M_mm) + matmul(Z, Mdot_mm)
+    dA = matmul_bt(dZM, Z) + matmul_bt(ZM, dZ)
     N = _solve(A, ZM)
-    dN = _solve(A, dZM - _mm(dA, N))
+    dN = _solve(A, dZM - matmul(dA, N))
     T[2 * nb:, nb:] = N
     dT[2 * nb:, nb:] = dN
     xi = vecs[XI_SLOT]
-    xi[:] = _mv(T, dq)
+    xi[:] = matvec(T, dq)
     return OK
 
 
@@ -448,10 +436,10 @@ def transform(mats, nulls, vecs, c, M, C, Ag, dAg, com, base_t, dq, nb, seeded):
         for j in range(nv):
             M_full[i, j] = M[i, j]
             C_full[i, j] = C[i, j]
-    inner = C_full - _mm(M_full, _mm(T_inv, dT))
-    mats[GAMMA_SLOT][:, :] = _mm(_mTm(T_inv, inner), T_inv)
+    inner = C_full - matmul(M_full, matmul(T_inv, dT))
+    mats[GAMMA_SLOT][:, :] = matmul(matmul_at(T_inv, inner), T_inv)
     cols = np.ascontiguousarray(T_inv[:, nb:2 * nb])
-    lam = _mTm(cols, _mm(M_full, cols))
+    lam = matmul_at(cols, matmul(M_full, cols))
     flat = vecs[LAMBDA_R_SLOT]
     for a in range(nb):
         for b in range(nb):
@@ -484,11 +472,11 @@ def _task(mats, vecs, c, base_t, ee_t, ee_R, J_local, q_m, elbow, nb):
     d = np.empty(3)
     for i in range(3):
         d[i] = ee_t[i] - base_t[i]
-    rel = _mTv(R_b, d)
+    rel = matvec_at(R_b, d)
     for i in range(3):
         e[i] = rel[i] - c[C_POS_D + i]
-    R_rel = _mTm(R_b, ee_R)
-    rot = log3(_mTm(R_d, R_rel))
+    R_rel = matmul_at(R_b, ee_R)
+    rot = log3(matmul_at(R_d, R_rel))
     for i in range(3):
         e[3 + i] = rot[i]
     e[6] = q_m[elbow] - c[C_ELBOW_D]
@@ -510,11 +498,11 @@ def _impedance(mats, vecs, c, Jc, base_t, ee_t, ee_R, J_local, q, dq, elbow, nb)
     q_m, dq_m = q[nb:], dq[nb:]
     g = _gravity(vecs, c, Jc)
     e, J = _task(mats, vecs, c, base_t, ee_t, ee_R, J_local, q_m, elbow, nb)
-    v = _mv(J, dq_m)
+    v = matvec(J, dq_m)
     wrench = np.empty(7)
     for i in range(7):
         wrench[i] = c[C_K_X + i] * e[i] + c[C_D_X + i] * v[i]
-    return g[nb:] - _mTv(J, wrench)
+    return g[nb:] - matvec_at(J, wrench)
 
 
 @njit(**_JIT)
@@ -530,11 +518,11 @@ def ivd_torque(mats, vecs, c, M, Jc, base_t, ee_t, ee_R, J_local, q, dq, elbow, 
     tau = _impedance(mats, vecs, c, Jc, base_t, ee_t, ee_R, J_local, q, dq, elbow, nb)
     M1 = M[nb:, nb:]
     M2 = M[:nb, nb:]
-    M2_pinv = _mTm(M2, _solve(_mmT(M2, M2), np.eye(nb)))
+    M2_pinv = matmul_at(M2, _solve(matmul_bt(M2, M2), np.eye(nb)))
     damping = np.empty(nb)
     for a in range(nb):
         damping[a] = c[C_GAIN_1] * dq[a]
-    tau = tau + _mv(M1, _mv(M2_pinv, damping))
+    tau = tau + matvec(M1, matvec(M2_pinv, damping))
     vecs[TAU_SLOT][:tau.shape[0]] = tau
 
 
@@ -580,7 +568,7 @@ def _null_space_input(nulls, c, xi, gamma_xi_u, e, J, d_v, nb):
     grad = np.empty(7)
     for i in range(7):
         grad[i] = c[C_K_X + i] * e[i]
-    return gamma_xi_u[2 * nb:] - _mv(nulls[Z_SLOT], _mTv(J, grad)) - d_v * xi[2 * nb:]
+    return gamma_xi_u[2 * nb:] - matvec(nulls[Z_SLOT], matvec_at(J, grad)) - d_v * xi[2 * nb:]
 
 
 @njit(**_JIT)
@@ -620,7 +608,7 @@ def lvd_torque(mats, nulls, vecs, c, M, C, Jc, base_t, ee_t, ee_R, J_local, q, e
     for a in range(nb):
         f_r[a] = (-k_r * (r[a] - c[C_R_DESIRED + a]) - d_r * xi[nb + a]
                   + k_b * (b[a] - c[C_REST + a])) / c[C_M_R]
-    f = _gamma_times(lu, swaps, M, C, dT, xi)[nb:2 * nb] + _mv(lam, f_r)
+    f = _gamma_times(lu, swaps, M, C, dT, xi)[nb:2 * nb] + matvec(lam, f_r)
     e, J = _task(mats, vecs, c, base_t, ee_t, ee_R, J_local, q[nb:], elbow, nb)
     gamma_xi_u = _gamma_times(lu, swaps, M, C, dT, _xi_u(xi, nb))
     u = _null_space_input(nulls, c, xi, gamma_xi_u, e, J, d_v, nb)
@@ -649,7 +637,7 @@ def pa_torque(mats, nulls, vecs, c, M, C, Jc, base_t, ee_t, ee_R, J_local, q, mo
         r_ddot_d[a] = -k_p * ddp[a]
     xi_f = xi.copy()
     xi_f[nb:2 * nb] = r_dot_d
-    f = _gamma_times(lu, swaps, M, C, dT, xi_f)[nb:2 * nb] + _mv(lam, r_ddot_d)
+    f = _gamma_times(lu, swaps, M, C, dT, xi_f)[nb:2 * nb] + matvec(lam, r_ddot_d)
     for a in range(nb):
         f[a] = f[a] - k_r * (r[a] - r_d[a]) - d_r * (xi[nb + a] - r_dot_d[a])
     e, J = _task(mats, vecs, c, base_t, ee_t, ee_R, J_local, q[nb:], elbow, nb)

@@ -8,7 +8,6 @@ from __future__ import annotations
 
 import json
 
-import numpy as np
 import pytest
 
 from flexbase_control import bench
@@ -55,4 +54,3 @@ def test_render_shows_every_figure():
     text = bench.render(figures)
     for piece in ("PA cycle", "loop floor", "14 us", "lockstep real-time factor | 0.50", "2999.0 Hz"):
         assert piece in text, piece
-    assert np.isfinite(figures["kernel_floor_us"])

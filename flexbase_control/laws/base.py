@@ -181,6 +181,7 @@ class Law(ABC):
         c[kernels.C_SPRING_K:kernels.C_SPRING_K + 9] = K.ravel()
 
     def _update_state(self, state: ControlState) -> None:
+        """The full q = col(b, q_m) and q-dot of this state into the law's buffers, as pinocchio takes them."""
         nb = self.robot.nb
         self._q[:nb] = state.b
         self._q[nb:] = state.q_m
@@ -218,19 +219,14 @@ class Law(ABC):
     def torque_into_work(self, state: ControlState) -> np.ndarray | None:
         """The compiled cycle: joint torques (n,) as a view of the coordinates' workspace (valid until the next
         cycle of any law sharing it), or None when they are not finite."""
-        nb = self.robot.nb
-        q, dq = self._q, self._dq
-        q[:nb] = state.b
-        q[nb:] = state.q_m
-        dq[:nb] = state.db
-        dq[nb:] = state.dq_m
+        self._update_state(state)
         if self.uses_momentum:
             momentum = self._momentum
             momentum[0] = state.p
             momentum[1] = state.dp
             momentum[2] = state.ddp
         coords = self.coords
-        coords.update_terms(q, dq, with_transform=self.needs_transform)
+        coords.update_terms(self._q, self._dq, with_transform=self.needs_transform)
         return coords.run_cycle(self.cycle_kernel, self._cycle_arguments, self.needs_transform)
 
     @abstractmethod
