@@ -15,7 +15,7 @@ $(STAMP): setup.py setup.cfg package.xml
 	$(BIN)/python -m pip install --quiet --upgrade pip
 	$(BIN)/python -m pip install --quiet -e '.[runtime,test]'
 	@# compile the control and estimator kernels once (numba's on-disk cache), so the nodes start in seconds
-	$(BIN)/python -c "from flexbase_control.controller import compile_kernels as c; print(f'kernels compiled in {c():.0f} s')"
+	$(BIN)/python -c "from flexbase_control.core.controller import compile_kernels as c; print(f'kernels compiled in {c():.0f} s')"
 	touch $(STAMP)
 
 lint: setup

@@ -38,16 +38,16 @@ TEST_REQUIRES = [
 ]
 
 CONSOLE_SCRIPTS = [
-    "flexbase-simplified = flexbase_control.simplified:main",
-    "flexbase-analyze = flexbase_control.analysis:main",
-    "flexbase-experiment = flexbase_control.experiment:main",
-    "flexbase-sweep = flexbase_control.sweep:main",
-    "flexbase-reproduce = flexbase_control.reproduce:main",
-    "flexbase-bench = flexbase_control.bench:main",
-    "controller = flexbase_control.nodes.controller:main",
-    "estimator = flexbase_control.nodes.estimator:main",
-    "recorder = flexbase_control.nodes.recorder:main",
-    "flexbase-recover-bag = flexbase_control.nodes.recorder:recover_main",
+    "flexbase-simplified = flexbase_control.study.simplified:main",
+    "flexbase-analyze = flexbase_control.study.analysis:main",
+    "flexbase-experiment = flexbase_control.study.experiment:main",
+    "flexbase-sweep = flexbase_control.study.sweep:main",
+    "flexbase-reproduce = flexbase_control.study.reproduce:main",
+    "flexbase-bench = flexbase_control.study.bench:main",
+    "controller = flexbase_control.ros.controller:main",
+    "estimator = flexbase_control.ros.estimator:main",
+    "recorder = flexbase_control.ros.recorder:main",
+    "flexbase-recover-bag = flexbase_control.ros.recorder:recover_main",
     "sim_bridge = sim_bridge.node:main",
 ]
 

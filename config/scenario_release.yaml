@@ -14,7 +14,7 @@ sim_bridge:
   ros__parameters:
     scenario: release
     # Friction of the guide: not given in the paper.  Identified once with `flexbase-reproduce
-    # identify-friction --write-config` (flexbase_control/reproduce.py).  One number cannot fix two
+    # identify-friction --write-config` (flexbase_control/study/reproduce.py).  One number cannot fix two
     # parameters, so the stiction is fixed at 3 N: its stick zone F/k = 1.33 mm lies inside the 2 %
     # settling band of 1.5 mm, so where the base sticks (and MuJoCo's soft frictionloss creep) does
     # not decide the settling time.  The viscous friction was searched over [0, 120] N s/m (grid, then

@@ -54,7 +54,7 @@ than real time; it needs ``sim_time: true``). One round trip per step. Step k:
 5. step the physics to t_k+1.
 
 The tag. In lockstep the joint state's header.frame_id is
-``lockstep;base=<+ns>;marker=<+ns>`` (flexbase_control.nodes.wire.lockstep_tag, fixed width): ``base``
+``lockstep;base=<+ns>;marker=<+ns>`` (flexbase_control.ros.wire.lockstep_tag, fixed width): ``base``
 is the stamp of the estimator's newest answer the bridge received before step k (-1: none yet; -2:
 the bridge is not waiting for the estimator, use the newest you have), ``marker`` the capture stamp
 of the newest marker sent with this joint state (-1: none). From it each partner knows, whatever
@@ -112,15 +112,9 @@ from rosgraph_msgs.msg import Clock
 from sensor_msgs.msg import JointState
 from std_msgs.msg import Float64MultiArray
 
-from flexbase_control.bag import (
-    TOPIC_BASE_STATE,
-    TOPIC_BASE_TRUTH,
-    TOPIC_EFFORT_COMMANDS,
-    TOPIC_JOINT_STATES,
-    TOPIC_MARKER_POSE,
-)
-from flexbase_control.inputs import InputFault, check_effort_command
-from flexbase_control.nodes.common import (
+from flexbase_control.core.inputs import InputFault, check_effort_command
+from flexbase_control.core.realtime import RateStats
+from flexbase_control.ros.common import (
     OK,
     QOS_HIGH_RATE,
     QOS_RELIABLE,
@@ -136,7 +130,7 @@ from flexbase_control.nodes.common import (
     s_to_stamp,
     status,
 )
-from flexbase_control.nodes.wire import (
+from flexbase_control.ros.wire import (
     TAG_ANY,
     TAG_NONE,
     PatchedMessage,
@@ -144,7 +138,13 @@ from flexbase_control.nodes.wire import (
     sentinels,
     stamp_ns,
 )
-from flexbase_control.realtime import RateStats
+from flexbase_control.topics import (
+    TOPIC_BASE_STATE,
+    TOPIC_BASE_TRUTH,
+    TOPIC_EFFORT_COMMANDS,
+    TOPIC_JOINT_STATES,
+    TOPIC_MARKER_POSE,
+)
 from sim_bridge.camera import CameraConfig
 from sim_bridge.scenario import DEFAULTS, SCENARIOS, ScenarioError, scenario_camera, scenario_plant
 

@@ -36,9 +36,9 @@ from typing import Any
 import mujoco
 import numpy as np
 
-from flexbase_control.model import META_BASE_BODY, META_EE_SITE
+from flexbase_control.core.model import META_BASE_BODY, META_EE_SITE
+from flexbase_control.core.stiffness import Stiffness, stiffness_from_config
 from flexbase_control.paths import resolve_model
-from flexbase_control.stiffness import Stiffness, stiffness_from_config
 
 #: the torque interface of the paper runs at 3 kHz; physics may be finer, never coarser.
 MAX_PHYSICS_DT_S = 1.0 / 3000.0
@@ -191,7 +191,7 @@ class Plant:
                  guide_viscous_ns_per_m: float | None = None, guide_stiction_n: float | None = None):
         """Load ``model_file`` (a path or a shipped model name) and attach the spring ``stiffness``.
 
-        ``stiffness`` is a Stiffness or its YAML mapping (flexbase_control.stiffness). The physics
+        ``stiffness`` is a Stiffness or its YAML mapping (flexbase_control.core.stiffness). The physics
         timestep is ``control_dt_s / substeps`` and must be 1/3000 s or finer. The two guide
         parameters, when given, replace the MJCF ``damping`` (viscous, N s/m) and ``frictionloss``
         (stiction / Coulomb, N) of every base joint.

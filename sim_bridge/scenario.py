@@ -24,7 +24,7 @@ from typing import Any
 
 import numpy as np
 
-from flexbase_control.stiffness import StiffnessError
+from flexbase_control.core.stiffness import StiffnessError
 from sim_bridge.camera import CameraConfig, CameraConfigError, CameraModel
 from sim_bridge.plant import EEForce, Plant, PlantError
 
@@ -77,7 +77,7 @@ def _number(params: Mapping[str, Any], name: str) -> float:
 
 
 def _stiffness_mapping(params: Mapping[str, Any]) -> dict[str, Any]:
-    """``stiffness.*`` as the mapping of flexbase_control.stiffness (unset keys left out)."""
+    """``stiffness.*`` as the mapping of flexbase_control.core.stiffness (unset keys left out)."""
     spring = {key: _get(params, f"stiffness.{key}") for key in ("type", "k_n_per_m", "c_per_m2")}
     spring.update({name[len("stiffness."):]: value for name, value in params.items()
                    if name.startswith("stiffness.") and value is not None})

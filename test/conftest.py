@@ -6,7 +6,7 @@ import os
 
 import pytest
 
-from flexbase_control.model import RobotModel
+from flexbase_control.core.model import RobotModel
 
 MODEL_FILES = ["miro_flexbase_3d.xml", "miro_linear_guide.xml"]
 
@@ -19,7 +19,7 @@ def compiled_kernels() -> None:
     checkout, without it, each would compile for itself (about half a minute) inside its test's
     start-up deadline.
     """
-    from flexbase_control.controller import compile_kernels
+    from flexbase_control.core.controller import compile_kernels
 
     compile_kernels(tuple(MODEL_FILES))
 

@@ -12,7 +12,9 @@ from matplotlib.image import imread
 from scipy.integrate import quad
 from scipy.optimize import brentq
 
-from flexbase_control.analysis import (
+from flexbase_control.bag import BagWriter
+from flexbase_control.core.model import RobotModel
+from flexbase_control.study.analysis import (
     FACT_KEYS,
     AnalysisError,
     compute_metrics,
@@ -20,8 +22,7 @@ from flexbase_control.analysis import (
     main,
     settling_time,
 )
-from flexbase_control.bag import TOPIC_BASE_STATE, TOPIC_BASE_TRUTH, BagWriter
-from flexbase_control.model import RobotModel
+from flexbase_control.topics import TOPIC_BASE_STATE, TOPIC_BASE_TRUTH
 
 GUIDE = "miro_linear_guide.xml"
 Q_D = np.array([0.0, 0.6, 0.0, -1.2, 0.0, 0.9, 0.0])

@@ -57,14 +57,14 @@ from rosutil import test_context as ros_context
 from sensor_msgs.msg import JointState
 from std_msgs.msg import Float64MultiArray
 
-from flexbase_control.controller import BaseInput, ControllerCore
-from flexbase_control.laws.params import flatten
-from flexbase_control.model import RobotModel
-from flexbase_control.nodes.common import QOS_HIGH_RATE, QOS_RELIABLE, FaultLog, s_to_stamp
-from flexbase_control.nodes.wire import read_float64_array
+from flexbase_control.core.controller import BaseInput, ControllerCore
+from flexbase_control.core.laws.params import flatten
+from flexbase_control.core.model import RobotModel
+from flexbase_control.core.safety import SafetyConfig
+from flexbase_control.core.stiffness import LinearStiffness
 from flexbase_control.paths import config_dir, resolve_model
-from flexbase_control.safety import SafetyConfig
-from flexbase_control.stiffness import LinearStiffness
+from flexbase_control.ros.common import QOS_HIGH_RATE, QOS_RELIABLE, FaultLog, s_to_stamp
+from flexbase_control.ros.wire import read_float64_array
 
 pytestmark = pytest.mark.ros
 

@@ -11,17 +11,14 @@ from rosbags.highlevel import AnyReader
 from rosbags.rosbag2 import StoragePlugin, Writer
 from rosbags.typesys import Stores, get_typestore
 
-from flexbase_control.bag import (
+from flexbase_control.bag import BagError, BagWriter, bag_custom_data, read_bag
+from flexbase_control.bag.writer import WRITE_BATCH
+from flexbase_control.topics import (
     TOPIC_BASE_TRUTH,
     TOPIC_EFFORT_COMMANDS,
     TOPIC_JOINT_STATES,
     TOPIC_MARKER_POSE,
     TOPIC_MOMENTUM,
-    WRITE_BATCH,
-    BagError,
-    BagWriter,
-    bag_custom_data,
-    read_bag,
 )
 
 JAZZY = get_typestore(Stores.ROS2_JAZZY)
@@ -242,17 +239,9 @@ def test_reading_60k_joint_states_is_fast(tmp_path):
 
 def test_patched_templates_serialise_exactly_like_rosbags(tmp_path):
     """The fast writer patches numbers into a serialised template: the bytes must equal rosbags' own."""
-    from flexbase_control.bag import (
-        FLOAT64_MULTI_ARRAY,
-        JOINT_STATE,
-        ODOMETRY,
-        POSE_STAMPED,
-        TOPIC_EFFORT_COMMANDS,
-        TOPIC_JOINT_STATES,
-        TOPIC_MARKER_POSE,
-        BagWriter,
-        jazzy_typestore,
-    )
+    from flexbase_control.bag import BagWriter, jazzy_typestore
+    from flexbase_control.bag.messages import FLOAT64_MULTI_ARRAY, JOINT_STATE, ODOMETRY, POSE_STAMPED
+    from flexbase_control.topics import TOPIC_EFFORT_COMMANDS, TOPIC_JOINT_STATES, TOPIC_MARKER_POSE
 
     store = jazzy_typestore()
     types = store.types

@@ -10,8 +10,8 @@ import json
 
 import pytest
 
-from flexbase_control import bench
-from flexbase_control.laws import LAW_NAMES
+from flexbase_control.core.laws import LAW_NAMES
+from flexbase_control.study import bench
 
 
 @pytest.fixture(scope="module")

@@ -7,7 +7,7 @@ import math
 import numpy as np
 import pytest
 
-from flexbase_control.claims import (
+from flexbase_control.study.claims import (
     OFF_AXIS_BASE_TOLERANCE,
     ClaimInputError,
     claim_a_base_damping,

@@ -10,9 +10,9 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from flexbase_control.experiment import OfflineLoop, Scenario
-from flexbase_control.laws import ControlState, make_law
-from flexbase_control.stiffness import CubicStiffness, LinearStiffness
+from flexbase_control.core.laws import ControlState, make_law
+from flexbase_control.core.stiffness import CubicStiffness, LinearStiffness
+from flexbase_control.study.experiment import OfflineLoop, Scenario
 from sim_bridge.plant import Plant
 
 pytestmark = pytest.mark.slow
@@ -197,7 +197,7 @@ def _base_deflection_series(scenario, law, source, duration_s):
 
 def test_pa_with_the_estimator_settles_like_pa_with_the_true_state():
     """Release scenario: PA fed by the Kalman filter on the camera settles within 10 % of PA on the truth."""
-    from flexbase_control.analysis import settling_time
+    from flexbase_control.study.analysis import settling_time
 
     scenario = Scenario.load("release")
     times = {}

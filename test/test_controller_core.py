@@ -10,7 +10,7 @@ import pytest
 from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
-from flexbase_control.controller import (
+from flexbase_control.core.controller import (
     MODE_FALLBACK,
     MODE_HOLD,
     MODE_RUN,
@@ -19,10 +19,10 @@ from flexbase_control.controller import (
     ControllerConfigError,
     ControllerCore,
 )
-from flexbase_control.laws import LAW_NAMES, LawParameterError
-from flexbase_control.laws.params import GAINS
-from flexbase_control.safety import SafetyConfig, SafetyConfigError, TorqueGuard
-from flexbase_control.stiffness import LinearStiffness
+from flexbase_control.core.laws import LAW_NAMES, LawParameterError
+from flexbase_control.core.laws.params import GAINS
+from flexbase_control.core.safety import SafetyConfig, SafetyConfigError, TorqueGuard
+from flexbase_control.core.stiffness import LinearStiffness
 
 Q_TASK = np.array([0.0, 0.6, 0.0, 1.6, 0.0, 0.9, 0.0])
 

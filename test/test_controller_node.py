@@ -27,10 +27,10 @@ from rosutil import test_context as ros_context
 from sensor_msgs.msg import JointState
 from std_msgs.msg import Float64MultiArray
 
-from flexbase_control.controller import ControllerCore
-from flexbase_control.model import RobotModel
-from flexbase_control.nodes.common import QOS_HIGH_RATE, QOS_RELIABLE, s_to_stamp, take_latest
-from flexbase_control.stiffness import LinearStiffness
+from flexbase_control.core.controller import ControllerCore
+from flexbase_control.core.model import RobotModel
+from flexbase_control.core.stiffness import LinearStiffness
+from flexbase_control.ros.common import QOS_HIGH_RATE, QOS_RELIABLE, s_to_stamp, take_latest
 
 pytestmark = pytest.mark.ros
 
@@ -172,7 +172,7 @@ controller:
 def _expected_core(law: str) -> ControllerCore:
     import yaml
 
-    from flexbase_control.laws.params import flatten
+    from flexbase_control.core.laws.params import flatten
     from flexbase_control.paths import config_dir
 
     robot = RobotModel("miro_linear_guide.xml")
@@ -201,7 +201,7 @@ def running(tmp_path_factory):
 
 
 def _torques_of(law: str, b: float) -> np.ndarray:
-    from flexbase_control.controller import BaseInput
+    from flexbase_control.core.controller import BaseInput
 
     core = _expected_core(law)
     base = BaseInput(np.array([b]), np.array([0.05]), np.array([0.9]), np.array([45.0]), np.array([-113.0]))

@@ -7,8 +7,8 @@ import numpy as np
 import pinocchio as pin
 import pytest
 
-from flexbase_control.coordinates import Coordinates
-from flexbase_control.stiffness import LinearStiffness
+from flexbase_control.core.coordinates import Coordinates
+from flexbase_control.core.stiffness import LinearStiffness
 
 
 def _random_state(robot, rng):
@@ -192,7 +192,7 @@ def test_null_space_basis_is_continuous_along_a_trajectory(robot3d):
 
 @pytest.mark.parametrize("nb_model", ["miro_flexbase_3d.xml", "miro_linear_guide.xml"])
 def test_z_dot_matches_the_carried_basis(nb_model):
-    from flexbase_control.model import RobotModel
+    from flexbase_control.core.model import RobotModel
 
     robot = RobotModel(nb_model)
     coords = Coordinates(robot)
@@ -219,7 +219,7 @@ def test_schur_complement_cancels_in_the_null_space_projector(robot):
 
 
 def test_arm_com_from_joint_states_matches_the_transformation(robot):
-    from flexbase_control.coordinates import ArmCom
+    from flexbase_control.core.coordinates import ArmCom
 
     arm_com = ArmCom(robot)
     coords = Coordinates(robot)

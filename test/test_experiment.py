@@ -10,25 +10,24 @@ import sys
 import matplotlib.image
 import pytest
 
-from flexbase_control import sweep
-from flexbase_control.analysis import compute_metrics
-from flexbase_control.bag import (
-    TOPIC_BASE_STATE,
-    TOPIC_BASE_TRUTH,
-    TOPIC_EFFORT_COMMANDS,
-    TOPIC_JOINT_STATES,
-    TOPIC_MARKER_POSE,
-    TOPIC_MOMENTUM,
-    bag_custom_data,
-    read_bag,
-)
-from flexbase_control.experiment import (
+from flexbase_control.bag import bag_custom_data, read_bag
+from flexbase_control.study import sweep
+from flexbase_control.study.analysis import compute_metrics
+from flexbase_control.study.experiment import (
     DIVERGED_BASE_M,
     DIVERGED_JOINT_SPEED_RAD_S,
     OfflineLoop,
     Scenario,
     frozen_collector,
     main,
+)
+from flexbase_control.topics import (
+    TOPIC_BASE_STATE,
+    TOPIC_BASE_TRUTH,
+    TOPIC_EFFORT_COMMANDS,
+    TOPIC_JOINT_STATES,
+    TOPIC_MARKER_POSE,
+    TOPIC_MOMENTUM,
 )
 
 METRIC_KEYS = ("base_settling_time_s", "base_settling_time_1mm_s", "base_peak_deflection_m",

@@ -60,14 +60,14 @@ from test_bad_input import (
     reference_torques,
 )
 
-from flexbase_control.estimation import EstimatorConfig
-from flexbase_control.model import RobotModel
-from flexbase_control.nodes.common import QOS_HIGH_RATE, QOS_RELIABLE
-from flexbase_control.nodes.estimator import marker_origin_from_model
-from flexbase_control.nodes.wire import PatchedMessage, read_odometry, sentinels
+from flexbase_control.core.estimation import EstimatorConfig
+from flexbase_control.core.model import RobotModel
+from flexbase_control.core.safety import SafetyConfig
+from flexbase_control.core.stiffness import LinearStiffness
 from flexbase_control.paths import config_dir
-from flexbase_control.safety import SafetyConfig
-from flexbase_control.stiffness import LinearStiffness
+from flexbase_control.ros.common import QOS_HIGH_RATE, QOS_RELIABLE
+from flexbase_control.ros.estimator import marker_origin_from_model
+from flexbase_control.ros.wire import PatchedMessage, read_odometry, sentinels
 
 pytestmark = pytest.mark.ros
 
@@ -335,13 +335,13 @@ estimator:
 
 
 def controller_process(tmp: Path, domain: int, law: str, sim_time: bool):
-    args = ["-m", "flexbase_control.nodes.controller", "--ros-args", "--params-file",
+    args = ["-m", "flexbase_control.ros.controller", "--ros-args", "--params-file",
             str(config_dir() / "gains_table2.yaml"), "--params-file", str(_controller_file(tmp, law, sim_time))]
     return node_process(PYTHON, args, domain, tmp / "controller.log")
 
 
 def estimator_process(tmp: Path, domain: int, sim_time: bool, log_name: str = "estimator", **env: str):
-    args = ["-m", "flexbase_control.nodes.estimator", "--ros-args", "--params-file",
+    args = ["-m", "flexbase_control.ros.estimator", "--ros-args", "--params-file",
             str(_estimator_file(tmp, sim_time))]
     return node_process(PYTHON, args, domain, tmp / f"{log_name}.log", **env)
 
@@ -430,7 +430,7 @@ def test_the_sim_bridge_killed_and_restarted_puts_the_controller_in_safe_mode_an
     domain = fresh_domain_id()
     presets = ["--params-file", str(config_dir() / "gains_table2.yaml"),
                "--params-file", str(config_dir() / "scenario_release.yaml")]
-    controller_args = ["-m", "flexbase_control.nodes.controller", "--ros-args", *presets,
+    controller_args = ["-m", "flexbase_control.ros.controller", "--ros-args", *presets,
                        "-p", "use_sim_time:=false", "-p", "diagnostics_period_s:=0.05",
                        # the bridge paces itself against the wall clock: on a loaded machine 5 ms (the preset) is
                        # missed now and then; the SIGKILL is not a late joint state, 20 ms still tells them apart

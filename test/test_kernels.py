@@ -1,4 +1,4 @@
-"""The compiled per-cycle core (flexbase_control/kernels.py) against the numpy reference.
+"""The compiled per-cycle core (flexbase_control/core/kernels.py) against the numpy reference.
 
 Every law is run on both implementations on the same states: 10,000 random states per law over
 both shipped models and both spring models, a third of them within 2 % of a joint limit and a
@@ -16,13 +16,13 @@ import numpy as np
 import pinocchio as pin
 import pytest
 
-from flexbase_control import kernels
-from flexbase_control.controller import DEFAULT_Q_DESIRED_RAD
-from flexbase_control.coordinates import Coordinates
-from flexbase_control.laws import LAW_NAMES, ControlState, make_law
-from flexbase_control.model import RobotModel
-from flexbase_control.safety import SafetyConfig, TorqueGuard
-from flexbase_control.stiffness import CubicStiffness, LinearStiffness
+from flexbase_control.core import kernels
+from flexbase_control.core.controller import DEFAULT_Q_DESIRED_RAD
+from flexbase_control.core.coordinates import Coordinates
+from flexbase_control.core.laws import LAW_NAMES, ControlState, make_law
+from flexbase_control.core.model import RobotModel
+from flexbase_control.core.safety import SafetyConfig, TorqueGuard
+from flexbase_control.core.stiffness import CubicStiffness, LinearStiffness
 
 RTOL = 1e-10
 STATES_PER_LAW = 10_000

@@ -8,10 +8,10 @@ import numpy as np
 import pinocchio as pin
 import pytest
 
-from flexbase_control.coordinates import Coordinates
-from flexbase_control.laws import LAW_NAMES, ControlState, LawParameterError, make_law
-from flexbase_control.laws.params import GAINS, check_gain, gains_from
-from flexbase_control.stiffness import CubicStiffness, LinearStiffness
+from flexbase_control.core.coordinates import Coordinates
+from flexbase_control.core.laws import LAW_NAMES, ControlState, LawParameterError, make_law
+from flexbase_control.core.laws.params import GAINS, check_gain, gains_from
+from flexbase_control.core.stiffness import CubicStiffness, LinearStiffness
 
 Q_TASK = np.array([0.0, 0.6, 0.0, 1.6, 0.0, 0.9, 0.0])
 

@@ -10,7 +10,7 @@ from rosutil import fresh_domain_id
 from rosutil import test_context as ros_context
 from std_msgs.msg import Float64MultiArray
 
-from flexbase_control.nodes.common import QOS_HIGH_RATE, MessageWaiter
+from flexbase_control.ros.common import QOS_HIGH_RATE, MessageWaiter
 
 pytestmark = pytest.mark.ros
 

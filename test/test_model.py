@@ -7,7 +7,7 @@ import numpy as np
 import pinocchio as pin
 import pytest
 
-from flexbase_control.model import ModelError, RobotModel
+from flexbase_control.core.model import ModelError, RobotModel
 from flexbase_control.paths import models_dir
 
 

@@ -14,14 +14,14 @@ import numpy as np
 import pinocchio as pin
 import pytest
 
-from flexbase_control.controller import BaseInput, ControllerCore
-from flexbase_control.laws import LAW_NAMES
-from flexbase_control.model import RobotModel
-from flexbase_control.stiffness import LinearStiffness
+from flexbase_control.core.controller import BaseInput, ControllerCore
+from flexbase_control.core.laws import LAW_NAMES
+from flexbase_control.core.model import RobotModel
+from flexbase_control.core.stiffness import LinearStiffness
 
 #: pinocchio calls per cycle: computeAllTerms, updateFramePlacements and getFrameJacobian for every law;
 #: computeCoriolisMatrix and computeCentroidalMapTimeVariation for the transformation (LVD, PA). The rotation
-#: error's log3 is part of the compiled kernel (flexbase_control/kernels.py), which the cycle calls once.
+#: error's log3 is part of the compiled kernel (flexbase_control/core/kernels.py), which the cycle calls once.
 PINOCCHIO_CALLS = {"ci": 3, "ivd": 3, "lvd": 5, "pa": 5}
 #: peak memory allocated during one cycle above what was live before it, bytes (measured: CI 1.2 kB,
 #: IVD 1.6 kB, LVD and PA 5.5 kB on numpy 2.4 -- a few dozen 10x10 temporaries at most at a time)

@@ -11,7 +11,7 @@ import mujoco
 import numpy as np
 import pytest
 
-from flexbase_control.stiffness import CubicStiffness, LinearStiffness
+from flexbase_control.core.stiffness import CubicStiffness, LinearStiffness
 from sim_bridge.plant import EEForce, Plant, PlantError, plant_from_config
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -475,7 +475,7 @@ def test_sim_bridge_does_not_import_the_controller():
     loaded = set(out.stdout.split())
     forbidden = {m for m in loaded if m.split(".")[1:2] in (["laws"], ["coordinates"], ["estimation"])}
     assert not forbidden, f"sim_bridge imports {forbidden}"
-    assert "flexbase_control.stiffness" in loaded
+    assert "flexbase_control.core.stiffness" in loaded
 
 
 @pytest.mark.parametrize("substeps", [1, 3])

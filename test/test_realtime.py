@@ -5,7 +5,7 @@ import os
 import numpy as np
 import pytest
 
-from flexbase_control.realtime import STALL_PERIODS, RateStats, run_at_rate, tune_thread
+from flexbase_control.core.realtime import STALL_PERIODS, RateStats, run_at_rate, tune_thread
 
 PERIOD = 1.0 / 3000.0
 

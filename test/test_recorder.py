@@ -40,20 +40,10 @@ from rosutil import test_context as ros_context
 from sensor_msgs.msg import JointState
 from std_msgs.msg import String
 
-from flexbase_control.bag import (
-    FLOAT64_MULTI_ARRAY,
-    JOINT_STATE,
-    ODOMETRY,
-    TOPIC_BASE_TRUTH,
-    TOPIC_JOINT_STATES,
-    BagError,
-    bag_custom_data,
-    jazzy_typestore,
-    qos_profile,
-    read_bag,
-)
-from flexbase_control.nodes.common import NodeStartError
-from flexbase_control.nodes.recorder import (
+from flexbase_control.bag import BagError, bag_custom_data, jazzy_typestore, qos_profile, read_bag
+from flexbase_control.bag.messages import FLOAT64_MULTI_ARRAY, JOINT_STATE, ODOMETRY
+from flexbase_control.ros.common import NodeStartError
+from flexbase_control.ros.recorder import (
     CONTRACT_TOPIC_TYPES,
     DDS_LOST_KEY,
     DIAGNOSTIC_ARRAY,
@@ -62,11 +52,12 @@ from flexbase_control.nodes.recorder import (
     recover_bag,
     recover_main,
 )
+from flexbase_control.topics import TOPIC_BASE_TRUTH, TOPIC_JOINT_STATES
 
 JS_RATE_HZ = 3000.0
 EXTRA_TOPIC = "/flexbase/test/note"
 STRING = "std_msgs/msg/String"
-RECORDER = [sys.executable, "-m", "flexbase_control.nodes.recorder", "--ros-args"]
+RECORDER = [sys.executable, "-m", "flexbase_control.ros.recorder", "--ros-args"]
 
 
 class SeqPublisher(threading.Thread):

@@ -10,9 +10,9 @@ import numpy as np
 import pytest
 import yaml
 
-from flexbase_control.experiment import OfflineLoop, Scenario
 from flexbase_control.paths import resolve_config
-from flexbase_control.reproduce import (
+from flexbase_control.study.experiment import OfflineLoop, Scenario
+from flexbase_control.study.reproduce import (
     ReproduceError,
     _stiffen_friction,
     evaluate_claims,

@@ -1,6 +1,6 @@
 """The whole system as separate processes over DDS: sim bridge, estimator, controller and recorder.
 
-Run through flexbase_control.ros_experiment.run_ros, as ``flexbase-experiment --transport ros`` does.
+Run through flexbase_control.study.ros_runs.run_ros, as ``flexbase-experiment --transport ros`` does.
 """
 
 from __future__ import annotations
@@ -17,19 +17,18 @@ import numpy as np
 import pytest
 from rosutil import fresh_domain_id
 
-from flexbase_control.analysis import compute_metrics
-from flexbase_control.bag import (
+from flexbase_control.bag import bag_custom_data, read_bag
+from flexbase_control.study.analysis import compute_metrics
+from flexbase_control.study.experiment import Scenario
+from flexbase_control.study.ros_runs import run_ros
+from flexbase_control.topics import (
     TOPIC_BASE_STATE,
     TOPIC_BASE_TRUTH,
     TOPIC_EFFORT_COMMANDS,
     TOPIC_JOINT_STATES,
     TOPIC_MARKER_POSE,
     TOPIC_MOMENTUM,
-    bag_custom_data,
-    read_bag,
 )
-from flexbase_control.experiment import Scenario
-from flexbase_control.ros_experiment import run_ros
 
 pytestmark = [pytest.mark.ros, pytest.mark.slow]
 
@@ -128,7 +127,7 @@ def test_killing_the_sim_bridge_puts_the_controller_in_safe_mode(tmp_path, isola
               "--params-file", str(config_dir() / "scenario_release.yaml")]
     env = dict(os.environ, PYTHONUNBUFFERED="1")
     logs = {name: open(tmp_path / f"{name}.log", "w") for name in ("controller", "sim_bridge")}
-    controller = subprocess.Popen([sys.executable, "-m", "flexbase_control.nodes.controller", "--ros-args", *params,
+    controller = subprocess.Popen([sys.executable, "-m", "flexbase_control.ros.controller", "--ros-args", *params,
                                    "-p", "use_sim_time:=false", "-p", "diagnostics_period_s:=0.2"],
                                   env=env, stdout=logs["controller"], stderr=subprocess.STDOUT)
     bridge = subprocess.Popen([sys.executable, "-m", "sim_bridge.node", "--ros-args", *params, "-p", "sim_time:=false",

@@ -93,7 +93,7 @@ class Probe:
         from sensor_msgs.msg import JointState
         from std_msgs.msg import Float64MultiArray
 
-        from flexbase_control.nodes.common import QOS_HIGH_RATE, QOS_RELIABLE
+        from flexbase_control.ros.common import QOS_HIGH_RATE, QOS_RELIABLE
 
         self.node = rclpy.create_node(f"probe_{os.getpid()}", context=context)
         # a deep queue so that nothing the bridge sends is lost between two polls
@@ -168,7 +168,7 @@ def wait_for(condition, timeout_s: float, poll_s: float = 0.001) -> bool:
 
 
 def _preset(name: str) -> dict[str, Any]:
-    from flexbase_control.config import node_parameters
+    from flexbase_control.study.config import node_parameters
 
     return node_parameters([CONFIG / f"scenario_{name}.yaml"], "sim_bridge")
 
@@ -206,7 +206,7 @@ def test_disturbance_scenario_applies_the_force_of_eq_26():
 
 @pytest.mark.parametrize("name", ["release", "disturbance"])
 def test_scenario_plant_is_the_plant_of_the_offline_experiment(name):
-    from flexbase_control.experiment import Scenario, build_plant
+    from flexbase_control.study.experiment import Scenario, build_plant
 
     scenario = Scenario.load(name)
     ours, theirs = scenario_plant(scenario.bridge), build_plant(scenario)
@@ -258,7 +258,7 @@ def test_the_node_module_imports_no_control_law_coordinates_or_estimator():
     forbidden = {m for m in loaded if m.split(".")[1:2] in (["laws"], ["coordinates"], ["estimation"],
                                                              ["controller"], ["experiment"])}
     assert not forbidden, f"sim_bridge.node imports {forbidden}"
-    assert "flexbase_control.nodes.common" in loaded
+    assert "flexbase_control.ros.common" in loaded
 
 
 # ----- the node over DDS -------------------------------------------------------------------------

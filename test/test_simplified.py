@@ -10,8 +10,8 @@ import pytest
 from matplotlib.image import imread
 from scipy.integrate import cumulative_simpson, solve_ivp
 
-from flexbase_control import simplified
-from flexbase_control.simplified import (
+from flexbase_control.study import simplified
+from flexbase_control.study.simplified import (
     FIGURE_DPI,
     FIGURE_SIZE_IN,
     SimplifiedParameterError,

@@ -5,7 +5,7 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from flexbase_control.stiffness import (
+from flexbase_control.core.stiffness import (
     CubicStiffness,
     LinearStiffness,
     StiffnessError,

@@ -11,8 +11,8 @@ from rosgraph_msgs.msg import Clock
 from sensor_msgs.msg import JointState
 from std_msgs.msg import Float64MultiArray, MultiArrayDimension
 
-from flexbase_control.nodes.common import s_to_stamp
-from flexbase_control.nodes.wire import (
+from flexbase_control.ros.common import s_to_stamp
+from flexbase_control.ros.wire import (
     Float64ArrayWriter,
     JointStateWire,
     WireError,
@@ -118,7 +118,7 @@ def test_truncated_messages_are_refused():
 
 
 def test_patched_messages_serialise_like_rclpy():
-    from flexbase_control.nodes.wire import PatchedMessage, sentinels
+    from flexbase_control.ros.wire import PatchedMessage, sentinels
 
     names = [f"joint{i}" for i in range(1, 8)]
     template = JointState(name=names, position=sentinels("position", 7).tolist(),

@@ -1,0 +1,1 @@
+"""Command-line entry points (argparse only); nothing in the package imports this."""

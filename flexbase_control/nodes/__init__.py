@@ -1,1 +1,0 @@
-"""rclpy adapters: each node converts messages to arrays, calls the core, and publishes."""

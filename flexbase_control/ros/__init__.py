@@ -1,0 +1,1 @@
+"""The ROS 2 nodes and their transport helpers (thin adapters over flexbase_control.core)."""

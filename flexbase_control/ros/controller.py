@@ -1,0 +1,636 @@
+"""The controller node: the selected law at 3 kHz on the latest joint state and base estimate.
+
+``ros2 run flexbase_control controller --ros-args --params-file config/gains_table2.yaml
+--params-file config/scenario_release.yaml``
+
+Subscribes /joint_states, /flexbase/base_state and /flexbase/momentum; publishes
+/effort_controller/commands (std_msgs/Float64MultiArray, joint order of ``joints``) and
+/diagnostics at 1 Hz. The cycle itself is flexbase_control.core.controller.ControllerCore; this
+node only moves messages in and out of it.
+
+Loop modes (parameter ``loop.mode``):
+
+- ``thread`` (default): a dedicated thread with absolute deadlines on the monotonic clock.
+  It takes the newest messages straight from the subscriptions (no executor in the loop),
+  so the loop and the executor thread that serves parameters and diagnostics do not
+  compete for the GIL at 3 kHz.
+- ``timer``: an rclpy timer at ``rate_hz`` on the node's executor.
+- ``triggered``: one cycle per received joint state, for the sim bridge's ``lockstep`` pacing. A
+  lockstep joint state names (in its frame_id tag, sim_bridge.node) the base estimate its answer
+  must use; the loop keeps the estimates it has taken by stamp and waits, at most
+  ``loop.estimate_wait_s`` of wall time, for the one named, so every run answers alike. Under
+  ``use_sim_time`` its time is the stamp of the joint state it answers (in lockstep /clock is never
+  ahead of it): it does not subscribe to /clock, so the 3 kHz clock does not wake the process.
+
+Base estimate health: the estimator marks a ``lost`` estimate with pose covariance[0] = -1
+(the ROS convention for "no estimate"); stale or lost estimates make the laws that need
+the base fall back to CI holding the pose, stale joint states switch to the safe mode.
+"""
+
+from __future__ import annotations
+
+import math
+import os
+import struct
+import sys
+import threading
+import time
+from collections.abc import Sequence
+from typing import Any
+
+import numpy as np
+import rclpy
+from diagnostic_msgs.msg import DiagnosticArray
+from nav_msgs.msg import Odometry
+from rcl_interfaces.msg import SetParametersResult
+from rclpy.node import Node
+from rclpy.parameter import Parameter
+from rclpy.qos import DurabilityPolicy, HistoryPolicy, QoSProfile, ReliabilityPolicy
+from rosgraph_msgs.msg import Clock
+from sensor_msgs.msg import JointState
+from std_msgs.msg import Float64MultiArray
+
+from flexbase_control.core.controller import (
+    DEFAULT_Q_DESIRED_RAD,
+    MODE_RUN,
+    BaseInput,
+    ControllerConfigError,
+    ControllerCore,
+)
+from flexbase_control.core.inputs import HUGE_DISTANCE_M, InputFault, JointStateReader, StampGuard, check_vector
+from flexbase_control.core.laws.params import GAINS, LawParameterError
+from flexbase_control.core.model import ModelError, RobotModel
+from flexbase_control.core.realtime import RateStats, run_at_rate, tune_thread
+from flexbase_control.core.safety import SafetyConfig, SafetyConfigError
+from flexbase_control.core.stiffness import StiffnessError, stiffness_from_config
+from flexbase_control.ros.common import (
+    ERROR,
+    OK,
+    QOS_HIGH_RATE,
+    QOS_RELIABLE,
+    TOPIC_CLOCK,
+    TOPIC_DIAGNOSTICS,
+    WARN,
+    FaultLog,
+    MessageWaiter,
+    NodeStartError,
+    ParamSpec,
+    declare,
+    diagnostic_array,
+    drop_clock_subscription,
+    ignore_message,
+    run_node,
+    status,
+    steady_clock,
+    take_latest,
+)
+from flexbase_control.ros.wire import (
+    TAG_ANY,
+    TAG_NONE,
+    Float64ArrayWriter,
+    JointStateWire,
+    WireError,
+    parse_lockstep_tag,
+    read_clock,
+    read_odometry,
+    stamp_ns,
+)
+from flexbase_control.topics import TOPIC_BASE_STATE, TOPIC_EFFORT_COMMANDS, TOPIC_JOINT_STATES, TOPIC_MOMENTUM
+
+LOOP_MODES = ("thread", "timer", "triggered")
+#: triggered loop: estimates published while it computes must not push out the one the next joint state names
+QOS_ESTIMATES_TRIGGERED = QoSProfile(depth=10, history=HistoryPolicy.KEEP_LAST,
+                                     reliability=ReliabilityPolicy.BEST_EFFORT, durability=DurabilityPolicy.VOLATILE)
+#: triggered loop: estimates kept while no joint state asked for them (a few steps' worth is plenty)
+_ESTIMATES_KEPT = 32
+
+
+class TaggedEstimates:
+    """Triggered loop: the base states and momenta taken so far, by stamp, for the joint state that names one.
+
+    Both are kept raw (only their stamps are read here); the node reads the chosen pair as usual.
+    """
+
+    def __init__(self, sub_base, sub_momentum, context, wait_s: float):
+        self.sub_base, self.sub_momentum = sub_base, sub_momentum
+        self.wait_s = wait_s
+        self.base: dict[int, bytes] = {}
+        self.momentum: dict[int, bytes] = {}
+        self._waiter = MessageWaiter(sub_base, context, sub_momentum)
+
+    def take(self) -> None:
+        """Move every waiting message into the store (the oldest are forgotten beyond _ESTIMATES_KEPT)."""
+        for sub, store in ((self.sub_base, self.base), (self.sub_momentum, self.momentum)):
+            while (taken := sub.handle.take_message(Odometry, True)) is not None:
+                try:
+                    store[stamp_ns(taken[0])] = taken[0]
+                except struct.error:
+                    store[-1] = taken[0]  # too short for a stamp: the node's reader counts it as malformed
+                if len(store) > _ESTIMATES_KEPT:
+                    del store[min(store)]
+
+    def newest(self) -> tuple[bytes | None, bytes | None]:
+        """The newest base state and momentum at hand (each None if there is none), the store emptied."""
+        self.take()
+        pair = (self.base[max(self.base)] if self.base else None,
+                self.momentum[max(self.momentum)] if self.momentum else None)
+        self.base.clear()
+        self.momentum.clear()
+        return pair
+
+    def wait_for(self, wanted_ns: int) -> tuple[bytes, bytes] | None:
+        """The pair stamped wanted_ns, waiting up to wait_s (wall) for it; None on a timeout.
+
+        Older entries are dropped; newer ones stay for the joint states that will name them.
+        """
+        deadline = time.monotonic() + self.wait_s
+        while wanted_ns not in self.base or wanted_ns not in self.momentum:
+            remaining = deadline - time.monotonic()
+            if remaining <= 0:
+                return None
+            self._waiter.wait(min(remaining, 0.05))
+            self.take()
+        pair = self.base[wanted_ns], self.momentum[wanted_ns]
+        for store in (self.base, self.momentum):
+            for stamp in [s for s in store if s <= wanted_ns]:
+                del store[stamp]
+        return pair
+_MODE_LOG_PERIOD_S = 0.5
+_SAFETY_DEFAULTS = SafetyConfig()
+
+#: parameters that can change while running (validated by ControllerCore.update_parameters)
+RUNTIME_PARAMETERS = {"law", *(spec.name for spec in GAINS)}
+
+PARAMETERS: tuple[ParamSpec, ...] = (
+    ParamSpec("law", "pa", "control law: ci | ivd | lvd | pa (run-time)"),
+    ParamSpec("rate_hz", 3000.0, "control rate, Hz", read_only=True),
+    ParamSpec("model_file", "miro_flexbase_3d.xml", "robot model (MJCF path or shipped name)", read_only=True),
+    ParamSpec("stiffness.type", "linear", "base spring: linear | cubic", read_only=True),
+    ParamSpec("stiffness.k_n_per_m", 2260.0, "spring stiffness k, N/m", read_only=True),
+    ParamSpec("stiffness.c_per_m2", 0.0, "cubic hardening c, 1/m^2 (cubic springs only)", read_only=True),
+    ParamSpec("task.q_desired_rad", list(DEFAULT_Q_DESIRED_RAD), "arm configuration of the task x_d, rad",
+              read_only=True),
+    *(ParamSpec(spec.name, spec.default, spec.description + " (run-time)", dynamic_typing=True) for spec in GAINS),
+    ParamSpec("enable.mode", "always", "when the law takes over from CI: always | base_above | base_below",
+              read_only=True),
+    ParamSpec("enable.axis", 0, "base coordinate of the enable condition", read_only=True),
+    ParamSpec("enable.threshold_m", 0.0, "enable threshold on b - b_d, m", read_only=True),
+    ParamSpec("safety.effort_limit_scale", _SAFETY_DEFAULTS.effort_limit_scale,
+              "fraction of the model's torque limits allowed", read_only=True),
+    ParamSpec("safety.max_effort_rate_nm_per_s", _SAFETY_DEFAULTS.max_effort_rate_nm_per_s,
+              "largest torque change per second, N m/s", read_only=True),
+    ParamSpec("safety.joint_state_timeout_s", _SAFETY_DEFAULTS.joint_state_timeout_s,
+              "joint states older than this switch to the safe mode, s", read_only=True),
+    ParamSpec("safety.base_state_timeout_s", _SAFETY_DEFAULTS.base_state_timeout_s,
+              "base estimates older than this make the laws fall back to CI, s", read_only=True),
+    ParamSpec("safety.safe_mode_damping_nms_per_rad", _SAFETY_DEFAULTS.safe_mode_damping_nms_per_rad,
+              "joint damping of the safe mode, N m s/rad", read_only=True),
+    ParamSpec("joints", [""], "joint order of the commands (default: the model's arm joints)", read_only=True),
+    ParamSpec("loop.mode", "thread", "thread | timer | triggered (one cycle per joint state)", read_only=True),
+    ParamSpec("loop.estimate_wait_s", 0.5, "triggered: longest wait (wall time) for the base estimate a lockstep "
+              "joint state names, s", read_only=True),
+    ParamSpec("loop.cpu", -1, "pin the loop thread to this CPU (-1: no pinning)", read_only=True),
+    ParamSpec("loop.realtime_priority", 0, "SCHED_FIFO priority of the loop thread (0: normal)", read_only=True),
+    ParamSpec("base_frame_id", "world", "expected frame_id of the base estimate", read_only=True),
+    ParamSpec("diagnostics_period_s", 1.0, "period of /diagnostics, s", read_only=True),
+)
+
+
+def _stiffness_message(exc: StiffnessError) -> str:
+    """The spring's error under the parameters' names (it says k_n_per_m where the node has stiffness.k_n_per_m)."""
+    text = str(exc)
+    if text.startswith("stiffness"):
+        return text
+    return f"stiffness.{text}" if text.startswith(("k_n_per_m", "c_per_m2")) else f"stiffness: {text}"
+
+
+class ControllerNode(Node):
+    """rclpy adapter of ControllerCore; see the module docstring."""
+
+    def __init__(self, **kwargs: Any):
+        super().__init__("controller", **kwargs)
+        values = declare(self, PARAMETERS)
+        self.values = values
+        try:
+            self.robot = RobotModel(values["model_file"])
+        except ModelError as exc:  # its message names the file, not the parameter
+            raise NodeStartError(f"model_file: {exc}") from None
+        try:
+            spring = {"type": values["stiffness.type"], "k_n_per_m": values["stiffness.k_n_per_m"]}
+            if values["stiffness.type"] == "cubic":
+                spring["c_per_m2"] = values["stiffness.c_per_m2"]
+            self.stiffness = stiffness_from_config(spring, self.robot.nb)
+            core_params = {name: value for name, value in values.items()
+                           if name in RUNTIME_PARAMETERS or name.split(".")[0] in ("task", "enable", "safety")}
+            # the laws' compiled kernels are compiled here, or loaded from numba's cache, before any cycle runs
+            started = time.monotonic()
+            self.core = ControllerCore(self.robot, self.stiffness, core_params, rate_hz=values["rate_hz"])
+            self.kernel_load_s = time.monotonic() - started
+        except StiffnessError as exc:
+            raise NodeStartError(_stiffness_message(exc)) from None
+        except (ControllerConfigError, LawParameterError, SafetyConfigError) as exc:
+            raise NodeStartError(str(exc)) from None
+        if values["loop.mode"] not in LOOP_MODES:
+            raise NodeStartError(f"loop.mode: expected one of {LOOP_MODES}, got {values['loop.mode']!r}")
+        if not (math.isfinite(values["loop.estimate_wait_s"]) and values["loop.estimate_wait_s"] > 0):
+            raise NodeStartError(f"loop.estimate_wait_s: must be > 0 and finite, got {values['loop.estimate_wait_s']}")
+        if not (math.isfinite(values["diagnostics_period_s"]) and values["diagnostics_period_s"] > 0):
+            raise NodeStartError(f"diagnostics_period_s: must be > 0 and finite, got {values['diagnostics_period_s']}")
+        # refused here rather than ignored (or warned about) by the loop thread once running
+        if values["loop.cpu"] < -1:
+            raise NodeStartError(f"loop.cpu: a CPU number, or -1 for no pinning, got {values['loop.cpu']}")
+        max_priority = os.sched_get_priority_max(os.SCHED_FIFO) if hasattr(os, "SCHED_FIFO") else 99
+        if not 0 <= values["loop.realtime_priority"] <= max_priority:
+            raise NodeStartError(f"loop.realtime_priority: must be 0 (normal) to {max_priority} (SCHED_FIFO), "
+                                 f"got {values['loop.realtime_priority']}")
+        self._setup_joint_order(values["joints"])
+        self.period_s = 1.0 / values["rate_hz"]
+        self.use_sim_time = bool(self.get_parameter("use_sim_time").value)
+        self.faults = FaultLog(self)
+        self.stats = RateStats(self.period_s)
+        self.reader = JointStateReader(self.robot.arm_joint_names)
+        self.joint_stamps = StampGuard()
+        self.base_stamps = StampGuard()
+        self.momentum_stamps = StampGuard()  # a repeated or backwards momentum is refused like a base state
+        self.base_frame_id = values["base_frame_id"]
+        S = self.robot.base_axes
+        self._S_T = S.T
+        self._along_base = self.core.coords.along_base  # S^T x, a row selection for world-aligned axes
+        nb = self.robot.nb
+        self.q_m = np.zeros(self.robot.n)
+        self.dq_m = np.zeros(self.robot.n)
+        self.joint_stamp_s = -math.inf
+        self.base_stamp_s = -math.inf
+        self.momentum_stamp_s = -math.inf
+        self.base = BaseInput(np.zeros(nb), np.zeros(nb), np.zeros(nb), np.zeros(nb), np.zeros(nb), "lost")
+        self.have_base = False
+        self._applied_estimate_ns = TAG_NONE  # triggered: the stamp of the tagged estimate in use
+        self.estimate_wait_timeouts = 0
+        self.clock_s: float | None = None
+        self.last_mode = None
+        self.internal_errors = 0
+        self._last_error_log = -math.inf
+        self._last_mode_log = -math.inf
+        self._mode_changes_unlogged = 0
+        self._stop = threading.Event()
+
+        # The hot subscriptions live on a node of their own that no executor spins: the loop takes
+        # their newest messages itself (in triggered mode, woken by a wait set on the joint states).
+        io_overrides = [Parameter("use_sim_time", Parameter.Type.BOOL, False)]
+        self.io = rclpy.create_node(f"{self.get_name()}_io", namespace=self.get_namespace(),
+                                    context=self.context, start_parameter_services=False,
+                                    parameter_overrides=io_overrides, enable_rosout=False)
+        # no executor spins the I/O node: every loop mode takes from these subscriptions itself
+        self.sub_joints = self.io.create_subscription(JointState, TOPIC_JOINT_STATES, ignore_message, QOS_HIGH_RATE,
+                                                      raw=True)
+        triggered = values["loop.mode"] == "triggered"
+        # triggered (lockstep): the estimate a joint state asks for must not be overwritten by the next one
+        # before the loop takes it, so those readers keep a few
+        estimate_qos = QOS_ESTIMATES_TRIGGERED if triggered else QOS_HIGH_RATE
+        self.sub_base = self.io.create_subscription(Odometry, TOPIC_BASE_STATE, ignore_message, estimate_qos)
+        self.sub_momentum = self.io.create_subscription(Odometry, TOPIC_MOMENTUM, ignore_message, estimate_qos)
+        self.estimates = (TaggedEstimates(self.sub_base, self.sub_momentum, self.context,
+                                          values["loop.estimate_wait_s"]) if triggered else None)
+        # triggered under simulation time: the joint state answered gives the time (lockstep publishes /clock
+        # after it and never ahead of it), so /clock, one more delivery and wake-up per step, is not read
+        self._time_from_joint_states = triggered and self.use_sim_time
+        self.sub_clock = self.io.create_subscription(Clock, TOPIC_CLOCK, ignore_message, QOS_HIGH_RATE) \
+            if self.use_sim_time and not self._time_from_joint_states else None
+        self.pub_command = self.io.create_publisher(Float64MultiArray, TOPIC_EFFORT_COMMANDS, QOS_HIGH_RATE)
+        self.command = Float64ArrayWriter(self.robot.n, "joints")
+        self.joint_wire = JointStateWire()
+        self.pub_diagnostics = self.create_publisher(DiagnosticArray, TOPIC_DIAGNOSTICS, QOS_RELIABLE)
+        if self.use_sim_time:
+            drop_clock_subscription(self)
+        self.add_on_set_parameters_callback(self._on_set_parameters)
+        # steady timers: under use_sim_time the node's own clock is not fed (the loop reads /clock itself)
+        self.create_timer(values["diagnostics_period_s"], self._publish_diagnostics, clock=steady_clock())
+        self._thread: threading.Thread | None = None
+        if values["loop.mode"] == "thread":
+            self._thread = threading.Thread(target=self._run_thread, name="control-loop", daemon=True)
+            self._thread.start()
+        elif values["loop.mode"] == "timer":
+            self.create_timer(self.period_s, self._timer_cycle, clock=steady_clock())
+        else:
+            self._thread = threading.Thread(target=self._run_triggered, name="control-loop", daemon=True)
+            self._thread.start()
+        self.get_logger().info(
+            f"ready: kernels compiled or loaded in {self.kernel_load_s:.2f} s; "
+            f"law {self.core.law_name} at {values['rate_hz']:.0f} Hz ({values['loop.mode']} loop) on "
+            f"{self.robot.path.name}; enable: {self.core.enable.mode}; commands on {TOPIC_EFFORT_COMMANDS}")
+
+    # ------------------------------------------------------------------ configuration
+    def _setup_joint_order(self, joints: Sequence[str]) -> None:
+        names = self.robot.arm_joint_names
+        joints = [j for j in joints or () if j] or list(names)  # None: `joints: []`, the model's order as [""]
+        if sorted(joints) != sorted(names):
+            raise NodeStartError(f"joints: must name the model's arm joints {names} once each, got {joints}")
+        self.joint_names = joints
+        self._command_order = np.array([names.index(j) for j in joints])
+
+    def _on_set_parameters(self, params: list[Parameter]) -> SetParametersResult:
+        changes = {}
+        for param in params:
+            if param.name == "use_sim_time":
+                # the loop chose its clock at start (it reads /clock itself): a change would go unheeded
+                return SetParametersResult(successful=False, reason="use_sim_time: cannot change while running")
+            if param.name not in RUNTIME_PARAMETERS:
+                return SetParametersResult(successful=False,
+                                           reason=f"{param.name}: cannot change while running (read-only)")
+            changes[param.name] = param.value
+        if not changes:
+            return SetParametersResult(successful=True)
+        try:
+            self.core.update_parameters(changes)
+        except LawParameterError as exc:
+            self.get_logger().warning(f"parameter change refused: {exc}")
+            return SetParametersResult(successful=False, reason=str(exc))
+        self.get_logger().info(f"parameter change accepted, applied at the next cycle: {changes}")
+        return SetParametersResult(successful=True)
+
+    # ------------------------------------------------------------------ loops
+    def _run_thread(self) -> None:
+        self._tune_thread()
+        run_at_rate(self.period_s, self._thread_cycle, lambda: not self._stop.is_set() and self.context.ok(),
+                    self.stats)
+
+    def _thread_cycle(self) -> None:
+        try:
+            self._cycle()
+        except Exception as exc:
+            # SIGINT/SIGTERM shut the context down under a publish: not a failure, and no traceback at shutdown
+            if self._stop.is_set() or not self.context.ok():
+                self._stop.set()
+                return
+            self._internal_error(exc)
+
+    def _timer_cycle(self) -> None:
+        start = time.monotonic()
+        try:
+            self._cycle()
+        except Exception as exc:
+            self._internal_error(exc)
+        end = time.monotonic()
+        self.stats.record(start, end - start, end - start > self.period_s)
+
+    def _run_triggered(self) -> None:
+        self._tune_thread()
+        waiter = MessageWaiter(self.sub_joints, self.context)
+        take = self.sub_joints.handle.take_message
+        while not self._stop.is_set() and self.context.ok():
+            try:
+                waiter.wait(0.05)
+                while (taken := take(JointState, True)) is not None:  # one cycle (one answer) per joint state
+                    self._on_joint_state_triggered(taken[0])
+            except Exception as exc:
+                if self._stop.is_set() or not self.context.ok():
+                    return  # SIGINT/SIGTERM shut the context down under the wait
+                self._internal_error(exc)
+
+    def _on_joint_state_triggered(self, msg: bytes) -> None:
+        start = time.monotonic()
+        try:
+            self._cycle(msg)
+        except Exception as exc:
+            if self._stop.is_set() or not self.context.ok():
+                return
+            self._internal_error(exc)
+        end = time.monotonic()
+        self.stats.record(start, end - start, False)
+
+    def _tune_thread(self) -> None:
+        for warning in tune_thread(self.values["loop.cpu"], self.values["loop.realtime_priority"]):
+            self.get_logger().warning(warning)
+
+    # ------------------------------------------------------------------ one cycle
+    def _now_s(self) -> float | None:
+        """ROS time: the newest /clock under use_sim_time (None before the first), else the system clock.
+
+        Triggered under use_sim_time: the stamp of the joint state being answered (set by _cycle).
+        """
+        if self._time_from_joint_states:
+            return self.clock_s
+        if self.sub_clock is not None:
+            taken = take_latest(self.sub_clock, Clock, raw=True)
+            if taken is not None:
+                try:
+                    self.clock_s = read_clock(taken)
+                except WireError as exc:
+                    self.faults.report(TOPIC_CLOCK, "malformed", str(exc))
+            return self.clock_s
+        return time.time()
+
+    def _cycle(self, joint_msg: bytes | None = None) -> None:
+        # the inputs are taken before the clock is read, so none is newer than "now": read first, a thread
+        # preempted between the two (a loaded machine) refused good messages as future_stamp
+        msg = joint_msg if joint_msg is not None else take_latest(self.sub_joints, JointState, raw=True)
+        if self.estimates is None:
+            base_msg = take_latest(self.sub_base, Odometry, raw=True)
+            momentum_msg = take_latest(self.sub_momentum, Odometry, raw=True)
+        else:
+            self.estimates.take()
+        if self._time_from_joint_states and joint_msg is not None:
+            try:
+                stamp = read_clock(joint_msg)  # the header stamp, read as /clock would be
+            except (WireError, struct.error):
+                stamp = None  # malformed: the reader below counts it; the time stays
+            # as the bridge's /clock, time steps on by a period (or jumps back on a restart); a stamp further ahead
+            # than the future check allows does not move it, so the joint-state guard still refuses that state
+            if stamp is not None and (self.clock_s is None or stamp <= self.clock_s + self.joint_stamps.max_future_s):
+                self.clock_s = stamp
+        now = self._now_s()
+        if now is None:
+            return  # simulation time has not started
+        tag = None
+        if msg is not None:
+            if self._read_joint_state(msg, now):
+                tag = parse_lockstep_tag(self.joint_wire.frame_id)
+            if joint_msg is not None:
+                # triggered (lockstep): this cycle answers that joint state, so it is the time of the cycle even
+                # if its /clock has not arrived yet (the two topics need not arrive in order)
+                now = max(now, self.joint_stamp_s)
+        if self.estimates is not None:
+            base_msg, momentum_msg = self._tagged_estimates(tag)
+        if base_msg is not None:
+            self._read_base_state(base_msg, now)
+        if momentum_msg is not None:
+            self._read_momentum(momentum_msg, now)
+        joint_age = now - self.joint_stamp_s
+        base_age = now - min(self.base_stamp_s, self.momentum_stamp_s)
+        # a stamp further ahead of now than the guards accept dates from before the clock jumped back (a restarted
+        # simulation): stale, not fresh (else the old timeline's last joint state would pass as fresh)
+        if joint_age < -self.joint_stamps.max_future_s:
+            joint_age = math.inf
+        if base_age < -self.base_stamps.max_future_s:
+            base_age = math.inf
+        if self.joint_stamp_s == -math.inf:
+            return  # nothing to act on yet: publish nothing rather than a guess
+        tau = self.core.step(now, self.q_m, self.dq_m, self.base if self.have_base else None, joint_age, base_age)
+        self.pub_command.publish(self.command.write(tau[self._command_order]))
+        mode = self.core.mode
+        if mode != self.last_mode:
+            self._log_mode(mode)
+            self.last_mode = mode
+
+    def _read_joint_state(self, raw: bytes, now: float) -> bool:
+        """Take the joint state in (True), or count its fault (False)."""
+        try:
+            stamp, names, position, velocity, _ = self.joint_wire.read(raw)
+            q, dq = self.reader.read(names, position, velocity)
+            self.joint_stamps.check(stamp, now)
+        except WireError as exc:
+            self.faults.report(TOPIC_JOINT_STATES, "malformed", str(exc))
+            return False
+        except InputFault as fault:
+            self.faults.report(TOPIC_JOINT_STATES, fault.kind, fault.detail)
+            return False
+        self.q_m, self.dq_m = q, dq
+        self.joint_stamp_s = stamp
+        return True
+
+    def _tagged_estimates(self, tag: tuple[int, int] | None) -> tuple[bytes | None, bytes | None]:
+        """Triggered loop: the base state and momentum to read for this joint state (None: keep the current).
+
+        A lockstep joint state names the estimate to use (the estimator's answer to the newest marker
+        of an earlier step): that one, waited for if it has not arrived yet, whatever else has arrived.
+        Without a tag (another source of joint states) or with TAG_ANY: the newest at hand.
+        """
+        estimates = self.estimates
+        if tag is None or tag[0] == TAG_ANY:
+            return estimates.newest()
+        if tag[0] == TAG_NONE or tag[0] == self._applied_estimate_ns:
+            return None, None  # none yet, or the one already in use
+        pair = estimates.wait_for(tag[0])
+        if pair is None:
+            self.estimate_wait_timeouts += 1
+            self.get_logger().warning(
+                f"lockstep: the base estimate stamped {tag[0] * 1e-9:.6f} s did not come within "
+                f"{estimates.wait_s:g} s: using the newest at hand [{self.estimate_wait_timeouts} so far]",
+                throttle_duration_sec=2.0)
+            self._applied_estimate_ns = tag[0]  # the joint states that name it too: no second wait
+            return estimates.newest()
+        self._applied_estimate_ns = tag[0]
+        return pair
+
+    def _checked_odometry(self, raw: bytes, topic: str, guard: StampGuard, now: float,
+                          fields: tuple[tuple[str, float, str], ...]) -> tuple[float, list[np.ndarray], float] | None:
+        """(stamp, the named vectors, pose covariance[0]) of an estimate on ``topic``, or None (the fault counted).
+
+        ``fields`` names each vector (an OdometryFields attribute), its largest allowed magnitude and what it
+        is; the frame is checked, then the vectors, then the stamp (last: the guard remembers what it accepts).
+        """
+        try:
+            msg = read_odometry(raw)
+            if self.base_frame_id and msg.frame_id != self.base_frame_id:
+                raise InputFault("wrong_frame", f"frame_id {msg.frame_id!r}, expected {self.base_frame_id!r}")
+            vectors = [check_vector(getattr(msg, name), limit, what) for name, limit, what in fields]
+            guard.check(msg.stamp_s, now)
+        except WireError as exc:
+            self.faults.report(topic, "malformed", str(exc))
+            return None
+        except InputFault as fault:
+            self.faults.report(topic, fault.kind, fault.detail)
+            return None
+        return msg.stamp_s, vectors, float(msg.pose_covariance[0])
+
+    _BASE_FIELDS = (("position", HUGE_DISTANCE_M, "the base position"),
+                    ("linear", HUGE_DISTANCE_M, "the base velocity"))
+    _MOMENTUM_FIELDS = (("position", 1e7, "the momentum"), ("linear", 1e7, "the momentum rate"),
+                        ("angular", 1e9, "the momentum acceleration"))
+
+    def _read_base_state(self, raw: bytes, now: float) -> None:
+        checked = self._checked_odometry(raw, TOPIC_BASE_STATE, self.base_stamps, now, self._BASE_FIELDS)
+        if checked is None:
+            return
+        stamp, (b, db), covariance = checked
+        self.base.b = self._along_base(b)
+        self.base.db = self._along_base(db)
+        self.base.health = "lost" if covariance < 0 else "ok"
+        self.base_stamp_s = stamp
+
+    def _read_momentum(self, raw: bytes, now: float) -> None:
+        # its own stamp guard: a repeated or backwards momentum must be refused (and counted) too
+        checked = self._checked_odometry(raw, TOPIC_MOMENTUM, self.momentum_stamps, now, self._MOMENTUM_FIELDS)
+        if checked is None:
+            return
+        stamp, (p, dp, ddp), _ = checked
+        along = self._along_base
+        self.base.p, self.base.dp, self.base.ddp = along(p), along(dp), along(ddp)
+        self.momentum_stamp_s = stamp
+        self.have_base = True
+
+    def _internal_error(self, exc: Exception) -> None:
+        """A bug in a cycle: count it, log it (throttled), and go on with the next cycle.
+
+        The loop must not die with the process still alive (the robot would see commands stop: the
+        bridge's timeout brakes it, but nothing would say why); a cycle that raised published nothing.
+        """
+        self.internal_errors += 1
+        now = time.monotonic()
+        if now - self._last_error_log >= 2.0:
+            self._last_error_log = now
+            self.get_logger().error(f"internal error in the control cycle ({self.internal_errors} so far): "
+                                    f"{type(exc).__name__}: {exc}")
+
+    def _log_mode(self, mode: str) -> None:
+        # a mode that flaps (stale inputs on a loaded machine) must not flood the log: at most one line per
+        # _MODE_LOG_PERIOD_S, saying how many changes it summarises
+        now = time.monotonic()
+        self._mode_changes_unlogged += 1
+        if now - self._last_mode_log < _MODE_LOG_PERIOD_S:
+            return
+        changes, self._mode_changes_unlogged, self._last_mode_log = self._mode_changes_unlogged, 0, now
+        logger = self.get_logger()
+        text = {"safe": "SAFE MODE (gravity compensation + joint damping): joint states stale or law failure",
+                "hold": "holding the pose with CI until the enable condition is met",
+                "fallback": "FALLBACK to CI holding the pose: the base estimate is stale or lost "
+                            f"({self.core.law_name} needs it)",
+                "run": f"running {self.core.law_name}"}[mode]
+        if self.core.last_failure and mode == "safe":
+            text += f" (last failure: {self.core.last_failure})"
+        if changes > 1:
+            text += f" ({changes} mode changes since the last such line)"
+        # rclpy ties a severity to each call site: one call per severity
+        if mode in (MODE_RUN, "hold"):
+            logger.info(text)
+        else:
+            logger.warning(text)
+
+    # ------------------------------------------------------------------ diagnostics
+    def _publish_diagnostics(self) -> None:
+        if self._mode_changes_unlogged:
+            # the changes the throttle held back: say where the mode ended up
+            self._mode_changes_unlogged -= 1
+            self._last_mode_log = -math.inf
+            self._log_mode(self.core.mode)
+        summary = self.stats.summary(time.monotonic())
+        core = self.core
+        mode = core.mode
+        level = OK if mode in ("run", "hold") else (WARN if mode == "fallback" else ERROR)
+        values = {"ready": "true", "kernel_load_s": round(self.kernel_load_s, 3), "law": core.law_name,
+                  "mode": mode, **summary, "law_failures": core.law_failures,
+                  "estimate_wait_timeouts": self.estimate_wait_timeouts,
+                  "internal_errors": self.internal_errors,
+                  "torques_clamped": core.guard.clamped, "torques_rate_limited": core.guard.rate_limited,
+                  "torques_rejected": core.guard.rejected, "faults_total": self.faults.total(),
+                  **{f"cycles_in_{m}": c for m, c in core.mode_counts.items()}, **self.faults.as_values()}
+        message = f"{core.law_name} {mode} at {summary['rate_hz']:.0f} Hz"
+        stamp = self.clock_s if self.use_sim_time else None
+        self.pub_diagnostics.publish(diagnostic_array(self, [status(f"{self.get_name()}: control loop", level,
+                                                                      message, values)], stamp))
+
+    def close(self) -> None:
+        """Stop the loop thread and release the I/O node."""
+        self._stop.set()
+        if self._thread is not None:
+            self._thread.join(timeout=2.0)
+        self.io.destroy_node()
+
+
+def main(args: Sequence[str] | None = None) -> int:
+    """Entry point of ``ros2 run flexbase_control controller``."""
+    return run_node(ControllerNode, args)
+
+
+if __name__ == "__main__":
+    sys.exit(main())

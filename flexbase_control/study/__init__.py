@@ -1,0 +1,1 @@
+"""Studies: the offline closed loop, metrics, claims, figures, linearisation, sweeps, reproduction."""

@@ -1,0 +1,455 @@
+"""``flexbase-bench [--json] [--quick]``: where the 3 kHz budget goes, measured in one run on one machine.
+
+Figures (all from this run, on this machine; the JSON has exactly these keys):
+
+- ``kernel_floor_us``: the median time of one call each of pinocchio's computeAllTerms,
+  computeCoriolisMatrix, computeJointJacobiansTimeVariation, updateFramePlacements and one
+  getFrameJacobian of the end-effector frame, on the same model: what any law's cycle
+  cannot avoid;
+- ``laws``: per law, one full controller cycle (ControllerCore.step: mode, law, guard)
+  timed over >= 20,000 states of a real closed-loop trajectory (the release scenario, run
+  first and replayed), p50 / p99 / max and the p99's ratio to the floor;
+- ``estimator``: one marker update (add_measurement + estimate) p50 / p99 on that trajectory, the arm's
+  CoM fed every cycle as in a run;
+- ``loop``: the controller node at 3 kHz for 30 s (10 s with --quick) beside the sim bridge
+  (realtime pacing), the estimator and the recorder, all on this machine: achieved rate,
+  p99 of |period - 333.3 us|, fraction of missed deadlines, CPU use of each process;
+- ``lockstep_rtf``: real-time factor of the whole loop over DDS with lockstep pacing while it steps
+  (the sim bridge's step rate over 3 kHz; the processes' start-up left out);
+- ``offline_rtf``: real-time factor of the offline experiment, bags written, measured in a new
+  process (as ``flexbase-experiment`` starts) from the start of its worker processes;
+- ``loop_floor``: the machine's own floor, measured in the same run: the controller's deadline loop
+  with an empty cycle and nothing beside it (rate, period jitter p99, missed fraction), against
+  which the ``loop`` figures are judged;
+- ``machine``: the CPU model and the number of cores that produced the figures.
+
+``--compare-loops`` runs only the loop figure, once per loop mode; ``--loop-floor`` runs the
+controller's deadline loop with an empty cycle and nothing beside it: what the machine itself
+allows any 3 kHz loop.
+
+Shared machines are noisy: compare ratios and percentiles from one run, not absolute
+numbers across runs.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import platform
+import signal
+import subprocess
+import sys
+import tempfile
+import time
+from collections.abc import Sequence
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import pinocchio as pin
+
+from flexbase_control.core.laws.params import LAW_NAMES
+
+_LOCAL = pin.ReferenceFrame.LOCAL
+#: the rate of the control loop and of a lockstep bridge's steps in the scenarios
+CONTROL_RATE_HZ = 3000.0
+
+
+def kernel_floor_us(model_file: str = "miro_linear_guide.xml", repeats: int = 20000) -> float:
+    """Median of the five pinocchio calls every cycle needs, in microseconds."""
+    from flexbase_control.core.model import RobotModel
+
+    robot = RobotModel(model_file)
+    model, data = robot.model, robot.create_data()
+    rng = np.random.default_rng(0)
+    q = np.concatenate([np.zeros(robot.nb), rng.uniform(robot.lower_limits, robot.upper_limits) * 0.5])
+    v = rng.normal(size=robot.nv) * 0.3
+    frame = robot.ee_frame_id
+    samples = np.empty(repeats)
+    clock = time.perf_counter_ns
+    for i in range(repeats):
+        t0 = clock()
+        pin.computeAllTerms(model, data, q, v)
+        pin.computeCoriolisMatrix(model, data, q, v)
+        pin.computeJointJacobiansTimeVariation(model, data, q, v)
+        pin.updateFramePlacements(model, data)
+        pin.getFrameJacobian(model, data, frame, _LOCAL)
+        samples[i] = clock() - t0
+    return float(np.median(samples) / 1e3)
+
+
+def _trajectory(scenario_name: str, cycles: int) -> tuple[list[tuple], np.ndarray]:
+    """(t, q_m, dq_m, BaseInput, markers) of a real closed loop (PA, estimated state) to replay, and the
+    camera marker's position at b = 0."""
+    from flexbase_control.study.experiment import OfflineLoop, Scenario
+
+    loop = OfflineLoop(Scenario.load(scenario_name), "pa", state_source="estimated")
+    states = []
+    for _ in range(cycles):
+        rec = loop.step()
+        states.append((rec.t_s, rec.q_m, rec.dq_m, rec.base, rec.markers))
+    return states, loop.plant.marker_origin
+
+
+def law_cycle_times(states: list[tuple], scenario_name: str) -> dict[str, dict[str, float]]:
+    """Per law: ControllerCore.step times (us) over the replayed states."""
+    from flexbase_control.core.controller import ControllerCore
+    from flexbase_control.core.model import RobotModel
+    from flexbase_control.core.stiffness import stiffness_from_config
+    from flexbase_control.study.experiment import Scenario
+
+    scenario = Scenario.load(scenario_name)
+    robot = RobotModel(scenario.model_file)
+    stiffness = stiffness_from_config(scenario.stiffness_config, robot.nb)
+    clock = time.perf_counter_ns
+    out = {}
+    for law in LAW_NAMES:
+        params = {**scenario.controller, "law": law, "enable.mode": "always"}
+        core = ControllerCore(robot, stiffness, params, rate_hz=3000.0)
+        samples = np.empty(len(states))
+        for i, (t, q_m, dq_m, base, _) in enumerate(states):
+            t0 = clock()
+            core.step(t, q_m, dq_m, base)
+            samples[i] = clock() - t0
+        samples /= 1e3
+        out[law] = {"p50_us": float(np.percentile(samples, 50)), "p99_us": float(np.percentile(samples, 99)),
+                    "max_us": float(samples.max())}
+    return out
+
+
+def estimator_update_times(states: list[tuple], scenario_name: str, marker_origin: np.ndarray) -> dict[str, float]:
+    """add_measurement + estimate per marker (us) on the trajectory's markers.
+
+    The arm's CoM is fed every cycle, untimed, as the offline loop and the estimator node feed it, so that
+    the timed update interpolates a moving arm's input as it does in a run.
+    """
+    from flexbase_control.core.coordinates import ArmCom
+    from flexbase_control.core.model import RobotModel
+    from flexbase_control.core.stiffness import stiffness_from_config
+    from flexbase_control.study.experiment import Scenario, build_estimator
+
+    scenario = Scenario.load(scenario_name)
+    robot = RobotModel(scenario.model_file)
+    estimator = build_estimator(scenario, robot, stiffness_from_config(scenario.stiffness_config, robot.nb))
+    arm_com = ArmCom(robot)
+    origin = marker_origin
+    S = robot.base_axes
+    clock = time.perf_counter_ns
+    samples = []
+    for t, q_m, dq_m, _, markers in states:
+        r, r_dot = arm_com(q_m, dq_m)
+        estimator.set_arm_com(t, r, r_dot)
+        for meas in markers:
+            t0 = clock()
+            estimator.add_measurement(meas.stamp_s, S.T @ (meas.position - origin), now_s=t)
+            estimator.estimate(t)
+            samples.append(clock() - t0)
+    samples = np.array(samples) / 1e3
+    return {"p50_us": float(np.percentile(samples, 50)), "p99_us": float(np.percentile(samples, 99))}
+
+
+def offline_rtf(duration_s: float) -> float:
+    """Simulated seconds per wall second of flexbase-experiment --transport offline (bags written), all laws,
+    one worker process per core (``--jobs`` = the number of cores)."""
+    from flexbase_control.core.controller import compile_kernels
+    from flexbase_control.study.experiment import _offline_task
+    from flexbase_control.study.sweep import Workers
+
+    compile_kernels()  # loading the compiled kernels is start-up, as Workers does it before its workers start
+    with tempfile.TemporaryDirectory() as tmp:
+        wall0 = time.perf_counter()
+        with Workers(os.cpu_count() or 1) as workers:
+            results = workers.map(_offline_task, [("release", (), law, Path(tmp), duration_s, "estimated")
+                                                  for law in LAW_NAMES])
+        return sum(r.simulated_s for r in results) / (time.perf_counter() - wall0)
+
+
+def offline_rtf_fresh(duration_s: float) -> float:
+    """``offline_rtf`` measured in a new Python process, as ``flexbase-experiment`` starts: what this process
+    loaded before (rclpy for the loop figures, which makes workers spawn instead of fork) changes nothing."""
+    code = "import sys; from flexbase_control.study.bench import offline_rtf; print(offline_rtf(float(sys.argv[1])))"
+    done = subprocess.run([sys.executable, "-c", code, str(duration_s)], capture_output=True, text=True, check=False)
+    if done.returncode != 0:
+        raise RuntimeError(f"offline real-time factor: the run failed:\n{done.stderr.strip()}")
+    return float(done.stdout.strip().splitlines()[-1])
+
+
+# ---------------------------------------------------------------------------------------------- over DDS
+
+def _cpu_seconds(pid: int) -> float:
+    """User + system CPU time of a process, s (Linux /proc)."""
+    fields = Path(f"/proc/{pid}/stat").read_text().rsplit(")", 1)[1].split()
+    return (int(fields[11]) + int(fields[12])) / os.sysconf("SC_CLK_TCK")
+
+
+def _ros_system(duration_s: float, pacing: str, out: Path, controller_params: dict | None = None) -> dict[str, Any]:
+    """Run the four nodes on the release scenario; the controller's whole-run loop figures and CPU use."""
+    import yaml
+
+    from flexbase_control.study.experiment import Scenario
+    from flexbase_control.study.ros_runs import NODES, _stop, _wait_for_listeners, ros_environment
+
+    scenario = Scenario.load("release")
+    run = {
+        "sim_bridge": {"ros__parameters": {"pacing": pacing, "duration_s": float(duration_s),
+                                           "lockstep": {"joint_state_subscribers": 3}}},
+        "controller": {"ros__parameters": {"use_sim_time": True, "law": "pa",
+                                           "loop": {"mode": "triggered" if pacing == "lockstep" else "thread"},
+                                           "diagnostics_period_s": 0.5, **(controller_params or {})}},
+        "estimator": {"ros__parameters": {"use_sim_time": True}},
+        "recorder": {"ros__parameters": {"use_sim_time": True, "output_dir": str(out / "bag")}},
+    }
+    run_file = out / "run.yaml"
+    run_file.write_text(yaml.safe_dump(run))
+    params = [a for f in (*scenario.files, run_file) for a in ("--params-file", str(f))]
+    env = ros_environment()
+    if "ROS_DOMAIN_ID" not in os.environ:
+        env["ROS_DOMAIN_ID"] = str(150 - os.getpid() % 40)
+    procs, logs, handles = {}, {}, []
+    diagnostics: dict[str, dict[str, str]] = {}
+    try:
+        for name, module in NODES:
+            if name == "sim_bridge":
+                _wait_for_listeners(env, procs, logs, 60.0)
+            logs[name] = out / f"{name}.log"
+            handles.append(open(logs[name], "w"))
+            procs[name] = subprocess.Popen([sys.executable, "-m", module, "--ros-args", *params,
+                                            "-r", f"__node:={name}"], env=env, stdout=handles[-1],
+                                           stderr=subprocess.STDOUT, start_new_session=True)
+        listener = _DiagnosticsListener(env)
+        cpu0 = {name: _cpu_seconds(p.pid) for name, p in procs.items()}
+        wall0 = time.monotonic()
+        cpu_seconds = dict(cpu0)
+        cpu_wall = dict.fromkeys(procs, wall0)
+        while procs["sim_bridge"].poll() is None and time.monotonic() - wall0 < 60 + 40 * duration_s:
+            listener.spin(0.2, diagnostics)
+            for name, p in procs.items():  # sampled while they run: a process that ended takes its figures along
+                try:
+                    cpu_seconds[name], cpu_wall[name] = _cpu_seconds(p.pid), time.monotonic()
+                except (FileNotFoundError, ProcessLookupError):
+                    pass
+        wall = time.monotonic() - wall0
+        cpu = {name: 100.0 * (cpu_seconds[name] - cpu0[name]) / max(cpu_wall[name] - wall0, 1e-9) for name in procs}
+        listener.spin(0.6, diagnostics)
+        listener.close()
+    finally:
+        for name in ("sim_bridge", "controller", "estimator", "recorder"):
+            if name in procs:
+                _stop(procs[name])
+        for h in handles:
+            h.close()
+    return {"diagnostics": diagnostics, "cpu_percent": cpu, "wall_s": wall}
+
+
+class _DiagnosticsListener:
+    """Collects the latest /diagnostics values per status name."""
+
+    def __init__(self, env: dict[str, str]):
+        import rclpy
+        from diagnostic_msgs.msg import DiagnosticArray
+
+        from flexbase_control.ros.common import QOS_RELIABLE
+
+        os.environ["ROS_AUTOMATIC_DISCOVERY_RANGE"] = env["ROS_AUTOMATIC_DISCOVERY_RANGE"]
+        self.context = rclpy.context.Context()
+        rclpy.init(context=self.context, domain_id=int(env["ROS_DOMAIN_ID"]),
+                   signal_handler_options=rclpy.signals.SignalHandlerOptions.NO)
+        self.node = rclpy.create_node("flexbase_bench", context=self.context, enable_rosout=False)
+        self.latest: dict[str, dict[str, str]] = {}
+        self.node.create_subscription(DiagnosticArray, "/diagnostics", self._on, QOS_RELIABLE)
+        self.executor = rclpy.executors.SingleThreadedExecutor(context=self.context)
+        self.executor.add_node(self.node)
+
+    def _on(self, msg) -> None:
+        for st in msg.status:
+            self.latest[st.name] = {kv.key: kv.value for kv in st.values}
+
+    def spin(self, seconds: float, into: dict[str, dict[str, str]]) -> None:
+        """Process messages for ``seconds``; copy the latest values into ``into``."""
+        end = time.monotonic() + seconds
+        while time.monotonic() < end:
+            self.executor.spin_once(timeout_sec=0.05)
+        into.update(self.latest)
+
+    def close(self) -> None:
+        """Release the ROS context."""
+        import rclpy
+
+        self.executor.remove_node(self.node)
+        self.node.destroy_node()
+        rclpy.try_shutdown(context=self.context)
+
+
+def _status_named(diagnostics: dict[str, dict[str, str]], part: str) -> dict[str, str]:
+    for name, values in diagnostics.items():
+        if part in name:
+            return values
+    return {}
+
+
+#: how the benchmark runs the controller's loop: its own thread with absolute deadlines, pinned to the
+#: last CPU at SCHED_FIFO priority where permitted (the node falls back to normal scheduling with a
+#: warning where not); the README compares this with the rclpy timer
+LOOP_SETTINGS = {"mode": "thread", "cpu": -1, "realtime_priority": 50}
+
+
+def _last_cpu() -> int:
+    """The CPU a benchmarked loop is pinned to (the last one), or -1 (no pinning) on a single core."""
+    count = os.cpu_count() or 1
+    return count - 1 if count > 1 else -1
+
+
+def loop_figures(duration_s: float, loop: dict[str, Any] | None = None) -> dict[str, Any]:
+    """The controller node at 3 kHz beside the realtime sim bridge, estimator and recorder."""
+    settings = dict(loop or LOOP_SETTINGS)
+    if settings.get("cpu") == -1 and settings.get("mode") == "thread":
+        settings["cpu"] = _last_cpu()
+    with tempfile.TemporaryDirectory() as tmp:
+        result = _ros_system(duration_s, "realtime", Path(tmp), {"loop": settings})
+    loop = _status_named(result["diagnostics"], "control loop")
+    if not loop:
+        raise RuntimeError("no diagnostics from the controller's control loop")
+    return {"rate_hz": float(loop["rate_hz_run"]), "period_jitter_p99_us": float(loop["period_jitter_p99_us_run"]),
+            "missed_ratio": float(loop["missed_ratio_run"]), "cpu_percent": result["cpu_percent"]}
+
+
+def loop_floor(duration_s: float) -> dict[str, float]:
+    """The controller's deadline loop (realtime.run_at_rate) with an empty cycle, no ROS, nothing beside it.
+
+    What this machine allows any 3 kHz loop: its wake-up latency and the time the hypervisor takes the
+    CPU away. Same tuning as ``loop_figures`` (pinned to the last CPU at SCHED_FIFO where permitted).
+    """
+    import threading
+
+    from flexbase_control.core.realtime import RateStats, run_at_rate, tune_thread
+
+    stats = RateStats(1.0 / CONTROL_RATE_HZ)
+    warnings: list[str] = []
+
+    def body() -> None:
+        warnings.extend(tune_thread(_last_cpu(), LOOP_SETTINGS["realtime_priority"]))
+        end = time.monotonic() + duration_s
+        run_at_rate(1.0 / CONTROL_RATE_HZ, lambda: None, lambda: time.monotonic() < end, stats)
+
+    thread = threading.Thread(target=body, name="loop-floor")
+    thread.start()
+    thread.join()
+    for warning in warnings:
+        print(f"flexbase-bench: {warning}", file=sys.stderr)
+    run = stats.run_summary()
+    return {"rate_hz": run["rate_hz_run"], "period_jitter_p99_us": run["period_jitter_p99_us_run"],
+            "missed_ratio": run["missed_ratio_run"]}
+
+
+def lockstep_rtf(duration_s: float) -> float:
+    """Simulated seconds per wall second of the closed loop over DDS with lockstep pacing, while it steps.
+
+    The sim bridge's whole-run step rate over the control rate: the start-up of the four
+    processes (imports, discovery, several seconds) is not part of the loop and is left out.
+    """
+    with tempfile.TemporaryDirectory() as tmp:
+        result = _ros_system(duration_s, "lockstep", Path(tmp))
+    bridge = _status_named(result["diagnostics"], "sim_bridge")
+    if "rate_hz_run" not in bridge:
+        raise RuntimeError("no whole-run step rate in the sim bridge's diagnostics")
+    return float(bridge["rate_hz_run"]) / CONTROL_RATE_HZ
+
+
+def run(quick: bool = False) -> dict[str, Any]:
+    """Every figure of the benchmark, in the JSON shape of the README."""
+    cycles = 20_000 if quick else 30_000
+    floor = kernel_floor_us()
+    states, marker_origin = _trajectory("release", cycles)
+    laws = law_cycle_times(states, "release")
+    for figures in laws.values():
+        figures["ratio_to_floor"] = figures["p99_us"] / floor
+    duration = 10.0 if quick else 30.0
+    return {
+        "kernel_floor_us": floor,
+        "laws": laws,
+        "estimator": estimator_update_times(states, "release", marker_origin),
+        "loop": loop_figures(duration),
+        "loop_floor": loop_floor(duration),
+        "lockstep_rtf": lockstep_rtf(3.0 if quick else 10.0),
+        "offline_rtf": offline_rtf_fresh(1.0 if quick else 3.0),
+        "machine": machine_figures(),
+    }
+
+
+def machine_figures() -> dict[str, Any]:
+    """The CPU model and core count of this machine, as the JSON gives them beside every figure."""
+    return {"cpu": cpu_model(), "cores": os.cpu_count() or 1}
+
+
+def cpu_model() -> str:
+    """The CPU's model name (Linux /proc/cpuinfo), or the platform's processor string."""
+    try:
+        for line in Path("/proc/cpuinfo").read_text().splitlines():
+            if line.startswith("model name"):
+                return line.split(":", 1)[1].strip()
+    except OSError:
+        pass
+    return platform.processor() or "unknown CPU"
+
+
+def machine() -> str:
+    """A one-line description of this machine."""
+    return (f"{os.cpu_count()} cores, {cpu_model()}, {platform.system()} {platform.release()}, "
+            f"Python {platform.python_version()}")
+
+
+def render(figures: dict[str, Any]) -> str:
+    """The benchmark as a Markdown table."""
+    lines = [f"machine: {machine()}", "", "| figure | value |", "|---|---|",
+             f"| kernel floor | {figures['kernel_floor_us']:.1f} us |"]
+    for law, f in figures["laws"].items():
+        lines.append(f"| {law.upper()} cycle p50 / p99 / max | {f['p50_us']:.1f} / {f['p99_us']:.1f} / "
+                     f"{f['max_us']:.1f} us ({f['ratio_to_floor']:.1f} x floor at p99) |")
+    e = figures["estimator"]
+    lines.append(f"| estimator update p50 / p99 | {e['p50_us']:.1f} / {e['p99_us']:.1f} us |")
+    loop, floor = figures["loop"], figures["loop_floor"]
+    cpu = ", ".join(f"{k} {v:.0f} %" for k, v in loop["cpu_percent"].items())
+    lines += [f"| loop rate | {loop['rate_hz']:.1f} Hz |",
+              f"| loop period jitter p99 | {loop['period_jitter_p99_us']:.0f} us |",
+              f"| loop missed deadlines | {100 * loop['missed_ratio']:.3f} % |",
+              f"| machine's loop floor (empty cycle): rate, jitter p99, missed | "
+              f"{floor['rate_hz']:.1f} Hz, {floor['period_jitter_p99_us']:.0f} us, "
+              f"{100 * floor['missed_ratio']:.3f} % |",
+              f"| CPU per process | {cpu} |",
+              f"| lockstep real-time factor | {figures['lockstep_rtf']:.2f} |",
+              f"| offline real-time factor (bags written) | {figures['offline_rtf']:.2f} |"]
+    return "\n".join(lines)
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    """Entry point of ``flexbase-bench``."""
+    parser = argparse.ArgumentParser(prog="flexbase-bench", description=__doc__.split("\n\n")[0])
+    parser.add_argument("--json", action="store_true", help="print the figures as JSON")
+    parser.add_argument("--quick", action="store_true", help="shorter runs (loop 10 s)")
+    parser.add_argument("--compare-loops", action="store_true",
+                        help="only the loop figure, for each loop mode (thread with and without real-time "
+                             "priority, rclpy timer)")
+    parser.add_argument("--loop-floor", action="store_true",
+                        help="only the machine's own floor: the controller's deadline loop with an empty cycle "
+                             "and nothing else running (JSON)")
+    args = parser.parse_args(argv)
+    if args.loop_floor:
+        print(json.dumps(loop_floor(10.0 if args.quick else 30.0), indent=2))
+        return 0
+    if args.compare_loops:
+        duration = 10.0 if args.quick else 30.0
+        variants = {"thread, SCHED_FIFO, pinned": LOOP_SETTINGS,
+                    "thread, normal priority": {"mode": "thread", "cpu": -1, "realtime_priority": 0},
+                    "rclpy timer": {"mode": "timer", "cpu": -1, "realtime_priority": 0}}
+        figures = {name: loop_figures(duration, settings) for name, settings in variants.items()}
+        print(json.dumps(figures, indent=2))
+        return 0
+    signal.signal(signal.SIGTERM, signal.default_int_handler)
+    figures = run(quick=args.quick)
+    print(json.dumps(figures, indent=2) if args.json else render(figures))
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
