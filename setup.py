@@ -38,16 +38,16 @@ TEST_REQUIRES = [
 ]
 
 CONSOLE_SCRIPTS = [
-    "flexbase-simplified = flexbase_control.study.simplified:main",
-    "flexbase-analyze = flexbase_control.study.analysis:main",
-    "flexbase-experiment = flexbase_control.study.experiment:main",
-    "flexbase-sweep = flexbase_control.study.sweep:main",
-    "flexbase-reproduce = flexbase_control.study.reproduce:main",
-    "flexbase-bench = flexbase_control.study.bench:main",
+    "flexbase-simplified = flexbase_control.cli.simplified:main",
+    "flexbase-analyze = flexbase_control.cli.analyze:main",
+    "flexbase-experiment = flexbase_control.cli.experiment:main",
+    "flexbase-sweep = flexbase_control.cli.sweep:main",
+    "flexbase-reproduce = flexbase_control.cli.reproduce:main",
+    "flexbase-bench = flexbase_control.cli.bench:main",
+    "flexbase-recover-bag = flexbase_control.cli.recover_bag:main",
     "controller = flexbase_control.ros.controller:main",
     "estimator = flexbase_control.ros.estimator:main",
     "recorder = flexbase_control.ros.recorder:main",
-    "flexbase-recover-bag = flexbase_control.ros.recorder:recover_main",
     "sim_bridge = sim_bridge.node:main",
 ]
 

@@ -14,6 +14,8 @@ from pathlib import Path
 import rclpy
 from rclpy.executors import SingleThreadedExecutor
 
+from flexbase_control.study.processes import stop_process
+
 BIN = Path(sys.executable).parent
 _next_domain = [0]
 
@@ -48,16 +50,8 @@ def node_process(executable: str, args: Sequence[str], domain_id: int, log_path:
 
 
 def stop(proc: subprocess.Popen, sig: int = signal.SIGINT, timeout_s: float = 10.0) -> int | None:
-    """Send ``sig`` and wait; SIGKILL if it does not end in time. The exit code."""
-    if proc.poll() is None:
-        with contextlib.suppress(ProcessLookupError):
-            proc.send_signal(sig)
-        try:
-            proc.wait(timeout_s)
-        except subprocess.TimeoutExpired:
-            proc.kill()
-            proc.wait(5)
-    return proc.returncode
+    """Send ``sig`` and wait; SIGKILL if it does not end in time. The exit code (the package's own stop)."""
+    return stop_process(proc, sig, timeout_s)
 
 
 @contextlib.contextmanager

@@ -13,13 +13,13 @@ from scipy.integrate import quad
 from scipy.optimize import brentq
 
 from flexbase_control.bag import BagWriter
+from flexbase_control.cli.analyze import main
 from flexbase_control.core.model import RobotModel
 from flexbase_control.study.analysis import (
     FACT_KEYS,
     AnalysisError,
     compute_metrics,
     log_decrement,
-    main,
     settling_time,
 )
 from flexbase_control.topics import TOPIC_BASE_STATE, TOPIC_BASE_TRUTH

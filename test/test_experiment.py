@@ -11,6 +11,7 @@ import matplotlib.image
 import pytest
 
 from flexbase_control.bag import bag_custom_data, read_bag
+from flexbase_control.cli.experiment import main
 from flexbase_control.study import sweep
 from flexbase_control.study.analysis import compute_metrics
 from flexbase_control.study.experiment import (
@@ -19,7 +20,6 @@ from flexbase_control.study.experiment import (
     OfflineLoop,
     Scenario,
     frozen_collector,
-    main,
 )
 from flexbase_control.topics import (
     TOPIC_BASE_STATE,

@@ -41,16 +41,16 @@ from sensor_msgs.msg import JointState
 from std_msgs.msg import String
 
 from flexbase_control.bag import BagError, bag_custom_data, jazzy_typestore, qos_profile, read_bag
+from flexbase_control.bag.live import LiveBag
 from flexbase_control.bag.messages import FLOAT64_MULTI_ARRAY, JOINT_STATE, ODOMETRY
+from flexbase_control.bag.recovery import recover_bag
+from flexbase_control.cli.recover_bag import main as recover_main
 from flexbase_control.ros.common import NodeStartError
 from flexbase_control.ros.recorder import (
     CONTRACT_TOPIC_TYPES,
     DDS_LOST_KEY,
     DIAGNOSTIC_ARRAY,
-    LiveBag,
     Recorder,
-    recover_bag,
-    recover_main,
 )
 from flexbase_control.topics import TOPIC_BASE_TRUTH, TOPIC_JOINT_STATES
 

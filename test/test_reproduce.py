@@ -10,19 +10,19 @@ import numpy as np
 import pytest
 import yaml
 
+from flexbase_control.cli.reproduce import main
 from flexbase_control.paths import resolve_config
 from flexbase_control.study.experiment import OfflineLoop, Scenario
-from flexbase_control.study.reproduce import (
+from flexbase_control.study.friction import (
     ReproduceError,
     _stiffen_friction,
-    evaluate_claims,
     friction_comment,
-    main,
-    render_results,
     search_viscous,
     with_guide_friction,
     write_friction_to_config,
 )
+from flexbase_control.study.reproduce import evaluate_claims
+from flexbase_control.study.results_doc import render_results
 
 # ---- the search, on a settling time with the shape the real one has: falling, in steps
 

@@ -10,13 +10,13 @@ import pytest
 from matplotlib.image import imread
 from scipy.integrate import cumulative_simpson, solve_ivp
 
+from flexbase_control.cli.simplified import main
 from flexbase_control.study import simplified
 from flexbase_control.study.simplified import (
     FIGURE_DPI,
     FIGURE_SIZE_IN,
     SimplifiedParameterError,
     SimplifiedParams,
-    main,
     plot_figure3,
     simulate,
 )

@@ -11,9 +11,11 @@ import pinocchio as pin
 import pytest
 from scipy.linalg import expm
 
+from flexbase_control.cli.sweep import main
 from flexbase_control.study.analysis import compute_metrics
 from flexbase_control.study.experiment import Scenario, run_offline
-from flexbase_control.study.sweep import best_point, closed_loop_matrix, linearize, main, simulate
+from flexbase_control.study.linear import closed_loop_matrix, linearize
+from flexbase_control.study.sweep import best_point, simulate
 
 COMPARED = ("base_peak_deflection_m", "base_rms_deflection_m", "base_initial_deflection_m",
             "task_position_error_rms_m", "task_position_error_inertial_max_m", "task_orientation_error_rms_rad",

@@ -51,27 +51,20 @@ Definitions (after ``t_start_s`` unless stated otherwise):
 
 from __future__ import annotations
 
-import argparse
 import json
 import math
-import re
-import sys
 from collections.abc import Mapping, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
 import numpy as np
-import pinocchio as pin
-from matplotlib.axes import Axes
-from matplotlib.backends.backend_agg import FigureCanvasAgg
-from matplotlib.figure import Figure
-from scipy.signal import find_peaks
-from scipy.spatial.transform import Rotation
 
 from flexbase_control.bag import BagError, TopicData, bag_custom_data, read_bag
 from flexbase_control.core.model import RobotModel
 from flexbase_control.core.stiffness import StiffnessError, stiffness_from_config
+from flexbase_control.study.signals import AnalysisError, log_decrement, rms, settling_time
+from flexbase_control.study.task_errors import TaskErrors, coordinate_stats, task_errors
 from flexbase_control.topics import TOPIC_BASE_STATE, TOPIC_BASE_TRUTH, TOPIC_EFFORT_COMMANDS, TOPIC_JOINT_STATES
 
 SCENARIOS = ("release", "disturbance")
@@ -79,9 +72,6 @@ SCENARIOS = ("release", "disturbance")
 DISTURBANCE_START_S = 5.0
 SETTLING_FRACTION = 0.02
 SETTLING_BAND_1MM_M = 1e-3
-#: peaks smaller than this never count for the log decrement (well below camera noise).
-NOISE_FLOOR_MIN_M = 1e-5
-NOISE_FLOOR_SIGMAS = 5.0
 #: without b_rest, the mean base position over this final stretch of the bag stands in for it.
 REST_ESTIMATE_TAIL_S = 0.5
 
@@ -89,13 +79,7 @@ FACT_KEYS = ("law", "scenario", "model_file", "b_rest_m", "base_axes", "q_desire
              "effort_limits_nm", "t_start_s", "diverged", "stiffness")
 #: overrides that are not facts stored in a bag.
 OPTION_KEYS = ("t_start_after_first_s", "noise_floor_m")
-#: columns of the task error arrays: position (m), quaternion error vector part, elbow (rad).
-TASK_COORDINATES = ("x_m", "y_m", "z_m", "alpha", "beta", "gamma", "elbow_rad")
 BASE_SOURCES = {TOPIC_BASE_TRUTH: "base_truth", TOPIC_BASE_STATE: "base_state"}
-
-
-class AnalysisError(ValueError):
-    """A bag or an option that does not allow the analysis, with the reason in the message."""
 
 
 # ---------------------------------------------------------------------------------------------
@@ -215,173 +199,6 @@ def resolve_facts(custom_data: Mapping[str, str], overrides: Mapping[str, Any] |
 
 
 # ---------------------------------------------------------------------------------------------
-# signal metrics (plain arrays; reusable without a bag)
-
-#: a base counts as settled only if it then stays in the band for this long before the record
-#: ends (about two natural periods of the base): a record that ends while the base swings
-#: through the band has not shown that it settled
-SETTLE_MIN_DWELL_S = 1.0
-
-
-def settling_time(t_s: np.ndarray, magnitude: np.ndarray, band: float, t_start_s: float,
-                  min_dwell_s: float = SETTLE_MIN_DWELL_S) -> float | None:
-    """Time from ``t_start_s`` to the last exit of ``magnitude`` from [0, band], s.
-
-    The exit is interpolated linearly between the last sample outside the band and the next
-    one. 0.0 when no sample at or after t_start is outside; None when the last sample is
-    still outside, or when the record ends less than ``min_dwell_s`` after the exit (not
-    settled within the record).
-    """
-    t_s, magnitude = np.asarray(t_s, dtype=float), np.asarray(magnitude, dtype=float)
-    after = t_s >= t_start_s
-    t, mag = t_s[after], magnitude[after]
-    if t.size == 0:
-        raise AnalysisError(f"t_start_s: no sample at or after {t_start_s} s")
-    outside = np.flatnonzero(mag > band)
-    if outside.size == 0:
-        return 0.0
-    last = outside[-1]
-    if last == mag.size - 1:
-        return None
-    fraction = (mag[last] - band) / (mag[last] - mag[last + 1])
-    settled_at = t[last] + fraction * (t[last + 1] - t[last])
-    if t[-1] - settled_at < min_dwell_s:
-        return None
-    return float(settled_at - t_start_s)
-
-
-def noise_sigma(x: np.ndarray) -> float:
-    """Robust estimate of white measurement noise on a smooth signal, from its second differences.
-
-    For white noise of deviation sigma the second difference has deviation sqrt(6) sigma; the
-    median absolute deviation keeps the signal's own (smooth) curvature from dominating at
-    high sampling rates.
-    """
-    x = np.asarray(x, dtype=float)
-    if x.size < 5:
-        return 0.0
-    d2 = np.diff(x, 2)
-    return float(1.4826 * np.median(np.abs(d2 - np.median(d2))) / math.sqrt(6.0))
-
-
-def _refined_peaks(t: np.ndarray, y: np.ndarray, idx: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    """Peak values and times from a parabola through each peak sample and its neighbours."""
-    y0, y1, y2 = y[idx - 1], y[idx], y[idx + 1]
-    curvature = y0 - 2.0 * y1 + y2
-    with np.errstate(divide="ignore", invalid="ignore"):
-        offset = np.where(curvature < 0, 0.5 * (y0 - y2) / curvature, 0.0)
-    values = y1 - 0.25 * (y0 - y2) * offset
-    half_step = 0.5 * (t[idx + 1] - t[idx - 1])
-    return values, t[idx] + offset * half_step
-
-
-def log_decrement(t_s: np.ndarray, x: np.ndarray, *, noise_floor_m: float | None = None) -> dict[str, Any]:
-    """Damping ratio of a decaying oscillation x(t) from the logarithmic decrement of its peaks.
-
-    Returns ``zeta`` (damping ratio), ``delta`` (mean log decrement per damped period),
-    ``peak_count`` (peaks above the noise floor, both signs), ``damped_frequency_hz`` (from the
-    mean spacing of same-sign peaks) and ``noise_floor_m``; zeta, delta and the frequency are
-    None with fewer than two peaks of one sign. See the module docstring for the rule.
-    """
-    t_s, x = np.asarray(t_s, dtype=float), np.asarray(x, dtype=float)
-    floor = (float(noise_floor_m) if noise_floor_m is not None
-             else max(NOISE_FLOOR_MIN_M, NOISE_FLOOR_SIGMAS * noise_sigma(x)))
-    deltas: list[float] = []
-    periods: list[float] = []
-    peak_count = 0
-    for sign in (1.0, -1.0):
-        y = sign * x
-        idx, _ = find_peaks(y, height=floor, prominence=2.0 * floor)
-        peak_count += idx.size
-        if idx.size < 2:
-            continue
-        values, times = _refined_peaks(t_s, y, idx)
-        deltas.extend(np.log(values[:-1] / values[1:]))
-        periods.extend(np.diff(times))
-    result: dict[str, Any] = {"zeta": None, "delta": None, "peak_count": int(peak_count),
-                              "damped_frequency_hz": None, "noise_floor_m": floor}
-    if deltas:
-        delta = float(np.mean(deltas))
-        result.update(delta=delta, zeta=delta / math.sqrt(4.0 * math.pi**2 + delta**2),
-                      damped_frequency_hz=1.0 / float(np.mean(periods)))
-    return result
-
-
-def _rms(x: np.ndarray) -> float | None:
-    return float(np.sqrt(np.mean(np.square(x)))) if x.size else None
-
-
-def _coordinate_stats(errors: np.ndarray) -> dict[str, dict[str, float | None]]:
-    if errors.shape[0] == 0:
-        return {name: {"rms": None, "mean": None, "max_abs": None} for name in TASK_COORDINATES}
-    return {name: {"rms": _rms(errors[:, j]), "mean": float(np.mean(errors[:, j])),
-                   "max_abs": float(np.max(np.abs(errors[:, j])))}
-            for j, name in enumerate(TASK_COORDINATES)}
-
-
-# ---------------------------------------------------------------------------------------------
-# task errors
-
-@dataclass
-class TaskErrors:
-    """Task-space errors at the joint-state stamps ``t_s``; ``*_frame`` columns are TASK_COORDINATES.
-
-    ``base_frame``: end-effector pose relative to the base (the task x_t of the paper);
-    ``inertial_frame``: world pose against the desired world pose with the base at b_rest
-    (what the paper's Fig. 6 shows). See the module docstring for the definitions.
-    """
-
-    t_s: np.ndarray
-    base_frame: np.ndarray
-    inertial_frame: np.ndarray
-    position_norm_base_m: np.ndarray
-    position_norm_inertial_m: np.ndarray
-    orientation_angle_rad: np.ndarray
-
-
-def task_errors(robot: RobotModel, t_s: np.ndarray, q_m: np.ndarray, b: np.ndarray,
-                q_desired: np.ndarray, b_rest: np.ndarray) -> TaskErrors:
-    """Task errors of the arm configurations q_m (k, n) with the base at b (k, nb)."""
-    q_m, b = np.atleast_2d(np.asarray(q_m, dtype=float)), np.atleast_2d(np.asarray(b, dtype=float))
-    q_desired, b_rest = np.asarray(q_desired, dtype=float), np.asarray(b_rest, dtype=float)
-    if q_m.shape[1] != robot.n or q_desired.shape != (robot.n,):
-        raise AnalysisError(f"q_desired_rad / joint positions: expected {robot.n} arm joints, got "
-                            f"{q_desired.shape} and {q_m.shape}")
-    if b.shape != (q_m.shape[0], robot.nb) or b_rest.shape != (robot.nb,):
-        raise AnalysisError(f"b_rest_m / base positions: expected {robot.nb} base coordinates, got "
-                            f"{b_rest.shape} and {b.shape}")
-    model, data = robot.model, robot.create_data()
-
-    def placements(q: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
-        pin.forwardKinematics(model, data, q)
-        ee = pin.updateFramePlacement(model, data, robot.ee_frame_id)
-        base = pin.updateFramePlacement(model, data, robot.base_frame_id)
-        return ee.translation.copy(), ee.rotation.copy(), base.translation.copy(), base.rotation.copy()
-
-    p_d, rot_d, base_d, rot_base = placements(robot.full_q(b_rest, q_desired))
-    k = q_m.shape[0]
-    p_ee, rot_ee, p_base = np.empty((k, 3)), np.empty((k, 3, 3)), np.empty((k, 3))
-    for i in range(k):
-        p_ee[i], rot_ee[i], p_base[i], _ = placements(robot.full_q(b[i], q_m[i]))
-
-    error_world = p_ee - p_d
-    error_base = ((p_ee - p_base) - (p_d - base_d)) @ rot_base  # rows: R_base^T (.)
-    rotation_error = Rotation.from_matrix(rot_ee @ rot_d.T)     # R R_d^T, world axes
-    quat = rotation_error.as_quat(canonical=True)               # x, y, z, w with w >= 0
-    vector_world = quat[:, :3]
-    vector_base = vector_world @ rot_base
-    elbow = q_m[:, robot.elbow_index] - q_desired[robot.elbow_index]
-    return TaskErrors(
-        t_s=np.asarray(t_s, dtype=float),
-        base_frame=np.column_stack([error_base, vector_base, elbow]),
-        inertial_frame=np.column_stack([error_world, vector_world, elbow]),
-        position_norm_base_m=np.linalg.norm(error_base, axis=1),
-        position_norm_inertial_m=np.linalg.norm(error_world, axis=1),
-        orientation_angle_rad=rotation_error.magnitude(),
-    )
-
-
-# ---------------------------------------------------------------------------------------------
 # one run
 
 @dataclass
@@ -411,7 +228,8 @@ class RunData:
         return BASE_SOURCES[self.base_topic]
 
 
-def _bag_name(path: Path) -> str:
+def bag_name(path: Path) -> str:
+    """The name a bag goes by in reports: its folder, or the run folder above a folder named bag."""
     return path.name if path.is_dir() else path.stem
 
 
@@ -456,7 +274,7 @@ def load_run(bag_path: str | Path, overrides: Mapping[str, Any] | None = None) -
                         + (f"; taken from options: {', '.join(given)}" if given else ""))
 
     if facts.law is None:
-        facts.law = _bag_name(path)
+        facts.law = bag_name(path)
         facts.source["law"] = "derived: bag name"
 
     base_topic = next((t for t in (TOPIC_BASE_TRUTH, TOPIC_BASE_STATE) if len(topics.get(t, ())) > 0), None)
@@ -655,7 +473,7 @@ def metrics_from_run(run: RunData) -> dict[str, Any]:
         "base_settling_time_1mm_s": settle_1mm,
         "not_settled_1mm": settle_1mm is None,
         "base_peak_deflection_m": peak,
-        "base_rms_deflection_m": _rms(magnitude[after]),
+        "base_rms_deflection_m": rms(magnitude[after]),
         "base_dominant_axis": run.base_axis_names[dominant],
         "base_log_decrement": damping["delta"],
         "base_damping_ratio_log_decrement": damping["zeta"],
@@ -685,16 +503,16 @@ def _task_metrics(task: TaskErrors | None, t_start: float) -> dict[str, Any]:
     pos_b, pos_w = task.position_norm_base_m[after], task.position_norm_inertial_m[after]
     angle = task.orientation_angle_rad[after]
     return {
-        "task_position_error_rms_m": _rms(pos_b),
-        "task_orientation_error_rms_rad": _rms(angle),
-        "task_elbow_error_rms_rad": _rms(task.base_frame[after, 6]),
+        "task_position_error_rms_m": rms(pos_b),
+        "task_orientation_error_rms_rad": rms(angle),
+        "task_elbow_error_rms_rad": rms(task.base_frame[after, 6]),
         "task_position_error_max_m": float(pos_b.max()),
         "task_orientation_error_max_rad": float(angle.max()),
-        "task_position_error_inertial_rms_m": _rms(pos_w),
-        "task_orientation_error_inertial_rms_rad": _rms(angle),
+        "task_position_error_inertial_rms_m": rms(pos_w),
+        "task_orientation_error_inertial_rms_rad": rms(angle),
         "task_position_error_inertial_max_m": float(pos_w.max()),
-        "task_error_per_coordinate": {"base_frame": _coordinate_stats(task.base_frame[after]),
-                                      "inertial_frame": _coordinate_stats(task.inertial_frame[after])},
+        "task_error_per_coordinate": {"base_frame": coordinate_stats(task.base_frame[after]),
+                                      "inertial_frame": coordinate_stats(task.inertial_frame[after])},
     }
 
 
@@ -746,188 +564,3 @@ def write_metrics_json(metrics_by_law: Mapping[str, Mapping[str, Any]], path: st
     path.write_text(text + "\n", encoding="utf-8")
     return path
 
-
-# ---------------------------------------------------------------------------------------------
-# figures (reusable: they draw arrays on given axes)
-
-_MM = 1e3
-
-
-def plot_base_deflection(ax: Axes, t_s: np.ndarray, deflection_m: np.ndarray, *,
-                         axis_names: Sequence[str] | None = None, label: str | None = None,
-                         band_m: float | None = None, settled_at_s: float | None = None,
-                         show_norm: bool = True) -> None:
-    """Draw the base deflection per axis (and its norm) in mm against t_s (s) on ``ax``.
-
-    ``band_m`` draws the settling band, ``settled_at_s`` a marker at the settling instant
-    (both on the same time axis as t_s). ``label`` prefixes the legend entries, so several
-    runs can share one axes.
-    """
-    deflection_m = np.atleast_2d(np.asarray(deflection_m, dtype=float).T).T
-    count = deflection_m.shape[1]
-    names = list(axis_names) if axis_names is not None else [f"axis {j}" for j in range(count)]
-    prefix = f"{label}: " if label else ""
-    for j, name in enumerate(names):
-        ax.plot(t_s, _MM * deflection_m[:, j], lw=1.0, label=f"{prefix}{name}")
-    if show_norm and deflection_m.shape[1] > 1:
-        ax.plot(t_s, _MM * np.linalg.norm(deflection_m, axis=1), lw=1.0, ls="--", label=f"{prefix}|d|")
-    if band_m is not None:
-        for sign in (1, -1):
-            ax.axhline(sign * _MM * band_m, color="0.5", lw=0.8, ls=":")
-    if settled_at_s is not None:
-        ax.axvline(settled_at_s, color="0.3", lw=0.8, ls="-.", label=f"{prefix}settled")
-    ax.set_ylabel("base deflection b - b_rest (mm)")
-    ax.grid(True, alpha=0.3)
-
-
-def plot_task_errors(axes: Sequence[Axes], t_s: np.ndarray, errors: np.ndarray, *,
-                     label: str | None = None) -> None:
-    """Draw task errors (k, 7) with TASK_COORDINATES columns on three axes.
-
-    axes[0]: position x, y, z (mm); axes[1]: quaternion error vector alpha, beta, gamma
-    (dimensionless); axes[2]: elbow (rad).
-    """
-    if len(axes) != 3:
-        raise ValueError(f"axes: expected 3 axes, got {len(axes)}")
-    prefix = f"{label}: " if label else ""
-    for j, name in enumerate("xyz"):
-        axes[0].plot(t_s, _MM * errors[:, j], lw=1.0, label=f"{prefix}{name}")
-    for j, name in enumerate(("alpha", "beta", "gamma")):
-        axes[1].plot(t_s, errors[:, 3 + j], lw=1.0, label=f"{prefix}{name}")
-    axes[2].plot(t_s, errors[:, 6], lw=1.0, label=f"{prefix}elbow")
-    axes[0].set_ylabel("position error (mm)")
-    axes[1].set_ylabel("quaternion error (-)")
-    axes[2].set_ylabel("elbow error (rad)")
-    for ax in axes:
-        ax.grid(True, alpha=0.3)
-
-
-def _time_label(run: RunData) -> str:
-    return f"time after t_start = {run.facts.t_start_s:.3f} s (s)"
-
-
-def figure_base_deflection(run: RunData, metrics: Mapping[str, Any]) -> Figure:
-    """Base deflection of one run over time, with its settling band and instant."""
-    fig = Figure(figsize=(8, 4.5), layout="constrained")
-    FigureCanvasAgg(fig)
-    ax = fig.add_subplot()
-    t0 = run.facts.t_start_s
-    settle = metrics.get("base_settling_time_s")
-    plot_base_deflection(ax, run.base_t_s - t0, run.deflection_m, axis_names=run.base_axis_names,
-                         band_m=metrics.get("base_settling_band_m"), settled_at_s=settle)
-    ax.axvline(0.0, color="k", lw=0.8, label="t_start")
-    ax.set_xlabel(_time_label(run))
-    ax.set_title(f"{run.name} ({run.facts.scenario}): base deflection from {run.base_topic}")
-    ax.legend(loc="upper right", fontsize="small")
-    return fig
-
-
-def figure_task_errors(run: RunData) -> Figure | None:
-    """Task errors of one run per coordinate, base frame (left) and inertial frame (right)."""
-    if run.task is None:
-        return None
-    fig = Figure(figsize=(11, 7), layout="constrained")
-    FigureCanvasAgg(fig)
-    grid = fig.subplots(3, 2, sharex=True)
-    t = run.task.t_s - run.facts.t_start_s
-    for column, (errors, title) in enumerate(((run.task.base_frame, "relative to the base"),
-                                              (run.task.inertial_frame, "inertial frame"))):
-        plot_task_errors(list(grid[:, column]), t, errors)
-        grid[0, column].set_title(f"task error, {title}")
-        grid[2, column].set_xlabel(_time_label(run))
-        for ax in grid[:, column]:
-            ax.axvline(0.0, color="k", lw=0.8)
-            ax.legend(loc="upper right", fontsize="small")
-    fig.suptitle(f"{run.name} ({run.facts.scenario})")
-    return fig
-
-
-def _safe_stem(name: str) -> str:
-    return re.sub(r"[^A-Za-z0-9_.-]+", "_", name).strip("_") or "run"
-
-
-def save_run_figures(run: RunData, metrics: Mapping[str, Any], out_dir: str | Path,
-                     stem: str | None = None) -> list[Path]:
-    """Write the run's figures as PNG into out_dir (<stem>_base_deflection.png, <stem>_task_error.png)."""
-    out_dir = Path(out_dir)
-    out_dir.mkdir(parents=True, exist_ok=True)
-    stem = _safe_stem(stem or run.name)
-    written = []
-    figures = {"base_deflection": figure_base_deflection(run, metrics), "task_error": figure_task_errors(run)}
-    for kind, fig in figures.items():
-        if fig is None:
-            continue
-        target = out_dir / f"{stem}_{kind}.png"
-        fig.savefig(target, dpi=120)
-        written.append(target)
-    return written
-
-
-# ---------------------------------------------------------------------------------------------
-# command line
-
-def _parser() -> argparse.ArgumentParser:
-    parser = argparse.ArgumentParser(
-        prog="flexbase-analyze",
-        description="Metrics (DIR/metrics.json, keyed by law) and figures from rosbag2 bags with the "
-                    "flexbase_control contract topics. Options supply scenario facts a bag lacks "
-                    "(a bag from ros2 bag record on a real robot) and override those it carries.")
-    parser.add_argument("bags", nargs="+", metavar="BAG",
-                        help="rosbag2 bag directories (or .mcap/.db3 files)")
-    parser.add_argument("--out", required=True, metavar="DIR", help="output directory")
-    parser.add_argument("--law", help="name of the law (default: from the bag, else the bag's name)")
-    parser.add_argument("--scenario", choices=SCENARIOS)
-    parser.add_argument("--model", dest="model_file", metavar="MJCF", help="robot model file or shipped name")
-    parser.add_argument("--q-desired", dest="q_desired_rad", metavar="LIST",
-                        help="desired arm joint positions, rad (JSON list or comma-separated)")
-    parser.add_argument("--b-rest", dest="b_rest_m", metavar="LIST",
-                        help="spring rest point b_d, m (nb values)")
-    parser.add_argument("--base-axes", dest="base_axes", metavar="JSON", help="base axes S, 3 x nb (JSON)")
-    parser.add_argument("--effort-limits", dest="effort_limits_nm", metavar="LIST",
-                        help="joint torque limits, N m")
-    parser.add_argument("--stiffness", metavar="JSON", help="spring configuration (JSON), for the rest point")
-    start = parser.add_mutually_exclusive_group()
-    start.add_argument("--t-start", dest="t_start_s", type=float, metavar="S",
-                       help="excitation start, s, in the bag's header-stamp clock")
-    start.add_argument("--t-start-after-first", dest="t_start_after_first_s", type=float, metavar="S",
-                       help="excitation start, s after the first base sample (for wall-clock stamps)")
-    parser.add_argument("--diverged", choices=("true", "false"))
-    parser.add_argument("--noise-floor", dest="noise_floor_m", type=float, metavar="M",
-                        help="noise floor for the log-decrement peaks, m (default: estimated)")
-    parser.add_argument("--no-figures", action="store_true", help="write metrics.json only")
-    return parser
-
-
-def main(argv: Sequence[str] | None = None) -> int:
-    """``flexbase-analyze BAG... --out DIR``: write DIR/metrics.json and per-bag PNG figures."""
-    args = _parser().parse_args(argv)
-    option_keys = FACT_KEYS + OPTION_KEYS
-    overrides = {k: v for k, v in vars(args).items() if k in option_keys and v is not None}
-    out_dir = Path(args.out)
-    results: dict[str, dict[str, Any]] = {}
-    try:
-        for bag in args.bags:
-            run = load_run(bag, overrides)
-            metrics = metrics_from_run(run)
-            key = run.name
-            if key in results:
-                key = f"{run.name} ({_bag_name(run.bag_path)})"
-                metrics["warnings"].append(f"law {run.name!r} appears in several bags; keyed as {key!r}")
-            results[key] = metrics
-            if not args.no_figures:
-                metrics["figures"] = [p.name for p in save_run_figures(run, metrics, out_dir, key)]
-            for warning in metrics["warnings"]:
-                print(f"{bag}: warning: {warning}", file=sys.stderr)
-            settle = metrics["base_settling_time_s"]
-            print(f"{key}: settling {'not settled' if settle is None else f'{settle:.3f} s'}, peak "
-                  f"{metrics['base_peak_deflection_m'] * 1e3:.2f} mm, source {metrics['source_topic']}")
-    except AnalysisError as exc:
-        print(f"flexbase-analyze: error: {exc}", file=sys.stderr)
-        return 2
-    target = write_metrics_json(results, out_dir / "metrics.json")
-    print(f"wrote {target}")
-    return 0
-
-
-if __name__ == "__main__":
-    sys.exit(main())

@@ -33,16 +33,12 @@ numbers across runs.
 
 from __future__ import annotations
 
-import argparse
-import json
 import os
 import platform
-import signal
 import subprocess
 import sys
 import tempfile
 import time
-from collections.abc import Sequence
 from pathlib import Path
 from typing import Any
 
@@ -153,14 +149,14 @@ def offline_rtf(duration_s: float) -> float:
     """Simulated seconds per wall second of flexbase-experiment --transport offline (bags written), all laws,
     one worker process per core (``--jobs`` = the number of cores)."""
     from flexbase_control.core.controller import compile_kernels
-    from flexbase_control.study.experiment import _offline_task
-    from flexbase_control.study.sweep import Workers
+    from flexbase_control.study.experiment import run_offline_task
+    from flexbase_control.study.workers import Workers
 
     compile_kernels()  # loading the compiled kernels is start-up, as Workers does it before its workers start
     with tempfile.TemporaryDirectory() as tmp:
         wall0 = time.perf_counter()
         with Workers(os.cpu_count() or 1) as workers:
-            results = workers.map(_offline_task, [("release", (), law, Path(tmp), duration_s, "estimated")
+            results = workers.map(run_offline_task, [("release", (), law, Path(tmp), duration_s, "estimated")
                                                   for law in LAW_NAMES])
         return sum(r.simulated_s for r in results) / (time.perf_counter() - wall0)
 
@@ -188,57 +184,37 @@ def _ros_system(duration_s: float, pacing: str, out: Path, controller_params: di
     import yaml
 
     from flexbase_control.study.experiment import Scenario
-    from flexbase_control.study.ros_runs import NODES, _stop, _wait_for_listeners, ros_environment
+    from flexbase_control.study.processes import NodeSystem, ros_environment
+    from flexbase_control.study.ros_runs import run_parameters
 
     scenario = Scenario.load("release")
-    run = {
-        "sim_bridge": {"ros__parameters": {"pacing": pacing, "duration_s": float(duration_s),
-                                           "lockstep": {"joint_state_subscribers": 3}}},
-        "controller": {"ros__parameters": {"use_sim_time": True, "law": "pa",
-                                           "loop": {"mode": "triggered" if pacing == "lockstep" else "thread"},
-                                           "diagnostics_period_s": 0.5, **(controller_params or {})}},
-        "estimator": {"ros__parameters": {"use_sim_time": True}},
-        "recorder": {"ros__parameters": {"use_sim_time": True, "output_dir": str(out / "bag")}},
-    }
+    run = run_parameters("pa", out / "bag", duration_s, pacing)
+    run["controller"]["ros__parameters"].update({"diagnostics_period_s": 0.5, **(controller_params or {})})
     run_file = out / "run.yaml"
     run_file.write_text(yaml.safe_dump(run))
-    params = [a for f in (*scenario.files, run_file) for a in ("--params-file", str(f))]
-    env = ros_environment()
-    if "ROS_DOMAIN_ID" not in os.environ:
-        env["ROS_DOMAIN_ID"] = str(150 - os.getpid() % 40)
-    procs, logs, handles = {}, {}, []
+    env = ros_environment(None if "ROS_DOMAIN_ID" in os.environ else 150 - os.getpid() % 40)
     diagnostics: dict[str, dict[str, str]] = {}
-    try:
-        for name, module in NODES:
-            if name == "sim_bridge":
-                _wait_for_listeners(env, procs, logs, 60.0)
-            logs[name] = out / f"{name}.log"
-            handles.append(open(logs[name], "w"))
-            procs[name] = subprocess.Popen([sys.executable, "-m", module, "--ros-args", *params,
-                                            "-r", f"__node:={name}"], env=env, stdout=handles[-1],
-                                           stderr=subprocess.STDOUT, start_new_session=True)
-        listener = _DiagnosticsListener(env)
+    with NodeSystem([*scenario.files, run_file], out, env) as system:
+        procs = system.processes
+        listener = _DiagnosticsListener(system.env)
         cpu0 = {name: _cpu_seconds(p.pid) for name, p in procs.items()}
         wall0 = time.monotonic()
         cpu_seconds = dict(cpu0)
         cpu_wall = dict.fromkeys(procs, wall0)
-        while procs["sim_bridge"].poll() is None and time.monotonic() - wall0 < 60 + 40 * duration_s:
+
+        def sample() -> None:
             listener.spin(0.2, diagnostics)
             for name, p in procs.items():  # sampled while they run: a process that ended takes its figures along
                 try:
                     cpu_seconds[name], cpu_wall[name] = _cpu_seconds(p.pid), time.monotonic()
                 except (FileNotFoundError, ProcessLookupError):
                     pass
+
+        system.wait_for_bridge(60 + 40 * duration_s, while_waiting=sample)
         wall = time.monotonic() - wall0
         cpu = {name: 100.0 * (cpu_seconds[name] - cpu0[name]) / max(cpu_wall[name] - wall0, 1e-9) for name in procs}
         listener.spin(0.6, diagnostics)
         listener.close()
-    finally:
-        for name in ("sim_bridge", "controller", "estimator", "recorder"):
-            if name in procs:
-                _stop(procs[name])
-        for h in handles:
-            h.close()
     return {"diagnostics": diagnostics, "cpu_percent": cpu, "wall_s": wall}
 
 
@@ -422,34 +398,3 @@ def render(figures: dict[str, Any]) -> str:
     return "\n".join(lines)
 
 
-def main(argv: Sequence[str] | None = None) -> int:
-    """Entry point of ``flexbase-bench``."""
-    parser = argparse.ArgumentParser(prog="flexbase-bench", description=__doc__.split("\n\n")[0])
-    parser.add_argument("--json", action="store_true", help="print the figures as JSON")
-    parser.add_argument("--quick", action="store_true", help="shorter runs (loop 10 s)")
-    parser.add_argument("--compare-loops", action="store_true",
-                        help="only the loop figure, for each loop mode (thread with and without real-time "
-                             "priority, rclpy timer)")
-    parser.add_argument("--loop-floor", action="store_true",
-                        help="only the machine's own floor: the controller's deadline loop with an empty cycle "
-                             "and nothing else running (JSON)")
-    args = parser.parse_args(argv)
-    if args.loop_floor:
-        print(json.dumps(loop_floor(10.0 if args.quick else 30.0), indent=2))
-        return 0
-    if args.compare_loops:
-        duration = 10.0 if args.quick else 30.0
-        variants = {"thread, SCHED_FIFO, pinned": LOOP_SETTINGS,
-                    "thread, normal priority": {"mode": "thread", "cpu": -1, "realtime_priority": 0},
-                    "rclpy timer": {"mode": "timer", "cpu": -1, "realtime_priority": 0}}
-        figures = {name: loop_figures(duration, settings) for name, settings in variants.items()}
-        print(json.dumps(figures, indent=2))
-        return 0
-    signal.signal(signal.SIGTERM, signal.default_int_handler)
-    figures = run(quick=args.quick)
-    print(json.dumps(figures, indent=2) if args.json else render(figures))
-    return 0
-
-
-if __name__ == "__main__":
-    sys.exit(main())

@@ -12,11 +12,9 @@ simulation time; ``DIR/metrics.json`` is then computed from the bags by flexbase
 
 from __future__ import annotations
 
-import argparse
 import gc
 import json
 import math
-import sys
 import time
 from collections.abc import Callable, Iterator, Sequence
 from contextlib import contextmanager
@@ -30,7 +28,6 @@ from flexbase_control.bag import BagWriter
 from flexbase_control.core.controller import BaseInput, ControllerCore
 from flexbase_control.core.coordinates import ArmCom
 from flexbase_control.core.estimation import BaseEstimator, EstimatorConfig
-from flexbase_control.core.laws.params import LAW_NAMES
 from flexbase_control.core.model import RobotModel
 from flexbase_control.core.stiffness import stiffness_from_config
 from flexbase_control.paths import resolve_config
@@ -322,129 +319,8 @@ def _pose_cov(S: np.ndarray, cov: np.ndarray) -> np.ndarray:
     return out
 
 
-def parse_laws(text: str) -> list[str]:
-    """'pa,lvd' -> ['pa', 'lvd'], refusing unknown names and duplicates."""
-    laws = [name.strip().lower() for name in text.split(",") if name.strip()]
-    unknown = [name for name in laws if name not in LAW_NAMES]
-    if not laws or unknown:
-        raise argparse.ArgumentTypeError(f"unknown law(s) {unknown} (known: {', '.join(LAW_NAMES)})")
-    if len(set(laws)) != len(laws):
-        raise argparse.ArgumentTypeError(f"a law is listed twice: {laws}")
-    return laws
-
-
-def positive_float(text: str) -> float:
-    """argparse type: a finite number > 0."""
-    try:
-        value = float(text)
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"not a number: {text!r}") from None
-    if not (math.isfinite(value) and value > 0):
-        raise argparse.ArgumentTypeError(f"must be a positive number, got {text}")
-    return value
-
-
-def build_parser() -> argparse.ArgumentParser:
-    """The command line of flexbase-experiment."""
-    parser = argparse.ArgumentParser(
-        prog="flexbase-experiment",
-        description="Run a scenario of the paper for several control laws; write DIR/<law>/bag and DIR/metrics.json.")
-    parser.add_argument("--scenario", choices=SCENARIOS, required=True)
-    parser.add_argument("--laws", type=parse_laws, default=list(LAW_NAMES), help="comma-separated, e.g. pa,lvd,ivd,ci")
-    parser.add_argument("--transport", choices=("offline", "ros"), default="offline")
-    parser.add_argument("--duration", type=positive_float, default=None, metavar="S",
-                        help="simulated seconds (default: the scenario preset's)")
-    parser.add_argument("--out", type=Path, required=True, metavar="DIR")
-    parser.add_argument("--config", action="append", default=[], metavar="YAML",
-                        help="extra ROS parameter files, applied after the preset (repeatable)")
-    parser.add_argument("--state", choices=("truth", "estimated"), default="estimated",
-                        help="base and momentum state from the estimator (default) or the simulator's truth")
-    parser.add_argument("--pacing", choices=("lockstep", "realtime"), default="lockstep",
-                        help="ros transport: the sim bridge waits for every answer (repeatable, default) or runs "
-                             "against the wall clock like hardware")
-    parser.add_argument("--jobs", type=int, default=1, metavar="N",
-                        help="offline transport: run N laws at a time in worker processes (default 1)")
-    parser.add_argument("--no-report", action="store_true", help="skip the figures in DIR/report")
-    return parser
-
-
-def _offline_task(task: tuple) -> RunResult:
+def run_offline_task(task: tuple) -> RunResult:
     """One law of an offline experiment in a worker process (picklable arguments)."""
     scenario_name, configs, law, out, duration, state = task
     return run_offline(Scenario.load(scenario_name, configs), law, out, duration_s=duration, state_source=state)
 
-
-def _report_run(result: RunResult) -> None:
-    status = "DIVERGED" if result.diverged else "done"
-    print(f"[{result.law}] {status}: {result.simulated_s:.2f} s simulated in {result.wall_s:.1f} s "
-          f"(real-time factor {result.real_time_factor:.2f}) -> {result.bag}", flush=True)
-    for note in result.notes:
-        print(f"[{result.law}] {note}", flush=True)
-
-
-def main(argv: Sequence[str] | None = None) -> int:
-    """Entry point of ``flexbase-experiment``."""
-    parser = build_parser()
-    args = parser.parse_args(argv)
-    try:
-        scenario = Scenario.load(args.scenario, args.config)
-        duration = scenario.duration_s(args.duration)
-    except ExperimentError as exc:
-        parser.error(str(exc))
-    out: Path = args.out
-    try:
-        out.mkdir(parents=True, exist_ok=True)
-    except OSError as exc:
-        parser.error(f"--out: cannot create {out}: {exc.strerror}")
-    results: list[RunResult] = []
-    if args.jobs < 1:
-        parser.error(f"--jobs: expected a positive number of worker processes, got {args.jobs}")
-    if args.transport == "offline" and args.jobs > 1 and len(args.laws) > 1:
-        from flexbase_control.study.sweep import Workers
-
-        print(f"{len(args.laws)} laws, {args.scenario} scenario, {duration:.1f} s each, offline transport, "
-              f"{args.state} state, {args.jobs} at a time ...", flush=True)
-        try:
-            with Workers(args.jobs) as workers:
-                tasks = [(args.scenario, tuple(args.config), law, out, duration, args.state) for law in args.laws]
-                results = workers.map(_offline_task, tasks, progress=_report_run)
-        except ExperimentError as exc:
-            print(f"flexbase-experiment: error: {exc}", file=sys.stderr)
-            return 1
-    else:
-        for law in args.laws:
-            print(f"[{law}] {args.scenario} scenario, {duration:.1f} s, {args.transport} transport, "
-                  f"{args.state} state ...", flush=True)
-            try:
-                if args.transport == "offline":
-                    result = run_offline(scenario, law, out, duration_s=duration, state_source=args.state)
-                else:
-                    from flexbase_control.study.ros_runs import run_ros
-
-                    result = run_ros(scenario, law, out, duration_s=duration, state_source=args.state,
-                                     pacing=args.pacing)
-            except ExperimentError as exc:
-                print(f"flexbase-experiment: error: {exc}", file=sys.stderr)
-                return 1
-            results.append(result)
-            _report_run(result)
-    from flexbase_control.study.analysis import compute_metrics, write_metrics_json
-
-    metrics = {result.law: compute_metrics(result.bag) for result in results}
-    write_metrics_json(metrics, out / "metrics.json")
-    print(f"metrics: {out / 'metrics.json'}")
-    for law, m in metrics.items():
-        settle = m.get("base_settling_time_s")
-        print(f"  {law:4s} settling {settle if settle is None else round(settle, 3)} s, peak deflection "
-              f"{m.get('base_peak_deflection_m', float('nan')):.4f} m, max effort ratio "
-              f"{m.get('max_effort_ratio', float('nan')):.2f}")
-    if not args.no_report:
-        from flexbase_control.study.report import write_report
-
-        for path in write_report(out, [r.bag for r in results], scenario=args.scenario):
-            print(f"figure: {path}")
-    return 0
-
-
-if __name__ == "__main__":
-    sys.exit(main())

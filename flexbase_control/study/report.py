@@ -13,7 +13,8 @@ from pathlib import Path
 from matplotlib.backends.backend_agg import FigureCanvasAgg
 from matplotlib.figure import Figure
 
-from flexbase_control.study.analysis import RunData, load_run, plot_task_errors
+from flexbase_control.study.analysis import RunData, load_run
+from flexbase_control.study.figures import plot_task_errors
 
 _MM = 1e3
 LAW_LABELS = {"ci": "CI", "ivd": "IVD", "lvd": "LVD", "pa": "PA"}

@@ -1,0 +1,44 @@
+"""``flexbase-bench``: the performance figures of this machine (flexbase_control.study.bench)."""
+
+from __future__ import annotations
+
+import argparse
+import json
+import signal
+import sys
+from collections.abc import Sequence
+
+from flexbase_control.study.bench import LOOP_SETTINGS, loop_figures, loop_floor, render, run
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    """Entry point of ``flexbase-bench``."""
+    parser = argparse.ArgumentParser(prog="flexbase-bench", description=__doc__.split("\n\n")[0])
+    parser.add_argument("--json", action="store_true", help="print the figures as JSON")
+    parser.add_argument("--quick", action="store_true", help="shorter runs (loop 10 s)")
+    parser.add_argument("--compare-loops", action="store_true",
+                        help="only the loop figure, for each loop mode (thread with and without real-time "
+                             "priority, rclpy timer)")
+    parser.add_argument("--loop-floor", action="store_true",
+                        help="only the machine's own floor: the controller's deadline loop with an empty cycle "
+                             "and nothing else running (JSON)")
+    args = parser.parse_args(argv)
+    if args.loop_floor:
+        print(json.dumps(loop_floor(10.0 if args.quick else 30.0), indent=2))
+        return 0
+    if args.compare_loops:
+        duration = 10.0 if args.quick else 30.0
+        variants = {"thread, SCHED_FIFO, pinned": LOOP_SETTINGS,
+                    "thread, normal priority": {"mode": "thread", "cpu": -1, "realtime_priority": 0},
+                    "rclpy timer": {"mode": "timer", "cpu": -1, "realtime_priority": 0}}
+        figures = {name: loop_figures(duration, settings) for name, settings in variants.items()}
+        print(json.dumps(figures, indent=2))
+        return 0
+    signal.signal(signal.SIGTERM, signal.default_int_handler)
+    figures = run(quick=args.quick)
+    print(json.dumps(figures, indent=2) if args.json else render(figures))
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,237 @@
+"""``flexbase-reproduce``: the command line of the paper's reproduction (flexbase_control.study.reproduce)."""
+
+from __future__ import annotations
+
+import argparse
+import json
+import math
+import os
+import re
+import sys
+from collections.abc import Callable, Sequence
+from pathlib import Path
+
+from flexbase_control.cli.args import parse_laws, positive_float
+from flexbase_control.core.laws.params import LAW_NAMES
+from flexbase_control.paths import resolve_config
+from flexbase_control.study.experiment import ExperimentError, Scenario
+from flexbase_control.study.friction import (
+    FRICTION_DURATION_S,
+    FRICTION_GRID_POINTS,
+    FRICTION_STICTION_N,
+    FRICTION_TARGET_S,
+    FRICTION_TOLERANCE_NS_PER_M,
+    FRICTION_VISCOUS_RANGE,
+    ReproduceError,
+    friction_comment,
+    identify_friction,
+    write_friction_to_config,
+)
+from flexbase_control.study.reproduce import DURATIONS_S, QUICK_DURATIONS_S, reproduce, write_json
+from flexbase_control.study.results_doc import render_results, verdict
+from flexbase_control.study.workers import Workers, check_jobs
+
+# ---------------------------------------------------------------------------------------------
+# command line
+
+def _parse_laws(text: str) -> list[str]:
+    return parse_laws(text)
+
+
+def _non_negative_list(text: str) -> list[float]:
+    values = []
+    for part in text.split(","):
+        try:
+            value = float(part)
+        except ValueError:
+            raise argparse.ArgumentTypeError(f"not a number: {part!r}") from None
+        if not (math.isfinite(value) and value >= 0):
+            raise argparse.ArgumentTypeError(f"must be finite and >= 0, got {part}")
+        values.append(value)
+    return values
+
+
+def _range(text: str) -> tuple[float, float]:
+    values = _non_negative_list(text)
+    if len(values) != 2 or not values[0] < values[1]:
+        raise argparse.ArgumentTypeError(f"expected LOW,HIGH with 0 <= LOW < HIGH, got {text!r}")
+    return values[0], values[1]
+
+
+def build_parser() -> argparse.ArgumentParser:
+    """The command line of flexbase-reproduce (subcommands run and identify-friction)."""
+    parser = argparse.ArgumentParser(
+        prog="flexbase-reproduce",
+        description="Reproduce the paper's comparison offline and regenerate docs/results.md "
+                    "('run', the default), or identify the guide friction ('identify-friction').")
+    commands = parser.add_subparsers(dest="command")
+    run = commands.add_parser("run", help="run both scenarios, the claims and the sweeps; write the results")
+    run.add_argument("--out", type=Path, default=Path("out/reproduce"), metavar="DIR")
+    run.add_argument("--quick", action="store_true",
+                     help=f"short runs ({QUICK_DURATIONS_S['release']:g} s / {QUICK_DURATIONS_S['disturbance']:g} s), "
+                          "no sweeps; the results go to DIR/results.md unless --results is given")
+    run.add_argument("--results", type=Path, default=None, metavar="PATH",
+                     help="the Markdown to write (default: docs/results.md; DIR/results.md with --quick)")
+    run.add_argument("--laws", type=_parse_laws, default=list(LAW_NAMES), help="comma-separated (default: all four)")
+    run.add_argument("--release-duration", type=positive_float, default=None, metavar="S")
+    run.add_argument("--disturbance-duration", type=positive_float, default=None, metavar="S")
+    run.add_argument("--no-sweeps", action="store_true")
+    run.add_argument("--jobs", type=int, default=os.cpu_count() or 1, metavar="N")
+    run.add_argument("--config", action="append", default=[], metavar="YAML",
+                     help="extra ROS parameter files for both scenarios (repeatable)")
+    run.add_argument("--friction-record", type=Path, default=None, metavar="JSON",
+                     help="the identification record to summarise (default: DIR/friction.json if present)")
+    run.add_argument("--overwrite", action="store_true", help="replace the bags of an earlier run in DIR")
+    run.add_argument("--render-only", type=Path, default=None, metavar="JSON",
+                     help="rewrite the Markdown from a saved DIR/reproduction.json without running anything")
+    ident = commands.add_parser("identify-friction", help="identify the guide friction from CI's settling time")
+    ident.add_argument("--out", type=Path, default=Path("out/reproduce"), metavar="DIR")
+    ident.add_argument("--stiction", type=float, default=FRICTION_STICTION_N, metavar="N",
+                       help=f"the fixed stiction, N (default {FRICTION_STICTION_N:g})")
+    ident.add_argument("--alternatives", type=_non_negative_list, default=[], metavar="N1,N2",
+                       help="other stictions to identify the viscous friction for (identifiability study)")
+    ident.add_argument("--viscous-range", type=_range, default=FRICTION_VISCOUS_RANGE, metavar="LOW,HIGH")
+    ident.add_argument("--target", type=positive_float, default=FRICTION_TARGET_S, metavar="S")
+    ident.add_argument("--grid-points", type=int, default=FRICTION_GRID_POINTS)
+    ident.add_argument("--tolerance", type=positive_float, default=FRICTION_TOLERANCE_NS_PER_M, metavar="NS_PER_M")
+    ident.add_argument("--duration", type=positive_float, default=FRICTION_DURATION_S, metavar="S")
+    ident.add_argument("--no-predict", action="store_true", help="skip the other laws' settling times")
+    ident.add_argument("--no-sensitivity", action="store_true")
+    ident.add_argument("--jobs", type=int, default=os.cpu_count() or 1, metavar="N")
+    ident.add_argument("--config", action="append", default=[], metavar="YAML")
+    ident.add_argument("--write-config", action="store_true",
+                       help="write the identified friction into config/scenario_release.yaml (or --config-file)")
+    ident.add_argument("--from-record", type=Path, default=None, metavar="JSON",
+                       help="take an earlier DIR/friction.json instead of searching (with --write-config)")
+    ident.add_argument("--config-file", type=Path, default=None, metavar="YAML",
+                       help="the scenario file --write-config rewrites (default: the package's scenario_release.yaml)")
+    return parser
+
+
+def _command_line(argv: Sequence[str]) -> str:
+    return "flexbase-reproduce " + " ".join(argv)
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    """Entry point of ``flexbase-reproduce``; exit code 2 for bad options, 1 when a step fails."""
+    argv = list(sys.argv[1:] if argv is None else argv)
+    if not argv or argv[0] not in ("run", "identify-friction", "-h", "--help"):
+        argv = ["run", *argv]
+    parser = build_parser()
+    args = parser.parse_args(argv)
+    try:
+        check_jobs(args.jobs)
+    except ValueError as exc:
+        parser.error(str(exc))
+    say = lambda line: print(line, flush=True)  # noqa: E731
+    if args.command == "identify-friction":
+        return _main_identify(parser, args, argv, say)
+    return _main_run(parser, args, argv, say)
+
+
+def _main_identify(parser: argparse.ArgumentParser, args: argparse.Namespace, argv: Sequence[str],
+                   say: Callable[[str], None]) -> int:
+    if args.grid_points < 2:
+        parser.error(f"--grid-points: expected at least 2, got {args.grid_points}")
+    if not (math.isfinite(args.stiction) and args.stiction >= 0):
+        parser.error(f"--stiction: expected a finite number >= 0, got {args.stiction}")
+    try:
+        scenario = Scenario.load("release", args.config)
+    except ExperimentError as exc:
+        parser.error(str(exc))
+    if args.from_record is not None:
+        if not args.from_record.is_file():
+            parser.error(f"--from-record: {args.from_record} not found")
+        record = json.loads(args.from_record.read_text())
+    else:
+        say(f"identifying the guide friction: stiction {args.stiction:g} N fixed, viscous in "
+            f"{list(args.viscous_range)} N s/m, CI's settling target {args.target:g} s")
+        with Workers(args.jobs) as workers:
+            record = identify_friction(scenario, stiction_n=args.stiction, target_s=args.target,
+                                       viscous_range=args.viscous_range, grid_points=args.grid_points,
+                                       tolerance=args.tolerance, duration_s=args.duration,
+                                       alternatives=args.alternatives, predict=not args.no_predict,
+                                       sensitivity=not args.no_sensitivity, workers=workers, progress=say)
+        record["command"] = _command_line(argv)
+        say(f"wrote {write_json(record, args.out / 'friction.json')}")
+    if "error" in record:
+        print(f"flexbase-reproduce: error: {record['error']}", file=sys.stderr)
+        return 1
+    say(f"identified: viscous {record['viscous_ns_per_m']:.2f} N s/m at stiction {record['stiction_n']:g} N "
+        f"(CI settles in {record['ci_settling_s']} s)")
+    if args.write_config:
+        path = args.config_file or resolve_config("scenario_release.yaml")
+        write_friction_to_config(path, record["viscous_ns_per_m"], record["stiction_n"], friction_comment(record))
+        say(f"wrote the friction into {path}")
+    return 0
+
+
+def _main_run(parser: argparse.ArgumentParser, args: argparse.Namespace, argv: Sequence[str],
+              say: Callable[[str], None]) -> int:
+    results = args.results or ((args.out / "results.md") if args.quick else Path("docs/results.md"))
+    friction_path = args.friction_record or (args.out / "friction.json")
+    if args.friction_record is not None and not args.friction_record.is_file():
+        parser.error(f"--friction-record: {args.friction_record} not found")
+    friction_record = json.loads(friction_path.read_text()) if friction_path.is_file() else None
+    if args.render_only is not None:
+        if not args.render_only.is_file():
+            parser.error(f"--render-only: {args.render_only} not found")
+        reproduction = json.loads(args.render_only.read_text())
+    else:
+        durations = dict(QUICK_DURATIONS_S if args.quick else DURATIONS_S)
+        if args.release_duration is not None:
+            durations["release"] = args.release_duration
+        if args.disturbance_duration is not None:
+            durations["disturbance"] = args.disturbance_duration
+        try:
+            reproduction = reproduce(args.out, laws=args.laws, durations=durations,
+                                     sweeps=not (args.quick or args.no_sweeps), jobs=args.jobs,
+                                     extra_config=args.config, overwrite=args.overwrite, progress=say)
+        except (ExperimentError, ReproduceError) as exc:
+            print(f"flexbase-reproduce: error: {exc}", file=sys.stderr)
+            return 1
+        reproduction["command"] = _command_line(argv)
+        say(f"wrote {write_json(reproduction, args.out / 'reproduction.json')}")
+    for claim in reproduction["claims"]:
+        say(f"claim ({claim['claim']}): {verdict(claim['held']).strip('*')}: {claim['explanation']}")
+    results.parent.mkdir(parents=True, exist_ok=True)
+    rendered = render_results(reproduction, friction_record)
+    results.write_text(rendered, encoding="utf-8")
+    say(f"wrote {results}")
+    readme = results.resolve().parent.parent / "README.md"
+    if not args.quick and results.name == "results.md" and readme.is_file() and README_BEGIN in readme.read_text():
+        update_readme(readme, rendered)
+        say(f"updated the results section of {readme}")
+    return 0
+
+
+README_BEGIN, README_END = "<!-- results:begin -->", "<!-- results:end -->"
+#: the sections of docs/results.md that the README shows (the rest stays in docs/results.md)
+README_SECTIONS = ("## Comparison table", "## The paper's claims")
+
+
+def _sections(markdown: str, headings: Sequence[str]) -> list[str]:
+    """The named level-2 sections of a Markdown text, each up to the next level-2 heading."""
+    parts = re.split(r"(?m)^(?=## )", markdown)
+    return [part.strip() for part in parts if part.startswith(tuple(headings))]
+
+
+def update_readme(readme: Path, rendered: str) -> None:
+    """Replace the README's generated results block with the comparison table and the claims."""
+    text = readme.read_text(encoding="utf-8")
+    start, end = text.index(README_BEGIN) + len(README_BEGIN), text.index(README_END)
+    best = re.search(r"(?ms)^Release, best gains.*?(?=^###|\Z)", rendered)
+    body = ["", "## Results: the paper reproduced", "",
+            "<!-- generated by flexbase-reproduce (make reproduce) from docs/results.md; do not edit by hand -->", "",
+            "Regenerate with `make reproduce` (`flexbase-reproduce --out out/reproduce --jobs 2`, about 10 min on "
+            "2 cores). The full report (linearised modes, friction identification, every sweep) is "
+            "[docs/results.md](docs/results.md).", ""]
+    for section in _sections(rendered, README_SECTIONS):
+        body += ["#" + section, ""]
+    if best is not None:
+        body += ["### Best gains found by the sweeps", "", best.group(0).strip(), ""]
+    readme.write_text(text[:start] + "\n".join(body) + "\n" + text[end:], encoding="utf-8")
+
+
+if __name__ == "__main__":
+    sys.exit(main())

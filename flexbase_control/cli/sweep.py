@@ -1,0 +1,107 @@
+"""``flexbase-sweep``: the command line of the gain sweeps in flexbase_control.study.sweep."""
+
+from __future__ import annotations
+
+import argparse
+import json
+import math
+import os
+import sys
+from collections.abc import Sequence
+from pathlib import Path
+
+from flexbase_control.core.laws.params import LAW_NAMES
+from flexbase_control.study.analysis import jsonable
+from flexbase_control.study.experiment import SCENARIOS, ExperimentError, Scenario
+from flexbase_control.study.sweep import check_sweep_param, check_values, figure_sweep, run_sweep
+from flexbase_control.study.workers import check_jobs
+
+
+def parse_values(text: str) -> list[float]:
+    """'0,1e-3, 2e-3' -> [0.0, 0.001, 0.002]; a clear error for anything that is not a number."""
+    parts = [part.strip() for part in text.split(",")]
+    if not any(parts):
+        raise argparse.ArgumentTypeError("expected comma-separated numbers, got nothing")
+    values = []
+    for part in parts:
+        if not part:
+            raise argparse.ArgumentTypeError(f"empty entry in {text!r}")
+        try:
+            value = float(part)
+        except ValueError:
+            raise argparse.ArgumentTypeError(f"not a number: {part!r}") from None
+        if not math.isfinite(value):
+            raise argparse.ArgumentTypeError(f"not a finite number: {part!r}")
+        values.append(value)
+    return values
+
+
+# ---------------------------------------------------------------------------------------------
+# command line
+
+def build_parser() -> argparse.ArgumentParser:
+    """The command line of flexbase-sweep."""
+    parser = argparse.ArgumentParser(
+        prog="flexbase-sweep",
+        description="Run the offline experiment over a range of one gain of one law (in parallel) and plot "
+                    "settling time, peak effort ratio and task error against it: DIR/sweep.json, DIR/sweep.png.")
+    parser.add_argument("--law", choices=LAW_NAMES, required=True)
+    parser.add_argument("--param", required=True, metavar="NAME",
+                        help="dotted gain name, e.g. pa.kp_s_per_kg, lvd.kb_n_per_m, ivd.d_b_ns_per_m")
+    parser.add_argument("--values", type=parse_values, required=True, metavar="V1,V2,...")
+    parser.add_argument("--scenario", choices=SCENARIOS, default="release")
+    parser.add_argument("--duration", type=float, default=None, metavar="S",
+                        help="simulated seconds per run (default: the scenario preset's)")
+    parser.add_argument("--out", type=Path, default=None, metavar="DIR",
+                        help="output directory (default: out/sweep-<law>-<param>)")
+    parser.add_argument("--jobs", type=int, default=os.cpu_count() or 1, metavar="N",
+                        help="worker processes (default: the number of cores)")
+    parser.add_argument("--state", choices=("truth", "estimated"), default="truth",
+                        help="base state from the simulator's truth (default) or the estimator")
+    parser.add_argument("--config", action="append", default=[], metavar="YAML",
+                        help="extra ROS parameter files, applied after the preset (repeatable)")
+    parser.add_argument("--no-linear", action="store_true", help="skip the linearised base-mode eigenvalues")
+    parser.add_argument("--keep-bags", action="store_true", help="write a bag per value under DIR/bags")
+    return parser
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    """Entry point of ``flexbase-sweep``; exit code 2 for bad options, 1 when nothing could run."""
+    parser = build_parser()
+    args = parser.parse_args(argv)
+    try:
+        check_sweep_param(args.law, args.param)
+        values = check_values(args.param, args.values)
+        check_jobs(args.jobs)
+        scenario = Scenario.load(args.scenario, args.config)
+        duration = scenario.duration_s(args.duration)
+    except (ValueError, ExperimentError) as exc:
+        parser.error(str(exc))
+    out: Path = args.out or Path("out") / f"sweep-{args.law}-{args.param.replace('.', '-')}"
+    try:
+        out.mkdir(parents=True, exist_ok=True)
+    except OSError as exc:
+        parser.error(f"--out: cannot create {out}: {exc.strerror}")
+    print(f"[{args.law}] sweeping {args.param} over {values} in the {args.scenario} scenario, {duration:g} s each, "
+          f"{args.state} state, {min(args.jobs, len(values))} process(es)", flush=True)
+    result = run_sweep(scenario, args.law, args.param, values, duration_s=duration, state_source=args.state,
+                       jobs=args.jobs, linear=not args.no_linear, bag_dir=out / "bags" if args.keep_bags else None,
+                       progress=lambda line: print(line, flush=True))
+    result["command"] = "flexbase-sweep " + " ".join(sys.argv[1:] if argv is None else argv)
+    target = out / "sweep.json"
+    target.write_text(json.dumps(jsonable(result), indent=2, allow_nan=False) + "\n", encoding="utf-8")
+    figure = out / "sweep.png"
+    figure_sweep(result).savefig(figure, dpi=110)
+    best = result["best"]
+    if best is None:
+        print("no value was usable (every run diverged, reached a torque limit or did not settle)")
+    else:
+        print(f"best {args.param} = {best['value']:g}: settling {best.get('base_settling_time_s')}, RMS deflection "
+              f"{best.get('base_rms_deflection_m')}, peak effort ratio {best.get('max_effort_ratio')}")
+    print(f"wrote {target} and {figure}")
+    errors = [p for p in result["points"] if p.get("error")]
+    return 1 if len(errors) == len(result["points"]) else 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
