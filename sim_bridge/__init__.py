@@ -6,14 +6,8 @@ applies the base spring from a stiffness model (the spring is physics) and the s
 events, and measures the base marker the way a camera would.
 """
 
-import os
-
-# OpenBLAS worker threads spin between the many tiny matrix products of a kHz control loop: on a
-# small machine they double a node's CPU use for no speed-up. Set before numpy loads; an explicit
-# setting in the environment wins.
-os.environ.setdefault("OPENBLAS_NUM_THREADS", "1")
-
-
+# the package's thread limits (flexbase_control/__init__.py) are set before numpy loads
+import flexbase_control  # noqa: F401
 from sim_bridge.camera import CameraConfig, CameraConfigError, CameraModel, MarkerMeasurement
 from sim_bridge.plant import EEForce, Plant, PlantError, plant_from_config
 from sim_bridge.scenario import ScenarioError, scenario_camera, scenario_plant

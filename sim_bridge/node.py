@@ -91,7 +91,6 @@ The module imports no control law, coordinate transformation or estimator.
 
 from __future__ import annotations
 
-import ctypes
 import math
 import sys
 import threading
@@ -113,7 +112,7 @@ from sensor_msgs.msg import JointState
 from std_msgs.msg import Float64MultiArray
 
 from flexbase_control.core.inputs import InputFault, check_effort_command
-from flexbase_control.core.realtime import RateStats
+from flexbase_control.core.realtime import RateStats, set_timer_slack_ns
 from flexbase_control.ros.common import (
     OK,
     QOS_HIGH_RATE,
@@ -161,7 +160,6 @@ START_REPEAT_S = 0.1
 DIAGNOSTICS_PERIOD_S = 1.0
 #: timer slack asked of Linux for the loop thread (the default 50 us would be 15 % of a period)
 TIMER_SLACK_NS = 1000
-_PR_SET_TIMERSLACK = 29
 #: an estimate stamped this close before the step still answers it (the estimator's query grid rounds to ns)
 _ANSWER_TOLERANCE_NS = 1000
 #: floating-point tolerance of time comparisons (ages, durations)
@@ -271,18 +269,6 @@ def log_unused_parameters(node: Node) -> None:
 
 
 _LoopOwned = LoopOwnedGroup  # the subscriptions the stepping loop takes from itself
-
-
-def tighten_timer_slack(slack_ns: int = TIMER_SLACK_NS) -> bool:
-    """Ask Linux for a small timer slack for the calling thread (prctl PR_SET_TIMERSLACK); False if refused."""
-    try:
-        libc = ctypes.CDLL(None, use_errno=True)
-        prctl = libc.prctl
-    except (OSError, AttributeError):
-        return False
-    prctl.argtypes = [ctypes.c_int, ctypes.c_ulong, ctypes.c_ulong, ctypes.c_ulong, ctypes.c_ulong]
-    prctl.restype = ctypes.c_int
-    return prctl(_PR_SET_TIMERSLACK, slack_ns, 0, 0, 0) == 0
 
 
 def _positive(values: dict[str, Any], name: str, *, allow_zero: bool = False) -> float:
@@ -465,7 +451,7 @@ class SimBridge(Node):
 
     def _loop_main(self) -> None:
         try:
-            self.timer_slack_tightened = tighten_timer_slack()
+            self.timer_slack_tightened = set_timer_slack_ns(TIMER_SLACK_NS)
             self._loop()
             if not self._stopping():
                 self._publish_diagnostics(time.monotonic())

@@ -21,10 +21,12 @@ STALL_PERIODS = 10
 def set_timer_slack_ns(ns: int) -> bool:
     """Tighten the kernel's sleep slack for this thread (Linux prctl); False where not possible."""
     try:
-        libc = ctypes.CDLL(None, use_errno=True)
-        return libc.prctl(29, ctypes.c_ulong(ns), 0, 0, 0) == 0  # 29 = PR_SET_TIMERSLACK
+        prctl = ctypes.CDLL(None, use_errno=True).prctl
     except (OSError, AttributeError):
         return False
+    prctl.argtypes = [ctypes.c_int, ctypes.c_ulong, ctypes.c_ulong, ctypes.c_ulong, ctypes.c_ulong]
+    prctl.restype = ctypes.c_int
+    return prctl(29, ns, 0, 0, 0) == 0  # 29 = PR_SET_TIMERSLACK
 
 
 def tune_thread(cpu: int, realtime_priority: int) -> list[str]:

@@ -66,12 +66,6 @@ negative interval; it is counted (``clock_resets``) and logged.
 
 from __future__ import annotations
 
-import os
-
-# OpenBLAS worker threads spin between the many tiny matrix products of a 1 kHz filter: on 2 shared
-# cores they doubled the node's CPU use for no speed-up. Set before numpy loads (an explicit setting wins).
-os.environ.setdefault("OPENBLAS_NUM_THREADS", "1")
-
 import math
 import struct
 import sys
