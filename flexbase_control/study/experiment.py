@@ -261,15 +261,32 @@ def frozen_collector() -> Iterator[None]:
         gc.unfreeze()
 
 
+def drive(loop: OfflineLoop, duration_s: float, record: Callable[[int, StepRecord], None],
+          progress: Callable[[float], None] | None = None) -> str | None:
+    """Step the loop for ``duration_s``, handing each cycle to ``record(k, step)``: the one offline run loop.
+
+    Stops early when the run leaves the sane envelope and returns why (None when it ran to the end).
+    ``progress(t_s)`` is called once per simulated second.
+    """
+    every = round(loop.rate_hz)
+    for k in range(round(duration_s * loop.rate_hz)):
+        record(k, loop.step())
+        reason = loop.diverged()
+        if reason is not None:
+            return reason
+        if progress is not None and k and k % every == 0:
+            progress(loop.plant.time_s)
+    return None
+
+
 def run_offline(scenario: Scenario, law: str, out_dir: Path, *, duration_s: float, state_source: str = "estimated",
-                progress: Callable[[str], None] | None = None,
+                progress: Callable[[float], None] | None = None,
                 controller_params: dict[str, Any] | None = None) -> RunResult:
     """One law through one scenario in a single process; the bag at ``out_dir/<law>/bag``."""
     loop = OfflineLoop(scenario, law, state_source=state_source, controller_params=controller_params)
     robot, plant = loop.robot, loop.plant
     S = robot.base_axes
     names = list(robot.arm_joint_names)
-    steps = round(duration_s * loop.rate_hz)
     truth_every = max(1, round(loop.rate_hz / 1000.0))
     bag_path = out_dir / law / "bag"
     bag_path.parent.mkdir(parents=True, exist_ok=True)
@@ -279,8 +296,7 @@ def run_offline(scenario: Scenario, law: str, out_dir: Path, *, duration_s: floa
     notes: list[str] = []
     wall0 = time.perf_counter()
     with frozen_collector(), BagWriter(bag_path) as bag:
-        for k in range(steps):
-            rec = loop.step()
+        def record(k: int, rec: StepRecord) -> None:
             t = rec.t_s
             for meas in rec.markers:
                 bag.marker_pose(meas.stamp_s, meas.position, log_time_s=t)
@@ -299,13 +315,11 @@ def run_offline(scenario: Scenario, law: str, out_dir: Path, *, duration_s: floa
                                  child_frame_id="momentum")
             bag.joint_state(t, names, rec.q_m, rec.dq_m, rec.applied)
             bag.effort_command(t, rec.tau)
-            reason = loop.diverged()
-            if reason is not None:
-                diverged = True
-                notes.append(f"stopped at t = {plant.time_s:.3f} s: the run left the sane envelope ({reason})")
-                break
-            if progress is not None and k and k % round(loop.rate_hz) == 0:
-                progress(f"  {law}: {plant.time_s:5.1f} / {duration_s:.1f} s simulated")
+
+        reason = drive(loop, duration_s, record, progress)
+        if reason is not None:
+            diverged = True
+            notes.append(f"stopped at t = {plant.time_s:.3f} s: the run left the sane envelope ({reason})")
         bag.set_custom_data(custom_data(scenario, law, robot, plant.b_rest, "offline", state_source, diverged,
                                         loop.core))
     wall = time.perf_counter() - wall0

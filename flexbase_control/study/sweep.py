@@ -31,7 +31,7 @@ from matplotlib.figure import Figure
 
 from flexbase_control.core.laws.params import GAIN_SPECS, LAW_NAMES, LawParameterError, check_gain
 from flexbase_control.study.analysis import FACT_KEYS, RunData, ScenarioFacts, metrics_from_run, task_errors
-from flexbase_control.study.experiment import ExperimentError, OfflineLoop, Scenario
+from flexbase_control.study.experiment import ExperimentError, OfflineLoop, Scenario, StepRecord, drive
 from flexbase_control.study.linear import linearize
 from flexbase_control.study.workers import Workers, check_jobs
 from flexbase_control.topics import TOPIC_BASE_TRUTH, TOPIC_EFFORT_COMMANDS
@@ -88,19 +88,18 @@ def simulate(scenario: Scenario, law: str, *, duration_s: float, state_source: s
     tau = np.empty((steps, robot.n))
     t_base: list[float] = []
     b: list[np.ndarray] = []
-    reason = None
-    wall0 = time.perf_counter()
     count = 0
-    for k in range(steps):
-        rec = loop.step()
+
+    def record(k: int, rec: StepRecord) -> None:
+        nonlocal count
         t_joint[k], q_m[k], tau[k] = rec.t_s, rec.q_m, rec.tau
         count = k + 1
         if k % base_every == 0:
             t_base.append(rec.t_s)
             b.append(rec.b)
-        reason = loop.diverged()
-        if reason is not None:
-            break
+
+    wall0 = time.perf_counter()
+    reason = drive(loop, duration_s, record)
     wall = time.perf_counter() - wall0
     t_joint, q_m, tau = t_joint[:count], q_m[:count], tau[:count]
     t_b, b_arr = np.array(t_base), np.array(b).reshape(-1, robot.nb)
