@@ -111,6 +111,7 @@ from rosgraph_msgs.msg import Clock
 from sensor_msgs.msg import JointState
 from std_msgs.msg import Float64MultiArray
 
+from flexbase_control.bag.template import sentinels
 from flexbase_control.core.inputs import InputFault, check_effort_command
 from flexbase_control.core.realtime import RateStats, set_timer_slack_ns
 from flexbase_control.ros.common import (
@@ -134,7 +135,6 @@ from flexbase_control.ros.wire import (
     TAG_NONE,
     PatchedMessage,
     lockstep_tag,
-    sentinels,
     stamp_ns,
 )
 from flexbase_control.topics import (

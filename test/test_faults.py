@@ -60,6 +60,7 @@ from test_bad_input import (
     reference_torques,
 )
 
+from flexbase_control.bag.template import sentinels
 from flexbase_control.core.estimation import EstimatorConfig
 from flexbase_control.core.model import RobotModel
 from flexbase_control.core.safety import SafetyConfig
@@ -67,7 +68,7 @@ from flexbase_control.core.stiffness import LinearStiffness
 from flexbase_control.paths import config_dir
 from flexbase_control.ros.common import QOS_HIGH_RATE, QOS_RELIABLE
 from flexbase_control.ros.estimator import marker_origin_from_model
-from flexbase_control.ros.wire import PatchedMessage, read_odometry, sentinels
+from flexbase_control.ros.wire import PatchedMessage, read_odometry
 
 pytestmark = pytest.mark.ros
 

@@ -118,7 +118,8 @@ def test_truncated_messages_are_refused():
 
 
 def test_patched_messages_serialise_like_rclpy():
-    from flexbase_control.ros.wire import PatchedMessage, sentinels
+    from flexbase_control.bag.template import sentinels
+    from flexbase_control.ros.wire import PatchedMessage
 
     names = [f"joint{i}" for i in range(1, 8)]
     template = JointState(name=names, position=sentinels("position", 7).tolist(),

@@ -10,7 +10,6 @@ fields are listed in flexbase_control/topics.py.
 from __future__ import annotations
 
 import math
-import struct
 from collections.abc import Mapping, Sequence
 from pathlib import Path
 from types import TracebackType
@@ -27,7 +26,6 @@ from rosbags.interfaces import (
     QosTime,
 )
 from rosbags.rosbag2 import StoragePlugin, Writer, WriterError
-from rosbags.typesys.store import Typestore
 
 from flexbase_control.bag.messages import (
     FLOAT64_MULTI_ARRAY,
@@ -38,6 +36,7 @@ from flexbase_control.bag.messages import (
     BagError,
     jazzy_typestore,
 )
+from flexbase_control.bag.template import SENTINEL_STAMP, CdrTemplate, TemplateError, sentinels
 from flexbase_control.topics import TOPIC_EFFORT_COMMANDS, TOPIC_JOINT_STATES, TOPIC_MARKER_POSE
 
 #: rosbag2 metadata version written (9 is what ROS 2 Jazzy's rosbag2 writes).
@@ -99,60 +98,14 @@ def _covariance(value: Any, name: str) -> np.ndarray:
     return arr.reshape(36)
 
 
-class _Template:
-    """A message of fixed layout (same strings, same array lengths) serialised by patching its numbers.
-
-    rosbags serialises a message in about 15 us; a 3 kHz run writes 10,000 of them per simulated
-    second. A template is serialised once by rosbags with a sentinel in every patched field, the
-    byte offsets of those fields are found, and each message is then a copy of the template with
-    the stamp and the doubles written in place (little-endian CDR, as rosbags writes it). The
-    test suite compares the bytes with rosbags' own serialisation.
-    """
-
-    _SENTINEL_SEC, _SENTINEL_NSEC = 0x5EC0_5EC1, 0x2A5F_0E11
-
-    def __init__(self, store: Typestore, msgtype: str, msg: object, arrays: Mapping[str, int],
-                 stamped: bool = True):
-        data = bytes(store.serialize_cdr(msg, msgtype))
-        if data[:4] != b"\x00\x01\x00\x00":
-            raise BagError(f"{msgtype}: expected little-endian CDR from rosbags")
-        self.template = data
-        self.stamp_offset = self._find(data, struct.pack("<iI", self._SENTINEL_SEC, self._SENTINEL_NSEC),
-                                       f"{msgtype} stamp") if stamped else None
-        self.offsets = {}
-        for name, base in arrays.items():
-            self.offsets[name] = self._find(data, struct.pack("<d", _sentinel(base)), f"{msgtype}.{name}")
-
-    @staticmethod
-    def _find(data: bytes, pattern: bytes, what: str) -> int:
-        offset = data.find(pattern)
-        if offset < 0 or data.find(pattern, offset + 1) >= 0:
-            raise BagError(f"{what}: cannot locate the field in the serialised template")
-        return offset
-
-    def render(self, t_ns: int | None, arrays: Mapping[str, np.ndarray]) -> bytes:
-        """The serialised message with this stamp and these arrays (doubles, lengths as in the template)."""
-        buf = self._buffer
-        if self.stamp_offset is not None:
-            sec, nanosec = divmod(t_ns, NS_PER_S)
-            struct.pack_into("<iI", buf, self.stamp_offset, sec, nanosec)
-        views = self._views
-        for name, values in arrays.items():
-            views[name][:] = values
-        return bytes(buf)
-
-    def bind(self, sizes: Mapping[str, int]) -> _Template:
-        """Prepare the writable buffer and the little-endian views of its arrays (sizes in doubles)."""
-        self._buffer = bytearray(self.template)
-        self._views = {name: np.frombuffer(self._buffer, dtype="<f8", count=sizes[name], offset=offset)
-                       for name, offset in self.offsets.items()}
-        return self
-
-
-def _sentinel(base: int, count: int = 1) -> float | np.ndarray:
-    """Distinct, recognisable doubles for locating fields in a serialised template."""
-    values = 1.0e-300 * (1 + base * 97 + np.arange(count)) + 0.123456789e-301
-    return float(values[0]) if count == 1 else values
+def _render(template: CdrTemplate, t_ns: int | None, arrays: dict[str, np.ndarray]) -> bytes:
+    """The template's bytes stamped t_ns (ns; None: unstamped) with these arrays."""
+    if t_ns is not None:
+        template.set_stamp(*divmod(t_ns, NS_PER_S))
+    views = template.views
+    for name, values in arrays.items():
+        views[name][:] = values
+    return template.message()
 
 
 class BagWriter:
@@ -200,7 +153,7 @@ class BagWriter:
         self._vector3 = types["geometry_msgs/msg/Vector3"]
         self._quaternion = types["geometry_msgs/msg/Quaternion"]
         self._pose_stamped = types[POSE_STAMPED]
-        self._templates: dict[tuple, _Template] = {}
+        self._templates: dict[tuple, CdrTemplate] = {}
         self._batch: list[tuple[Connection, int, bytes]] = []
         self._names_given: tuple = ()
         self._names: tuple[str, ...] = ()
@@ -273,7 +226,7 @@ class BagWriter:
 
     # -- contract topics ----------------------------------------------------------------------
     def _stamp_template(self, frame_id: str):
-        return self._header(stamp=self._time(sec=_Template._SENTINEL_SEC, nanosec=_Template._SENTINEL_NSEC),
+        return self._header(stamp=self._time(sec=SENTINEL_STAMP[0], nanosec=SENTINEL_STAMP[1]),
                             frame_id=frame_id)
 
     def _write_raw(self, topic: str, msgtype: str, t_ns: int, data: bytes) -> None:
@@ -289,6 +242,13 @@ class BagWriter:
             for conn, t_ns, data in self._batch:
                 write(conn, t_ns, data)
             self._batch.clear()
+
+    def _template(self, msgtype: str, msg: object, fields: dict[str, int], *, stamped: bool = True) -> CdrTemplate:
+        """A message of fixed layout, serialised once by rosbags, to patch (flexbase_control.bag.template)."""
+        try:
+            return CdrTemplate(bytes(self._store.serialize_cdr(msg, msgtype)), fields, stamped=stamped, what=msgtype)
+        except TemplateError as exc:
+            raise BagError(str(exc)) from None
 
     def joint_state(self, t_s: float, names: Sequence[str], position: Any, velocity: Any,
                     effort: Any) -> None:
@@ -307,13 +267,11 @@ class BagWriter:
         key = (JOINT_STATE, names, tuple(arrays))
         template = self._templates.get(key)
         if template is None:
-            fields = {name: _sentinel(i, n) if name in arrays else np.empty(0)
-                      for i, name in enumerate(("position", "velocity", "effort"))}
+            fields = {name: sentinels(name, n) if name in arrays else np.empty(0)
+                      for name in ("position", "velocity", "effort")}
             msg = self._joint_state(header=self._stamp_template(""), name=list(names), **fields)
-            template = self._templates[key] = _Template(
-                self._store, JOINT_STATE, msg, {name: i for i, name in enumerate(("position", "velocity", "effort"))
-                                                if name in arrays}).bind(dict.fromkeys(arrays, n))
-        self._write_raw(TOPIC_JOINT_STATES, JOINT_STATE, t_ns, template.render(t_ns, arrays))
+            template = self._templates[key] = self._template(JOINT_STATE, msg, dict.fromkeys(arrays, n))
+        self._write_raw(TOPIC_JOINT_STATES, JOINT_STATE, t_ns, _render(template, t_ns, arrays))
 
     def effort_command(self, t_s: float, tau: Any) -> None:
         """One /effort_controller/commands message (joint torques, N m, arm joint order)."""
@@ -322,11 +280,10 @@ class BagWriter:
         key = (FLOAT64_MULTI_ARRAY, data.size)
         template = self._templates.get(key)
         if template is None:
-            msg = self._multi_array(layout=self._layout(dim=[], data_offset=0), data=_sentinel(0, data.size)
-                                    if data.size > 1 else np.array([_sentinel(0)]))
-            template = self._templates[key] = _Template(self._store, FLOAT64_MULTI_ARRAY, msg, {"data": 0},
-                                                        stamped=False).bind({"data": data.size})
-        self._write_raw(TOPIC_EFFORT_COMMANDS, FLOAT64_MULTI_ARRAY, t_ns, template.render(None, {"data": data}))
+            msg = self._multi_array(layout=self._layout(dim=[], data_offset=0), data=sentinels("data", data.size))
+            template = self._templates[key] = self._template(FLOAT64_MULTI_ARRAY, msg, {"data": data.size},
+                                                             stamped=False)
+        self._write_raw(TOPIC_EFFORT_COMMANDS, FLOAT64_MULTI_ARRAY, t_ns, _render(template, None, {"data": data}))
 
     def odometry(self, topic: str, t_s: float, position: Any, velocity: Any, *,
                  pose_covariance: Any = None, twist_covariance: Any = None, angular: Any = None,
@@ -345,7 +302,7 @@ class BagWriter:
         key = (ODOMETRY, frame_id, child_frame_id)
         template = self._templates.get(key)
         if template is None:
-            s = {name: _sentinel(i, arr.size) for i, (name, arr) in enumerate(arrays.items())}
+            s = {name: sentinels(name, arr.size) for name, arr in arrays.items()}
             pose = self._pose(position=self._point(x=s["position"][0], y=s["position"][1], z=s["position"][2]),
                               orientation=self._quaternion(x=0.0, y=0.0, z=0.0, w=1.0))
             twist = self._twist(linear=self._vector3(x=s["linear"][0], y=s["linear"][1], z=s["linear"][2]),
@@ -353,10 +310,9 @@ class BagWriter:
             msg = self._odometry(header=self._stamp_template(frame_id), child_frame_id=child_frame_id,
                                  pose=self._pose_cov(pose=pose, covariance=s["pose_covariance"]),
                                  twist=self._twist_cov(twist=twist, covariance=s["twist_covariance"]))
-            template = self._templates[key] = _Template(self._store, ODOMETRY, msg,
-                                                        {name: i for i, name in enumerate(arrays)}).bind(
-                {name: arr.size for name, arr in arrays.items()})
-        self._write_raw(topic, ODOMETRY, t_ns, template.render(t_ns, arrays))
+            template = self._templates[key] = self._template(ODOMETRY, msg,
+                                                             {name: arr.size for name, arr in arrays.items()})
+        self._write_raw(topic, ODOMETRY, t_ns, _render(template, t_ns, arrays))
 
     def marker_pose(self, t_s: float, position: Any, quaternion_xyzw: Any = (0.0, 0.0, 0.0, 1.0),
                     frame_id: str = "world", *, log_time_s: float | None = None) -> None:
@@ -374,14 +330,12 @@ class BagWriter:
         key = (POSE_STAMPED, frame_id)
         template = self._templates.get(key)
         if template is None:
-            p, q = _sentinel(0, 3), _sentinel(1, 4)
+            p, q = sentinels("position", 3), sentinels("orientation", 4)
             pose = self._pose(position=self._point(x=p[0], y=p[1], z=p[2]),
                               orientation=self._quaternion(x=q[0], y=q[1], z=q[2], w=q[3]))
             msg = self._pose_stamped(header=self._stamp_template(frame_id), pose=pose)
-            template = self._templates[key] = _Template(self._store, POSE_STAMPED, msg,
-                                                        {"position": 0, "orientation": 1}).bind(
-                {"position": 3, "orientation": 4})
-        self._write_raw(TOPIC_MARKER_POSE, POSE_STAMPED, log_ns, template.render(t_ns, arrays))
+            template = self._templates[key] = self._template(POSE_STAMPED, msg, {"position": 3, "orientation": 4})
+        self._write_raw(TOPIC_MARKER_POSE, POSE_STAMPED, log_ns, _render(template, t_ns, arrays))
 
     def write_serialized(self, topic: str, msgtype: str, t_ns: int, rawdata: bytes | memoryview, *,
                          offered_qos_profiles: Sequence[Qos] | None = None, msgdef: str | None = None,

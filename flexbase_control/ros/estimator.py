@@ -67,7 +67,6 @@ negative interval; it is counted (``clock_resets``) and logged.
 from __future__ import annotations
 
 import math
-import struct
 import sys
 import threading
 import time
@@ -91,6 +90,7 @@ from rclpy.time import Time as RosTime
 from rosgraph_msgs.msg import Clock
 from sensor_msgs.msg import JointState
 
+from flexbase_control.bag.template import SENTINEL_STAMP, CdrTemplate, TemplateError, sentinels
 from flexbase_control.core.coordinates import ArmCom
 from flexbase_control.core.estimation import (
     ARM_OUTCOMES,
@@ -290,28 +290,23 @@ class OdometryWire:
         template = Odometry()
         template.header.frame_id = frame_id
         template.child_frame_id = child_frame_id
-        template.header.stamp.sec, template.header.stamp.nanosec = 0x12345678, 0x1BADCAFE
+        template.header.stamp.sec, template.header.stamp.nanosec = SENTINEL_STAMP
         template.pose.pose.orientation.w = 1.0
-        fields_ = {"position": 1.1e-300, "pose_cov": 1.2e-300, "linear": 1.3e-300, "angular": 1.4e-300,
-                   "twist_cov": 1.5e-300}  # values no other field holds
-        _set_vector(template.pose.pose.position, np.full(3, fields_["position"]))
-        _set_vector(template.twist.twist.linear, np.full(3, fields_["linear"]))
-        _set_vector(template.twist.twist.angular, np.full(3, fields_["angular"]))
-        template.pose.covariance = np.full(36, fields_["pose_cov"])
-        template.twist.covariance = np.full(36, fields_["twist_cov"])
-        # zero padding: rclpy's serialiser leaves whatever memory held there, and every run must send the same bytes
-        self._buffer = bytearray(zero_padded(bytes(serialize_message(template)), template))
-        if self._buffer[:2] != b"\x00\x01":
-            raise WireLayoutError("Odometry: expected little-endian CDR from the middleware")
-        buf = bytes(self._buffer)
-        self._stamp = np.frombuffer(self._buffer, dtype="<u4", count=2, offset=_offset_of(buf, struct.pack(
-            "<iI", 0x12345678, 0x1BADCAFE)))
         sizes = {"position": 3, "pose_cov": 36, "linear": 3, "angular": 3, "twist_cov": 36}
-        self._views = {name: np.frombuffer(self._buffer, dtype="<f8", count=sizes[name],
-                                           offset=_offset_of(buf, struct.pack("<d", value) * sizes[name]))
-                       for name, value in fields_.items()}
-        for view in self._views.values():
-            view[:] = 0.0
+        _set_vector(template.pose.pose.position, sentinels("position", 3))
+        _set_vector(template.twist.twist.linear, sentinels("linear", 3))
+        _set_vector(template.twist.twist.angular, sentinels("angular", 3))
+        template.pose.covariance = sentinels("pose_cov", 36)
+        template.twist.covariance = sentinels("twist_cov", 36)
+        # zero padding: rclpy's serialiser leaves whatever memory held there, and every run must send the same bytes
+        try:
+            layout = CdrTemplate(zero_padded(bytes(serialize_message(template)), template), sizes, what="Odometry",
+                                 zero=True)
+        except TemplateError as exc:
+            raise WireLayoutError(str(exc)) from None
+        self._buffer = layout.buffer
+        self._stamp = np.frombuffer(self._buffer, dtype="<u4", count=2, offset=layout.stamp_offset)
+        self._views = layout.views
         self._check(template)
         # write_estimate: S cov S^T straight into the 3x3 blocks of the covariances, by one product with the
         # precomputed S (x) S (vec(S A S^T) = (S (x) S) vec(A), row-major), instead of building a 6x6 array each
@@ -377,13 +372,6 @@ class OdometryWire:
             raise WireLayoutError("Odometry: the serialised layout is not the expected one")
         for view in self._views.values():
             view[:] = 0.0
-
-
-def _offset_of(buffer: bytes, pattern: bytes) -> int:
-    offset = buffer.find(pattern)
-    if offset < 0 or buffer.find(pattern, offset + 1) >= 0:
-        raise WireLayoutError("Odometry: a field of the template is not found exactly once in its serialised form")
-    return offset
 
 
 def _vector(point) -> np.ndarray:

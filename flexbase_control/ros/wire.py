@@ -13,6 +13,8 @@ import struct
 
 import numpy as np
 
+from flexbase_control.bag.template import CdrTemplate, TemplateError
+
 _HEADER = b"\x00\x01\x00\x00"  # CDR little endian
 _U32 = struct.Struct("<I")
 _STAMP = struct.Struct("<iI")
@@ -225,7 +227,8 @@ def stamp_ns(raw: bytes | memoryview) -> int:
 class PatchedMessage:
     """A message of fixed layout published as bytes: serialised once, then its stamp and doubles patched.
 
-    Build it from a message whose patched fields hold the sentinels of :func:`sentinels` (one
+    Build it from a message whose patched fields hold the sentinels of
+    :func:`flexbase_control.bag.template.sentinels` (one
     distinct block per field); ``render(stamp_s, field=values, ...)`` then costs a few
     microseconds instead of rclpy's per-publish conversion of the Python message.
     """
@@ -237,20 +240,16 @@ class PatchedMessage:
             # a placeholder of the width the patched frame ids will have: the layout stays fixed
             msg.header.frame_id = "#" * frame_id_width
         data = zero_padded(bytes(serialize_message(msg)), msg)
-        if data[:4] != _HEADER:
-            raise WireError("expected a little-endian CDR message")
-        self._buffer = bytearray(data)
+        try:
+            self._template = CdrTemplate(data, fields, stamped=stamped, stamp_offset=4, what=type(msg).__name__)
+        except TemplateError as exc:
+            raise WireError(str(exc)) from None
+        self._buffer = self._template.buffer
         self._stamped = stamped
         self._frame_id_width = frame_id_width
         # header: stamp (8 bytes), then the frame_id's length (4) and characters
         self._frame_id_offset = 16
-        self._views = {}
-        for name, count in fields.items():
-            pattern = np.asarray(sentinels(name, count), dtype="<f8").tobytes()
-            offset = data.find(pattern)
-            if offset < 0 or data.find(pattern, offset + 1) >= 0:
-                raise WireError(f"{name}: cannot locate the field in the serialised message")
-            self._views[name] = np.frombuffer(self._buffer, dtype="<f8", count=count, offset=offset)
+        self._views = self._template.views
 
     def render(self, stamp_s: float | None = None, frame_id: str | None = None, **values: np.ndarray) -> bytes:
         """The message's bytes with this header stamp (at the start of every stamped message) and values.
@@ -259,7 +258,7 @@ class PatchedMessage:
         """
         if self._stamped and stamp_s is not None:
             sec = int(stamp_s // 1)
-            _STAMP.pack_into(self._buffer, 4, sec, min(999_999_999, round((stamp_s - sec) * 1e9)))
+            self._template.set_stamp(sec, min(999_999_999, round((stamp_s - sec) * 1e9)))
         if frame_id is not None:
             encoded = frame_id.encode("ascii")
             if len(encoded) != self._frame_id_width:
@@ -286,9 +285,3 @@ def zero_padded(data: bytes, msg: object) -> bytes:
     if len(padded) != len(data):
         raise WireError(f"{msgtype}: rosbags and rclpy serialise it to different lengths")
     return padded
-
-
-def sentinels(name: str, count: int) -> np.ndarray:
-    """Distinct, recognisable doubles that mark field ``name`` in a template message."""
-    base = sum(ord(c) for c in name) * 1000
-    return 1.0e-300 * (1 + base + np.arange(count)) + 0.987654321e-301
