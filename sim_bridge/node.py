@@ -113,7 +113,7 @@ from std_msgs.msg import Float64MultiArray
 
 from flexbase_control.bag.template import sentinels
 from flexbase_control.core.inputs import InputFault, check_effort_command
-from flexbase_control.core.realtime import RateStats, set_timer_slack_ns
+from flexbase_control.core.realtime import Deadlines, RateStats, set_timer_slack_ns
 from flexbase_control.ros.common import (
     OK,
     QOS_HIGH_RATE,
@@ -123,7 +123,6 @@ from flexbase_control.ros.common import (
     WARN,
     FaultLog,
     LoopOwnedGroup,
-    MessageWaiter,
     NodeStartError,
     ParamSpec,
     run_node,
@@ -131,7 +130,6 @@ from flexbase_control.ros.common import (
     status,
 )
 from flexbase_control.ros.wire import (
-    TAG_ANY,
     TAG_NONE,
     PatchedMessage,
     lockstep_tag,
@@ -145,6 +143,7 @@ from flexbase_control.topics import (
     TOPIC_MARKER_POSE,
 )
 from sim_bridge.camera import CameraConfig
+from sim_bridge.pacing import PartnerWaits
 from sim_bridge.scenario import DEFAULTS, SCENARIOS, ScenarioError, scenario_camera, scenario_plant
 
 NODE_NAME = "sim_bridge"
@@ -153,15 +152,11 @@ PACING_MODES = ("realtime", "lockstep")
 MAX_CATCH_UP_S = 0.01
 #: lockstep start-up: time for discovery to finish on both sides once the partners are seen
 STARTUP_SETTLE_S = 0.2
-#: longest single wait for an answer before the loop checks for a stop request again, s
-_WAIT_SLICE_S = 0.05
 #: a realtime run held by start_on_command repeats the initial state this often (wall time)
 START_REPEAT_S = 0.1
 DIAGNOSTICS_PERIOD_S = 1.0
 #: timer slack asked of Linux for the loop thread (the default 50 us would be 15 % of a period)
 TIMER_SLACK_NS = 1000
-#: an estimate stamped this close before the step still answers it (the estimator's query grid rounds to ns)
-_ANSWER_TOLERANCE_NS = 1000
 #: floating-point tolerance of time comparisons (ages, durations)
 _TIME_EPS_S = 1e-9
 
@@ -360,9 +355,11 @@ class SimBridge(Node):
         self._base_state_sub = (self.create_subscription(Odometry, TOPIC_BASE_STATE, lambda _msg: None,
                                                          QOS_HIGH_RATE, callback_group=loop_owned)
                                 if self.lockstep else None)
-        self._command_waiter = MessageWaiter(self._command_sub, self.context)
-        self._base_state_waiter = (MessageWaiter(self._base_state_sub, self.context)
-                                   if self._base_state_sub is not None else None)
+        self.waits = PartnerWaits(
+            self, self._command_sub, self._base_state_sub, command_wait_s=self.command_wait_s,
+            estimator_wait_s=self.estimator_wait_s, wait_for_estimator=self.wait_for_estimator, accept=self._accept,
+            stopping=self._stopping, wake_by=lambda: self._next_diag_s, housekeeping=self._housekeeping_while_waiting,
+            sim_time_s=lambda: self.plant.time_s)
         self._last_clock_bytes: bytes | None = None
         self._last_joint_bytes: bytes | None = None
         # the 3 kHz messages go out as bytes patched into a serialised template (rclpy's conversion of a
@@ -399,19 +396,12 @@ class SimBridge(Node):
         self._last_applied = plant.applied_torque
         self._estimate_due = False
         self._step_ns = 0
-        self._awaited_base_ns = TAG_NONE  # no estimate answered yet: the controller must use none
         self._wall_offset_s = 0.0
         self.brakes_on = True
         self.commands_received = 0
         self.command_timeouts = 0
-        self.stale_commands = 0
-        self.command_wait_timeouts = 0
-        self.estimator_wait_timeouts = 0
-        self.estimator_answers = 0
         self.markers_published = 0
-        self.resyncs = 0
-        self.controller_present = False
-        self.estimator_present = False
+        self._deadlines: Deadlines | None = None
         self.state = "starting"
         self.timer_slack_tightened = False
         self._stop = threading.Event()
@@ -465,40 +455,41 @@ class SimBridge(Node):
     # ----- the loop -------------------------------------------------------------------------
 
     def _loop(self) -> None:
-        dt = self.plant.control_dt_s
         if self.start_on_command and not self._await_start():
             return
         self.state = "running"
-        self.controller_present = self._held_at is not None
+        waits = self.waits
+        waits.controller_present = self._held_at is not None
         self._anchor_wall_clock()
-        deadline = time.monotonic()
+        deadlines = self._deadlines = Deadlines(self.plant.control_dt_s, MAX_CATCH_UP_S)
         while not self._stopping():
-            in_lockstep = self.lockstep and self.controller_present
-            if not in_lockstep:
-                remaining = deadline - time.monotonic()
-                if remaining > 0:
-                    time.sleep(remaining)
-            start = time.monotonic()
-            if not in_lockstep and start - deadline > MAX_CATCH_UP_S:
-                self.resyncs += 1
-                if not self.sim_time:  # wall-clock stamps: simulated time now trails the wall clock more
-                    self._wall_offset_s += start - deadline
-                deadline = start
+            # lockstep waits for the controller's answer while it answers; realtime (or a lockstep bridge
+            # whose controller went quiet) steps on the wall clock's deadlines
+            in_lockstep = self.lockstep and waits.controller_present
+            if in_lockstep:
+                start = time.monotonic()
+            else:
+                planned, resyncs = deadlines.deadline, deadlines.resyncs
+                start = deadlines.sleep_until_due()
+                if deadlines.resyncs != resyncs and not self.sim_time:
+                    self._wall_offset_s += start - planned  # wall-clock stamps: simulated time trails the wall more
             if self._emitted_step != self.step_index:
                 self._emit_state()
             if in_lockstep and not self._answered:
-                self._await_command(self.command_wait_s)
+                self._answered = waits.await_command(self.command_wait_s)
             elif not in_lockstep:
                 self._take_commands()
             if self._estimate_due:  # after the command: the two answers were computed at the same time
-                self._await_estimator()
+                self._estimate_due = False
+                waits.await_estimator(self._step_ns)
             # the last state's answers are waited for too: every run ends with the same messages sent
             if self.duration_s > 0 and self.plant.time_s >= self.duration_s - _TIME_EPS_S:
                 return
             self._advance()
-            deadline = time.monotonic() if in_lockstep else deadline + dt
             end = time.monotonic()
-            self.stats.record(start, end - start, missed=not in_lockstep and end > deadline)
+            if in_lockstep:
+                deadlines.restart()
+            self.stats.record(start, end - start, missed=not in_lockstep and deadlines.finish(end))
             if end >= self._next_diag_s:
                 self._publish_diagnostics(end)
 
@@ -512,13 +503,14 @@ class SimBridge(Node):
                 self._housekeeping_while_waiting()
                 time.sleep(0.01)
             time.sleep(STARTUP_SETTLE_S)
-            self.estimator_present = self.wait_for_estimator
+            self.waits.estimator_present = self.wait_for_estimator
         self.state = "waiting for the first command"
         self._anchor_wall_clock()
         self._emit_state()
         repeat_s = self.command_wait_s if self.lockstep else START_REPEAT_S
         while not self._stopping():
-            if self._await_command(repeat_s, counting=False):
+            if self.waits.await_command(repeat_s, counting=False):
+                self._answered = True
                 return True
             self._republish_initial_state()
         return False
@@ -566,7 +558,7 @@ class SimBridge(Node):
         plant = self.plant
         t = plant.time_s
         if self.lockstep:
-            self._drain_stale()
+            self.waits.drain_stale(self.state == "running")
         stamp = t + self._wall_offset_s
         if not self.lockstep:  # realtime: the clock first, so no stamp is ahead of the others' now
             self._publish_clock_and_truth(stamp)
@@ -580,7 +572,7 @@ class SimBridge(Node):
         if not self.lockstep:  # realtime: the markers first, as the camera delivered them before this state
             self._publish_markers(markers)
         order = self._to_msg
-        tag = lockstep_tag(self._base_tag_ns(), marker_ns) if self.lockstep else None
+        tag = lockstep_tag(self.waits.base_tag_ns(), marker_ns) if self.lockstep else None
         self._last_joint_bytes = self._joint_wire.render(stamp, frame_id=tag, position=plant.q_m[order],
                                                          velocity=plant.dq_m[order], effort=self._last_applied[order])
         self._joint_pub.publish(self._last_joint_bytes)
@@ -593,7 +585,8 @@ class SimBridge(Node):
             self._publish_clock_and_truth(stamp)
         # the estimator's answer to these markers is stamped at this step (its prediction to now)
         self._step_ns = stamp_ns(self._last_joint_bytes)
-        self._estimate_due = bool(delivered) and self.lockstep and self.wait_for_estimator and self.estimator_present
+        self._estimate_due = (bool(delivered) and self.lockstep and self.wait_for_estimator
+                              and self.waits.estimator_present)
         self._emitted_step = self.step_index
         self._answered = False
 
@@ -609,12 +602,6 @@ class SimBridge(Node):
             self._clock_pub.publish(self._last_clock_bytes)
         if self.step_index % self.truth_every == 0:
             self._publish_truth(stamp)
-
-    def _base_tag_ns(self) -> int:
-        """The stamp of the estimate the answer to this step's joint state must use (tag's base field)."""
-        if not (self.wait_for_estimator and self.estimator_present):
-            return TAG_ANY  # the estimator is not waited for: which estimate the controller has is not ours to say
-        return self._awaited_base_ns
 
     def _publish_truth(self, stamp_s: float) -> None:
         plant = self.plant
@@ -645,11 +632,6 @@ class SimBridge(Node):
 
     # ----- taking messages ------------------------------------------------------------------
 
-    def _take_command(self) -> bool | None:
-        """Take one command: None if none waits, False if refused (counted), True if now held."""
-        taken = self._command_sub.handle.take_message(Float64MultiArray, False)
-        return None if taken is None else self._accept(taken[0])
-
     def _accept(self, msg: Float64MultiArray) -> bool:
         """Hold a valid command (received now), or count and log its fault; whether it was held."""
         try:
@@ -660,86 +642,14 @@ class SimBridge(Node):
         self._held = tau[self._to_plant]
         self._held_at = self.plant.time_s if self.lockstep else time.monotonic()
         self.commands_received += 1
-        if self.lockstep and not self.controller_present and self.state == "running":
-            self.controller_present = True
+        if self.lockstep and not self.waits.controller_present and self.state == "running":
+            self.waits.controller_present = True
             self.get_logger().info("lockstep: commands are back, waiting for them again")
         return True
 
     def _take_commands(self) -> None:
-        while self._take_command() is not None:
+        while self.waits.take_command() is not None:
             pass
-
-    def _drain_stale(self) -> None:
-        """Lockstep: whatever waits now answers an earlier step, so it must not count as this step's answer.
-
-        While the controller is considered lost, a command is used as in realtime pacing instead
-        (and makes the bridge wait for the controller again from the next step on).
-        """
-        while (taken := self._command_sub.handle.take_message(Float64MultiArray, False)) is not None:
-            if self.state == "running" and not self.controller_present:
-                self._accept(taken[0])
-            else:
-                self.stale_commands += 1
-        while self._base_state_sub.handle.take_message(Odometry, True) is not None:
-            if not self.estimator_present and self.wait_for_estimator and self.state == "running":
-                self.estimator_present = True
-                self.get_logger().info("lockstep: the estimator is back, waiting for it again")
-
-    def _await_command(self, limit_s: float, *, counting: bool = True) -> bool:
-        """Wait up to limit_s (wall) for a valid command; on a timeout count it and stop waiting for them."""
-        started = time.monotonic()
-        while not self._stopping():
-            result = self._take_command()
-            if result:
-                self._answered = True
-                return True
-            waited = time.monotonic() - started
-            if waited >= limit_s:
-                break
-            if result is None:
-                self._block(self._command_waiter, limit_s - waited)
-            self._housekeeping_while_waiting()
-        if counting and not self._stopping():
-            self.command_wait_timeouts += 1
-            self.controller_present = False
-            self.get_logger().warning(
-                f"lockstep: no answer on {TOPIC_EFFORT_COMMANDS} within {limit_s:g} s at t = {self.plant.time_s:.4f} "
-                f"s: stepping on without waiting [{self.command_wait_timeouts} so far]", throttle_duration_sec=2.0)
-        return False
-
-    def _await_estimator(self) -> None:
-        """Wait (wall time, bounded) for the estimator's answer to this step's markers: a base state stamped now.
-
-        Earlier stamps (predictions it published before its answer) are not the answer. The answer's
-        stamp is what the next joint states tell the controller to use.
-        """
-        self._estimate_due = False
-        started = time.monotonic()
-        take = self._base_state_sub.handle.take_message
-        while not self._stopping():
-            while (taken := take(Odometry, True)) is not None:
-                answer_ns = stamp_ns(taken[0])
-                if answer_ns >= self._step_ns - _ANSWER_TOLERANCE_NS:
-                    self.estimator_answers += 1
-                    self._awaited_base_ns = answer_ns
-                    return
-            waited = time.monotonic() - started
-            if waited >= self.estimator_wait_s:
-                break
-            self._block(self._base_state_waiter, self.estimator_wait_s - waited)
-            self._housekeeping_while_waiting()
-        if not self._stopping():
-            self.estimator_wait_timeouts += 1
-            self.estimator_present = False
-            self._awaited_base_ns = TAG_ANY
-            self.get_logger().warning(
-                f"lockstep: no answer on {TOPIC_BASE_STATE} within {self.estimator_wait_s:g} s at "
-                f"t = {self.plant.time_s:.4f} s: going on without waiting [{self.estimator_wait_timeouts} so far]",
-                throttle_duration_sec=2.0)
-
-    def _block(self, waiter: MessageWaiter, remaining_s: float) -> None:
-        """Sleep until the waiter's message arrives, remaining_s passes, or diagnostics or a stop check are due."""
-        waiter.wait(min(remaining_s, self._next_diag_s - time.monotonic(), _WAIT_SLICE_S))
 
     def _housekeeping_while_waiting(self) -> None:
         now = time.monotonic()
@@ -761,18 +671,15 @@ class SimBridge(Node):
         }
         values.update(self.stats.summary(now_mono_s))
         values.update({
-            "resyncs": self.resyncs, "commands_received": self.commands_received,
+            "resyncs": self._deadlines.resyncs if self._deadlines is not None else 0,
+            "commands_received": self.commands_received,
             "commands_refused": self.faults.total(), "command_timeouts": self.command_timeouts,
             "brakes_on": self.brakes_on, "command_timeout_s": self.command_timeout_s,
             "markers_published": self.markers_published, "camera_dropped": self.camera.dropped_count,
             "camera_outliers": self.camera.outlier_count, "timer_slack_tightened": self.timer_slack_tightened,
         })
         if self.lockstep:
-            values.update({
-                "controller_present": self.controller_present, "command_wait_timeouts": self.command_wait_timeouts,
-                "stale_commands": self.stale_commands, "estimator_present": self.estimator_present,
-                "estimator_answers": self.estimator_answers, "estimator_wait_timeouts": self.estimator_wait_timeouts,
-            })
+            values.update(self.waits.diagnostics())
         values.update(self.faults.as_values())
         return values
 

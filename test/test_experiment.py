@@ -12,7 +12,7 @@ import pytest
 
 from flexbase_control.bag import bag_custom_data, read_bag
 from flexbase_control.cli.experiment import main
-from flexbase_control.study import sweep
+from flexbase_control.study import workers
 from flexbase_control.study.analysis import compute_metrics
 from flexbase_control.study.experiment import (
     DIVERGED_BASE_M,
@@ -94,7 +94,7 @@ def test_laws_in_parallel_give_the_same_bags_as_one_after_the_other(tmp_path, mo
     may change."""
     runs = {}
     for jobs, start_method in ((1, None), (2, "fork"), (2, "spawn")):
-        monkeypatch.setattr(sweep, "worker_start_method", lambda method=start_method: method)
+        monkeypatch.setattr(workers, "worker_start_method", lambda method=start_method: method)
         out = tmp_path / f"jobs{jobs}{start_method}"
         assert main(["--scenario", "release", "--laws", "ci,pa", "--duration", "0.8", "--out", str(out),
                      "--jobs", str(jobs), "--no-report"]) == 0
@@ -106,9 +106,9 @@ def test_laws_in_parallel_give_the_same_bags_as_one_after_the_other(tmp_path, mo
 
 def test_workers_fork_only_without_ros_middleware_in_the_process(monkeypatch):
     monkeypatch.setitem(sys.modules, "rclpy", object())
-    assert sweep.worker_start_method() == "spawn"
+    assert workers.worker_start_method() == "spawn"
     monkeypatch.delitem(sys.modules, "rclpy")
-    assert sweep.worker_start_method() == ("fork" if sys.platform.startswith("linux") else "spawn")
+    assert workers.worker_start_method() == ("fork" if sys.platform.startswith("linux") else "spawn")
 
 
 @pytest.mark.parametrize("joint_speed, base_offset, reason", [

@@ -3,7 +3,7 @@
 The layers, from the ground up (README.md, "Layout"): the shared names (``flexbase_control``,
 ``paths``, ``topics``); ``core`` (the mathematics: numpy, scipy, pinocchio, numba and filterpy
 only); ``bag``; the simulated plant (``sim_bridge`` without its node); ``ros`` (the nodes); the sim
-bridge's node; ``study``; ``cli``, which nothing imports. Every import counts, also one inside a
+bridge's node and its pacing; ``study``; ``cli``, which nothing imports. Every import counts, also one inside a
 function, since such an import ties two modules together as much as one at the top. No module
 takes a private name (``_name``) from another.
 """
@@ -34,7 +34,8 @@ def _layer(module: str) -> int:
     if module in ("flexbase_control", "flexbase_control.paths", "flexbase_control.topics"):
         return 0
     for prefix, rank in (("flexbase_control.core", 1), ("flexbase_control.bag", 2), ("flexbase_control.ros", 4),
-                         ("sim_bridge.node", 5), ("flexbase_control.study", 6), ("flexbase_control.cli", 7)):
+                         ("sim_bridge.node", 5), ("sim_bridge.pacing", 5), ("flexbase_control.study", 6),
+                         ("flexbase_control.cli", 7)):
         if module == prefix or module.startswith(prefix + "."):
             return rank
     if module == "sim_bridge" or module.startswith("sim_bridge."):

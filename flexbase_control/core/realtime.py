@@ -52,6 +52,48 @@ def tune_thread(cpu: int, realtime_priority: int) -> list[str]:
     return warnings
 
 
+class Deadlines:
+    """Absolute deadlines every ``period_s``: the one schedule of the package's fixed-rate loops.
+
+    :meth:`sleep_until_due` sleeps to the current deadline and returns the cycle's start; a loop
+    later than ``stall_s`` there starts its schedule afresh from now (counted in ``resyncs``)
+    rather than running the missed cycles back to back. :meth:`finish` moves to the next deadline
+    and tells whether the cycle ended after it (a missed deadline). :meth:`restart` anchors the
+    schedule at now (a loop paced by something else for a while). ``clock`` and ``sleep``
+    (monotonic seconds) are replaceable so the schedule can be tested on a virtual clock.
+    """
+
+    def __init__(self, period_s: float, stall_s: float, *, clock: Callable[[], float] = time.monotonic,
+                 sleep: Callable[[float], None] = time.sleep):
+        self.period_s = period_s
+        self.stall_s = stall_s
+        self._clock = clock
+        self._sleep = sleep
+        self.deadline = clock()
+        self.resyncs = 0
+
+    def sleep_until_due(self) -> float:
+        """Sleep to the current deadline; the time the cycle starts."""
+        delay = self.deadline - self._clock()
+        if delay > 0:
+            self._sleep(delay)
+        start = self._clock()
+        if start - self.deadline > self.stall_s:
+            self.deadline = start
+            self.resyncs += 1
+        return start
+
+    def finish(self, end: float) -> bool:
+        """Move to the next deadline; whether the cycle that ended at ``end`` missed it."""
+        self.deadline += self.period_s
+        return end > self.deadline
+
+    def restart(self) -> float:
+        """Anchor the schedule at now (the next cycle is due at once); now."""
+        self.deadline = self._clock()
+        return self.deadline
+
+
 def run_at_rate(period_s: float, cycle: Callable[[], None], keep_going: Callable[[], bool],
                 stats: RateStats, *, clock: Callable[[], float] = time.monotonic,
                 sleep: Callable[[float], None] = time.sleep) -> None:
@@ -59,23 +101,15 @@ def run_at_rate(period_s: float, cycle: Callable[[], None], keep_going: Callable
 
     A cycle is missed when it ends after its deadline (the start of the next period). After a stall
     of more than STALL_PERIODS periods the schedule restarts from now rather than running the missed
-    cycles back to back. Exceptions from ``cycle`` propagate (the caller decides what a failed cycle means).
-    ``clock`` and ``sleep`` (monotonic seconds) are replaceable so the schedule can be tested on a virtual clock.
+    cycles back to back (:class:`Deadlines`). Exceptions from ``cycle`` propagate (the caller decides
+    what a failed cycle means).
     """
-    deadline = clock()
+    deadlines = Deadlines(period_s, STALL_PERIODS * period_s, clock=clock, sleep=sleep)
     while keep_going():
-        deadline += period_s
-        start = clock()
+        start = deadlines.sleep_until_due()
         cycle()
         end = clock()
-        missed = end > deadline
-        stats.record(start, end - start, missed)
-        if missed and end - deadline > STALL_PERIODS * period_s:
-            deadline = end
-            continue
-        delay = deadline - clock()
-        if delay > 0:
-            sleep(delay)
+        stats.record(start, end - start, deadlines.finish(end))
 
 
 class RateStats:
