@@ -290,7 +290,7 @@ def _status_named(diagnostics: dict[str, dict[str, str]], part: str) -> dict[str
 
 #: how the benchmark runs the controller's loop: its own thread with absolute deadlines, pinned to the
 #: last CPU at SCHED_FIFO priority where permitted (the node falls back to normal scheduling with a
-#: warning where not); the README compares this with the rclpy timer
+#: warning where not); `flexbase-bench --compare-loops` compares this with the rclpy timer
 LOOP_SETTINGS = {"mode": "thread", "cpu": -1, "realtime_priority": 50}
 
 
@@ -357,7 +357,7 @@ def lockstep_rtf(duration_s: float) -> float:
 
 
 def run(quick: bool = False) -> dict[str, Any]:
-    """Every figure of the benchmark, in the JSON shape of the README."""
+    """Every figure of the benchmark, in the JSON shape of docs/performance.md."""
     cycles = 20_000 if quick else 30_000
     floor = kernel_floor_us()
     states, marker_origin = _trajectory("release", cycles)

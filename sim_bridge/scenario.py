@@ -32,7 +32,7 @@ SCENARIOS = ("release", "disturbance")
 #: the arm's task pose of the shipped scenario presets (an assumption: the paper does not give it)
 DEFAULT_Q_M_RAD = (0.0, 0.6, 0.0, 1.6, 0.0, 0.9, 0.0)
 
-#: defaults of the scenario parameters (None: not set; see the module doc and the README's table)
+#: defaults of the scenario parameters (None: not set; see the module doc and docs/nodes.md, "sim_bridge")
 DEFAULTS: dict[str, Any] = {
     "scenario": "disturbance",
     "model_file": "miro_flexbase_3d.xml",

@@ -252,7 +252,7 @@ CONTROLLER_MEANING: dict[str, list[Value]] = {
     "joints": [*JOINTS, ok("empty list: the model's order", None), ok("the default", [""])],
     "loop.mode": [bad("unknown enum", "interrupt"), bad("empty string", ""), ok("timer", "timer")],
     "loop.cpu": [bad("below -1 (-1: no pinning)", -2),
-                 ok("a CPU the machine lacks: warned, runs unpinned (README)", 4096)],
+                 ok("a CPU the machine lacks: warned, runs unpinned (docs/nodes.md)", 4096)],
     "loop.realtime_priority": [bad("negative", -1), bad("above SCHED_FIFO's 99", 100)],
     "loop.estimate_wait_s": positive(),
     "base_frame_id": [ok("empty: the frame of the base estimate is not checked", "")],

@@ -1,4 +1,4 @@
-"""The controller's gain parameters: names (a contract: README.md, "Parameters"), defaults, valid ranges.
+"""The controller's gain parameters: names (a contract: docs/nodes.md, "controller"), defaults, valid ranges.
 
 One table serves the core (laws validate their gains on construction) and the ROS node
 (it declares exactly these parameters and validates ``ros2 param set`` with the same

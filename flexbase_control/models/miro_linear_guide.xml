@@ -22,7 +22,7 @@
       <joint name="base_z" type="slide" axis="0 0 1" damping="31.3" frictionloss="3.0"/>
       <geom type="box" size="0.15 0.15 0.05" rgba="0.3 0.3 0.35 1"/>
       <!-- ===== MIRO-like 7-DoF SRS arm (identical in every base variant) =====
-           Axes z-y-z-y-z-y-z (README.md, "The robot models").  Source of the numbers:
+           Axes z-y-z-y-z-y-z (docs/design.md, "The robot models").  Source of the numbers:
            * link lengths: KUKA LBR iiwa 14 (MuJoCo Menagerie kuka_iiwa_14) scaled by 0.8,
              giving 0.288 / 0.336 / 0.320 / 0.101 m shoulder / upper arm / forearm / flange;
            * link masses: iiwa 14 (Menagerie) scaled by 8.2 / 25.61 = 0.320187 so the arm
