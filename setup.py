@@ -24,6 +24,7 @@ RUNTIME_REQUIRES = [
     "matplotlib>=3.9",
     "PyYAML>=6.0",
     "numba>=0.68",
+    "tqdm>=4.66",
 ]
 
 TEST_REQUIRES = [

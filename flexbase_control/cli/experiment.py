@@ -18,6 +18,7 @@ from flexbase_control.study.experiment import (
     run_offline,
     run_offline_task,
 )
+from flexbase_control.study.progress import SimulatedTime
 from flexbase_control.study.report import write_report
 from flexbase_control.study.ros_runs import run_ros
 from flexbase_control.study.workers import Workers
@@ -76,9 +77,14 @@ def main(argv: Sequence[str] | None = None) -> int:
         print(f"{len(args.laws)} laws, {args.scenario} scenario, {duration:.1f} s each, offline transport, "
               f"{args.state} state, {args.jobs} at a time ...", flush=True)
         try:
-            with Workers(args.jobs) as workers:
+            with Workers(args.jobs) as workers, SimulatedTime(duration * len(args.laws), "all laws") as meter:
                 tasks = [(args.scenario, tuple(args.config), law, out, duration, args.state) for law in args.laws]
-                results = workers.map(run_offline_task, tasks, progress=_report_run)
+
+                def finished(result: RunResult) -> None:
+                    _report_run(result)
+                    meter.advance(result.simulated_s)
+
+                results = workers.map(run_offline_task, tasks, progress=finished)
         except ExperimentError as exc:
             print(f"flexbase-experiment: error: {exc}", file=sys.stderr)
             return 1
@@ -87,11 +93,14 @@ def main(argv: Sequence[str] | None = None) -> int:
             print(f"[{law}] {args.scenario} scenario, {duration:.1f} s, {args.transport} transport, "
                   f"{args.state} state ...", flush=True)
             try:
-                if args.transport == "offline":
-                    result = run_offline(scenario, law, out, duration_s=duration, state_source=args.state)
-                else:
-                    result = run_ros(scenario, law, out, duration_s=duration, state_source=args.state,
-                                     pacing=args.pacing)
+                with SimulatedTime(duration, f"[{law}]") as meter:
+                    if args.transport == "offline":
+                        result = run_offline(scenario, law, out, duration_s=duration, state_source=args.state,
+                                             progress=meter.set)
+                    else:
+                        result = run_ros(scenario, law, out, duration_s=duration, state_source=args.state,
+                                         pacing=args.pacing, progress=meter.set)
+                    meter.set(result.simulated_s)
             except ExperimentError as exc:
                 print(f"flexbase-experiment: error: {exc}", file=sys.stderr)
                 return 1

@@ -86,7 +86,7 @@ def main(argv: Sequence[str] | None = None) -> int:
           f"{args.state} state, {min(args.jobs, len(values))} process(es)", flush=True)
     result = run_sweep(scenario, args.law, args.param, values, duration_s=duration, state_source=args.state,
                        jobs=args.jobs, linear=not args.no_linear, bag_dir=out / "bags" if args.keep_bags else None,
-                       progress=lambda line: print(line, flush=True))
+                       progress=lambda line: print(line, flush=True), meter=f"[{args.law}] {args.param}")
     result["command"] = "flexbase-sweep " + " ".join(sys.argv[1:] if argv is None else argv)
     target = out / "sweep.json"
     target.write_text(json.dumps(jsonable(result), indent=2, allow_nan=False) + "\n", encoding="utf-8")

@@ -46,6 +46,7 @@ import numpy as np
 import pinocchio as pin
 
 from flexbase_control.core.laws.params import LAW_NAMES
+from flexbase_control.study.processes import DiagnosticsListener, NodeSystem, ros_environment, status_named
 
 _LOCAL = pin.ReferenceFrame.LOCAL
 #: the rate of the control loop and of a lockstep bridge's steps in the scenarios
@@ -184,7 +185,6 @@ def _ros_system(duration_s: float, pacing: str, out: Path, controller_params: di
     import yaml
 
     from flexbase_control.study.experiment import Scenario
-    from flexbase_control.study.processes import NodeSystem, ros_environment
     from flexbase_control.study.ros_runs import run_parameters
 
     scenario = Scenario.load("release")
@@ -196,7 +196,7 @@ def _ros_system(duration_s: float, pacing: str, out: Path, controller_params: di
     diagnostics: dict[str, dict[str, str]] = {}
     with NodeSystem([*scenario.files, run_file], out, env) as system:
         procs = system.processes
-        listener = _DiagnosticsListener(system.env)
+        listener = DiagnosticsListener(system.env)
         cpu0 = {name: _cpu_seconds(p.pid) for name, p in procs.items()}
         wall0 = time.monotonic()
         cpu_seconds = dict(cpu0)
@@ -218,52 +218,6 @@ def _ros_system(duration_s: float, pacing: str, out: Path, controller_params: di
     return {"diagnostics": diagnostics, "cpu_percent": cpu, "wall_s": wall}
 
 
-class _DiagnosticsListener:
-    """Collects the latest /diagnostics values per status name."""
-
-    def __init__(self, env: dict[str, str]):
-        import rclpy
-        from diagnostic_msgs.msg import DiagnosticArray
-
-        from flexbase_control.ros.common import QOS_RELIABLE
-
-        os.environ["ROS_AUTOMATIC_DISCOVERY_RANGE"] = env["ROS_AUTOMATIC_DISCOVERY_RANGE"]
-        self.context = rclpy.context.Context()
-        rclpy.init(context=self.context, domain_id=int(env["ROS_DOMAIN_ID"]),
-                   signal_handler_options=rclpy.signals.SignalHandlerOptions.NO)
-        self.node = rclpy.create_node("flexbase_bench", context=self.context, enable_rosout=False)
-        self.latest: dict[str, dict[str, str]] = {}
-        self.node.create_subscription(DiagnosticArray, "/diagnostics", self._on, QOS_RELIABLE)
-        self.executor = rclpy.executors.SingleThreadedExecutor(context=self.context)
-        self.executor.add_node(self.node)
-
-    def _on(self, msg) -> None:
-        for st in msg.status:
-            self.latest[st.name] = {kv.key: kv.value for kv in st.values}
-
-    def spin(self, seconds: float, into: dict[str, dict[str, str]]) -> None:
-        """Process messages for ``seconds``; copy the latest values into ``into``."""
-        end = time.monotonic() + seconds
-        while time.monotonic() < end:
-            self.executor.spin_once(timeout_sec=0.05)
-        into.update(self.latest)
-
-    def close(self) -> None:
-        """Release the ROS context."""
-        import rclpy
-
-        self.executor.remove_node(self.node)
-        self.node.destroy_node()
-        rclpy.try_shutdown(context=self.context)
-
-
-def _status_named(diagnostics: dict[str, dict[str, str]], part: str) -> dict[str, str]:
-    for name, values in diagnostics.items():
-        if part in name:
-            return values
-    return {}
-
-
 #: how the benchmark runs the controller's loop: its own thread with absolute deadlines, pinned to the
 #: last CPU at SCHED_FIFO priority where permitted (the node falls back to normal scheduling with a
 #: warning where not); `flexbase-bench --compare-loops` compares this with the rclpy timer
@@ -283,7 +237,7 @@ def loop_figures(duration_s: float, loop: dict[str, Any] | None = None) -> dict[
         settings["cpu"] = _last_cpu()
     with tempfile.TemporaryDirectory() as tmp:
         result = _ros_system(duration_s, "realtime", Path(tmp), {"loop": settings})
-    loop = _status_named(result["diagnostics"], "control loop")
+    loop = status_named(result["diagnostics"], "control loop")
     if not loop:
         raise RuntimeError("no diagnostics from the controller's control loop")
     return {"rate_hz": float(loop["rate_hz_run"]), "period_jitter_p99_us": float(loop["period_jitter_p99_us_run"]),
@@ -326,7 +280,7 @@ def lockstep_rtf(duration_s: float) -> float:
     """
     with tempfile.TemporaryDirectory() as tmp:
         result = _ros_system(duration_s, "lockstep", Path(tmp))
-    bridge = _status_named(result["diagnostics"], "sim_bridge")
+    bridge = status_named(result["diagnostics"], "sim_bridge")
     if "rate_hz_run" not in bridge:
         raise RuntimeError("no whole-run step rate in the sim bridge's diagnostics")
     return float(bridge["rate_hz_run"]) / CONTROL_RATE_HZ

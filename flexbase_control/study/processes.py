@@ -163,3 +163,50 @@ class NodeSystem:
         """The exit code of a node that has ended (None while it runs or if it never started)."""
         proc = self.processes.get(name)
         return None if proc is None else proc.returncode
+
+
+class DiagnosticsListener:
+    """Collects the latest /diagnostics values per status name."""
+
+    def __init__(self, env: dict[str, str]):
+        import rclpy
+        from diagnostic_msgs.msg import DiagnosticArray
+
+        from flexbase_control.ros.common import QOS_RELIABLE
+
+        os.environ["ROS_AUTOMATIC_DISCOVERY_RANGE"] = env["ROS_AUTOMATIC_DISCOVERY_RANGE"]
+        self.context = rclpy.context.Context()
+        rclpy.init(context=self.context, domain_id=int(env["ROS_DOMAIN_ID"]),
+                   signal_handler_options=rclpy.signals.SignalHandlerOptions.NO)
+        self.node = rclpy.create_node("flexbase_run_monitor", context=self.context, enable_rosout=False)
+        self.latest: dict[str, dict[str, str]] = {}
+        self.node.create_subscription(DiagnosticArray, "/diagnostics", self._on, QOS_RELIABLE)
+        self.executor = rclpy.executors.SingleThreadedExecutor(context=self.context)
+        self.executor.add_node(self.node)
+
+    def _on(self, msg) -> None:
+        for st in msg.status:
+            self.latest[st.name] = {kv.key: kv.value for kv in st.values}
+
+    def spin(self, seconds: float, into: dict[str, dict[str, str]]) -> None:
+        """Process messages for ``seconds``; copy the latest values into ``into``."""
+        end = time.monotonic() + seconds
+        while time.monotonic() < end:
+            self.executor.spin_once(timeout_sec=0.05)
+        into.update(self.latest)
+
+    def close(self) -> None:
+        """Release the ROS context."""
+        import rclpy
+
+        self.executor.remove_node(self.node)
+        self.node.destroy_node()
+        rclpy.try_shutdown(context=self.context)
+
+
+def status_named(diagnostics: dict[str, dict[str, str]], part: str) -> dict[str, str]:
+    """The values of the first status whose name contains ``part`` ({} if none)."""
+    for name, values in diagnostics.items():
+        if part in name:
+            return values
+    return {}

@@ -41,6 +41,7 @@ from flexbase_control.study.claims import (
 from flexbase_control.study.experiment import Scenario
 from flexbase_control.study.friction import ReproduceError
 from flexbase_control.study.linear import linearize
+from flexbase_control.study.progress import SimulatedTime
 from flexbase_control.study.sweep import simulate, summary
 from flexbase_control.study.workers import Workers
 
@@ -88,7 +89,8 @@ def run_bag_task(task: BagTask) -> dict[str, Any]:
                          state_source=task.state_source)
     run = load_run(result.bag)
     metrics = metrics_from_run(run)
-    return {"law": task.law, "bag": str(result.bag), "wall_s": result.wall_s, "notes": result.notes,
+    return {"law": task.law, "bag": str(result.bag), "wall_s": result.wall_s, "simulated_s": result.simulated_s,
+            "notes": result.notes,
             "metrics": metrics, "base_axis_rms_m": base_axis_rms(run),
             "task_position_rms_m": task_position_rms(metrics)}
 
@@ -217,9 +219,13 @@ def reproduce(out: Path, *, laws: Sequence[str] = LAW_NAMES, durations: Mapping[
                                       ("disturbance", disturbance, DISTURBANCE_STATE)):
             say(f"{name}: {', '.join(laws)}, {durations[name]:g} s, {state} state")
             tasks = [BagTask(scenario, law, str(out / name), durations[name], state) for law in laws]
-            results = workers.map(run_bag_task, tasks, lambda r: say(
-                f"  {r['law']}: settling {r['metrics']['base_settling_time_s']}, peak "
-                f"{r['metrics']['base_peak_deflection_m']:.4f} m ({r['wall_s']:.0f} s wall)"))
+            with SimulatedTime(durations[name] * len(laws), f"  {name}") as meter:
+                def finished(r: dict[str, Any], meter: SimulatedTime = meter) -> None:
+                    say(f"  {r['law']}: settling {r['metrics']['base_settling_time_s']}, peak "
+                        f"{r['metrics']['base_peak_deflection_m']:.4f} m ({r['wall_s']:.0f} s wall)")
+                    meter.advance(r["simulated_s"])
+
+                results = workers.map(run_bag_task, tasks, finished)
             reproduction[name] = {"state_source": state, "duration_s": durations[name],
                                   "laws": {r["law"]: r for r in results}}
         say("release with the true state")
@@ -252,7 +258,7 @@ def _run_sweeps(out: Path, scenarios: Mapping[str, Scenario], laws: Sequence[str
             continue
         say(f"sweep {law} in the {scenario_name} scenario: {param} over {list(values)}")
         result = run_sweep(scenarios[scenario_name], law, param, values, duration_s=duration, state_source="truth",
-                           jobs=jobs, progress=lambda line: say(f"  {line}"))
+                           jobs=jobs, progress=lambda line: say(f"  {line}"), meter=f"  sweep {law} {param}")
         listed = ",".join(f"{v:g}" for v in values)
         result["command"] = (f"flexbase-sweep --law {law} --param {param} --values {listed} "
                              f"--scenario {scenario_name} --duration {duration:g} --jobs {jobs}")

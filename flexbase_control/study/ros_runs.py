@@ -13,13 +13,20 @@ The processes are started, watched and stopped by flexbase_control.study.process
 from __future__ import annotations
 
 import time
+from collections.abc import Callable
 from pathlib import Path
 
 import numpy as np
 import yaml
 
 from flexbase_control.study.experiment import ExperimentError, RunResult, Scenario, custom_data
-from flexbase_control.study.processes import STARTUP_TIMEOUT_S, NodeFailure, NodeSystem
+from flexbase_control.study.processes import (
+    STARTUP_TIMEOUT_S,
+    DiagnosticsListener,
+    NodeFailure,
+    NodeSystem,
+    status_named,
+)
 
 PACINGS = ("lockstep", "realtime")
 
@@ -38,8 +45,11 @@ def run_parameters(law: str, bag: Path, duration_s: float, pacing: str) -> dict:
 
 
 def run_ros(scenario: Scenario, law: str, out_dir: Path, *, duration_s: float, state_source: str = "estimated",
-            pacing: str = "lockstep", progress=None, node_parameters: dict[str, dict] | None = None) -> RunResult:
+            pacing: str = "lockstep", progress: Callable[[float], None] | None = None,
+            node_parameters: dict[str, dict] | None = None) -> RunResult:
     """One law through one scenario over DDS; the bag at ``out_dir/<law>/bag``, logs at ``out_dir/<law>/logs``.
+
+    ``progress(t_s)`` is told the sim bridge's simulated time as the run goes (from its /diagnostics).
 
     ``node_parameters`` ({node: {name: value}}) adds to, or overrides, the run's parameters of those nodes.
     """
@@ -67,8 +77,21 @@ def run_ros(scenario: Scenario, law: str, out_dir: Path, *, duration_s: float, s
     wall0 = time.perf_counter()
     try:
         with system:
-            # lockstep may run slower than real time on a loaded machine; allow generously, then stop
-            system.wait_for_bridge(STARTUP_TIMEOUT_S + 30.0 * duration_s)
+            listener = DiagnosticsListener(system.env) if progress is not None else None
+            try:
+                def report() -> None:  # the bridge's simulated time, from its /diagnostics (1 Hz)
+                    diagnostics: dict[str, dict[str, str]] = {}
+                    listener.spin(0.2, diagnostics)
+                    t = status_named(diagnostics, "sim_bridge").get("sim_time_s")
+                    if t is not None:
+                        progress(float(t))
+
+                # lockstep may run slower than real time on a loaded machine; allow generously, then stop
+                system.wait_for_bridge(STARTUP_TIMEOUT_S + 30.0 * duration_s,
+                                       while_waiting=report if listener is not None else None)
+            finally:
+                if listener is not None:
+                    listener.close()
     except NodeFailure as exc:
         raise ExperimentError(str(exc)) from None
     wall = time.perf_counter() - wall0

@@ -33,6 +33,7 @@ from flexbase_control.core.laws.params import GAIN_SPECS, LAW_NAMES, LawParamete
 from flexbase_control.study.analysis import FACT_KEYS, RunData, ScenarioFacts, metrics_from_run, task_errors
 from flexbase_control.study.experiment import ExperimentError, OfflineLoop, Scenario, StepRecord, drive
 from flexbase_control.study.linear import linearize
+from flexbase_control.study.progress import SimulatedTime
 from flexbase_control.study.workers import Workers, check_jobs
 from flexbase_control.topics import TOPIC_BASE_TRUTH, TOPIC_EFFORT_COMMANDS
 
@@ -150,17 +151,18 @@ def run_point(task: SweepTask) -> dict[str, Any]:
                                  state_source=task.state_source, controller_params=params)
             metrics = compute_metrics(result.bag)
             reason = result.notes[0] if result.notes else None
-            wall = result.wall_s
+            wall, simulated = result.wall_s, result.simulated_s
             point["bag"] = str(result.bag)
         else:
             outcome = simulate(task.scenario, task.law, duration_s=task.duration_s,
                                state_source=task.state_source, controller_params=params)
             metrics, reason, wall = outcome.metrics, outcome.diverged_reason, outcome.wall_s
+            simulated = outcome.simulated_s
     except (ExperimentError, LawParameterError, ValueError) as exc:
         point.update(error=f"{type(exc).__name__}: {exc}", diverged=True)
         return point
     point.update(summary(metrics))
-    point.update(diverged_reason=reason, wall_s=wall)
+    point.update(diverged_reason=reason, wall_s=wall, simulated_s=simulated)
     if task.linear:
         modes = linearize(task.scenario, task.law, params)
         point["linear"] = {"stable": modes.stable, "max_real_part_per_s": modes.max_real_part,
@@ -209,16 +211,25 @@ def best_point(points: Sequence[Mapping[str, Any]], scenario: str) -> Mapping[st
 
 def run_sweep(scenario: Scenario, law: str, param: str, values: Sequence[float], *, duration_s: float,
               state_source: str = "truth", jobs: int = 1, linear: bool = True, bag_dir: Path | None = None,
-              progress: Callable[[str], None] | None = None) -> dict[str, Any]:
-    """Run the sweep (``jobs`` worker processes; 1 = in this process); the JSON-ready result."""
+              progress: Callable[[str], None] | None = None, meter: str | None = None) -> dict[str, Any]:
+    """Run the sweep (``jobs`` worker processes; 1 = in this process); the JSON-ready result.
+
+    ``progress`` gets a line per value as it finishes; ``meter`` names a bar (or, in a log, lines)
+    of the sweep's simulated time (flexbase_control.study.progress).
+    """
     check_sweep_param(law, param)
     values = check_values(param, values)
     check_jobs(jobs)
     tasks = [SweepTask(scenario, law, param, value, duration_s, state_source, linear,
                        None if bag_dir is None else str(bag_dir)) for value in values]
     wall0 = time.perf_counter()
-    report = None if progress is None else (lambda point: progress(_progress_line(law, param, point)))
-    with Workers(min(jobs, len(tasks))) as workers:
+    with Workers(min(jobs, len(tasks))) as workers, SimulatedTime(
+            duration_s * len(tasks), meter or "", enabled=meter is not None) as simulated:
+        def report(point: dict[str, Any]) -> None:
+            if progress is not None:
+                progress(_progress_line(law, param, point))
+            simulated.advance(point.get("simulated_s", duration_s))
+
         points = workers.map(run_point, tasks, report)
     best = best_point(points, scenario.name)
     spec = GAIN_SPECS[param]
