@@ -97,14 +97,12 @@ import sys
 import threading
 import time
 from collections.abc import Sequence
-from dataclasses import fields
 from typing import Any
 
 import numpy as np
 from diagnostic_msgs.msg import DiagnosticArray
 from geometry_msgs.msg import PoseStamped
 from nav_msgs.msg import Odometry
-from rcl_interfaces.msg import ParameterDescriptor
 from rclpy.executors import SingleThreadedExecutor
 from rclpy.node import Node
 from rclpy.parameter import Parameter
@@ -114,6 +112,7 @@ from std_msgs.msg import Float64MultiArray
 
 from flexbase_control.core.inputs import InputFault, check_effort_command
 from flexbase_control.core.realtime import RateStats
+from flexbase_control.ros import schema
 from flexbase_control.ros.common import (
     OK,
     QOS_HIGH_RATE,
@@ -125,7 +124,6 @@ from flexbase_control.ros.common import (
     LoopOwnedGroup,
     MessageWaiter,
     NodeStartError,
-    ParamSpec,
     run_node,
     s_to_stamp,
     status,
@@ -145,11 +143,9 @@ from flexbase_control.topics import (
     TOPIC_JOINT_STATES,
     TOPIC_MARKER_POSE,
 )
-from sim_bridge.camera import CameraConfig
-from sim_bridge.scenario import DEFAULTS, SCENARIOS, ScenarioError, scenario_camera, scenario_plant
+from sim_bridge.scenario import ScenarioError, scenario_camera, scenario_plant
 
 NODE_NAME = "sim_bridge"
-PACING_MODES = ("realtime", "lockstep")
 #: a realtime loop later than this behind its deadline starts a new schedule rather than bursting
 MAX_CATCH_UP_S = 0.01
 #: lockstep start-up: time for discovery to finish on both sides once the partners are seen
@@ -168,106 +164,8 @@ _ANSWER_TOLERANCE_NS = 1000
 _TIME_EPS_S = 1e-9
 
 
-def _camera_specs() -> list[ParamSpec]:
-    defaults = CameraConfig()
-    meanings = {
-        "rate_hz": "camera sampling rate, Hz", "noise_std_m": "white measurement noise per axis, m (std)",
-        "latency_s": "delay from capture to delivery, s", "dropout_rate_hz": "dropout burst onsets per second",
-        "dropout_burst_s": "length of a dropout burst, s", "outlier_probability": "probability of an outlier",
-        "outlier_magnitude_m": "displacement of an outlier, m", "seed": "seed of the camera's random streams",
-    }
-    specs = [ParamSpec(f"camera.{f.name}", getattr(defaults, f.name), meanings[f.name], read_only=True)
-             for f in fields(CameraConfig) if f.name in meanings]
-    specs.append(ParamSpec("camera.forced_dropouts", Parameter.Type.DOUBLE_ARRAY,
-                           "scripted dropout windows [start_s, end_s, start_s, end_s, ...] (simulated time)",
-                           read_only=True))
-    return specs
-
-
-def parameter_specs() -> list[ParamSpec]:
-    """The node's parameters, except the spring values of dynamic type (SPRING_SPECS) and `joints` (declared
-    once the model gives its default)."""
-    ro = {"read_only": True}
-    return [
-        ParamSpec("scenario", DEFAULTS["scenario"], f"scenario: {' | '.join(SCENARIOS)}", **ro),
-        ParamSpec("model_file", DEFAULTS["model_file"], "MJCF model: a path or a shipped model name", **ro),
-        ParamSpec("stiffness.type", DEFAULTS["stiffness.type"], "base spring: linear | cubic", **ro),
-        ParamSpec("guide_viscous_ns_per_m", Parameter.Type.DOUBLE,
-                  "viscous friction of each base joint, N s/m (unset: the model file's damping)", **ro),
-        ParamSpec("guide_stiction_n", Parameter.Type.DOUBLE,
-                  "stiction (Coulomb) friction of each base joint, N (unset: the model file's frictionloss)", **ro),
-        ParamSpec("initial.q_m_rad", DEFAULTS["initial.q_m_rad"], "initial arm joint positions, rad", **ro),
-        ParamSpec("initial.base_offset_m", Parameter.Type.DOUBLE_ARRAY,
-                  "initial base position relative to its rest point b_rest, m per base axis (unset: zeros)", **ro),
-        ParamSpec("release.time_s", DEFAULTS["release.time_s"], "release scenario: when the held base is let go, s",
-                  **ro),
-        ParamSpec("disturbance.start_s", DEFAULTS["disturbance.start_s"],
-                  "disturbance scenario: the end-effector force acts for t > start_s, s", **ro),
-        ParamSpec("disturbance.amplitude_n", DEFAULTS["disturbance.amplitude_n"], "force amplitude, N", **ro),
-        ParamSpec("disturbance.direction", DEFAULTS["disturbance.direction"], "force direction (normalised)", **ro),
-        ParamSpec("disturbance.omega_rad_s", Parameter.Type.DOUBLE,
-                  "force frequency, rad/s (unset: sqrt(2260 N/m / m) as in Eq. (26))", **ro),
-        ParamSpec("disturbance.frame", DEFAULTS["disturbance.frame"], "frame of direction: world | ee", **ro),
-        *_camera_specs(),
-        ParamSpec("rate_hz", DEFAULTS["rate_hz"], "physics and /joint_states rate, Hz (torque interface)", **ro),
-        ParamSpec("substeps", DEFAULTS["substeps"], "physics steps per control period", **ro),
-        ParamSpec("pacing", "realtime", "realtime (wall-clock deadlines) | lockstep (wait for the answers)", **ro),
-        ParamSpec("command_timeout_s", 0.005, "a command older than this is replaced by zero torque, s "
-                  "(wall time when realtime, simulated time when lockstep)", **ro),
-        ParamSpec("sim_time", True, "publish /clock and stamp everything with simulation time", **ro),
-        ParamSpec("base_truth_rate_hz", 1000.0, "rate of /flexbase/sim/base_truth, Hz (at least; a divisor "
-                  "of rate_hz is exact)", **ro),
-        ParamSpec("duration_s", 0.0, "stop and exit after this much simulated time, s (0: run until stopped)", **ro),
-        ParamSpec("start_on_command", True, "realtime: hold t = 0 until the first valid command "
-                  "(lockstep always does)", **ro),
-        ParamSpec("lockstep.command_wait_s", 1.0, "lockstep: wall time to wait for the answer to a joint state, s",
-                  **ro),
-        ParamSpec("lockstep.joint_state_subscribers", 2, "lockstep: start once this many nodes subscribe to "
-                  "/joint_states (controller and estimator; 3 with a recorder)", read_only=True),
-        ParamSpec("lockstep.wait_for_estimator", True, "lockstep: wait for the estimator's answer to each marker",
-                  **ro),
-        ParamSpec("lockstep.estimator_wait_s", 1.0, "lockstep: wall time to wait for the estimator's answer, s",
-                  **ro),
-    ]
-
-
-#: declared once the model is loaded, with the model's arm joint order as its default
-JOINTS_DESCRIPTION = "joint order of the commands and of /joint_states (default: the model's arm joint order)"
-#: the spring's values may be a scalar or one value per base axis, so their type is dynamic
-SPRING_SPECS = (
-    ParamSpec("stiffness.k_n_per_m", DEFAULTS["stiffness.k_n_per_m"], "spring stiffness, N/m (scalar or per axis)",
-              read_only=True),
-    ParamSpec("stiffness.c_per_m2", None, "cubic spring: hardening coefficient, 1/m^2 (scalar or per axis)",
-              read_only=True),
-)
-
-
-def declare_with_dynamic(node: Node, specs: Sequence[ParamSpec], dynamic: Sequence[ParamSpec]) -> dict[str, Any]:
-    """nodes.common.declare for ``specs`` and ``dynamic``, the parameters whose type the file chooses.
-
-    Values back, NodeStartError naming a parameter of the wrong type, as declare; the check for
-    parameters the file sets that nothing declares is log_unused_parameters, once all are declared.
-    """
-    values = {}
-    for spec in dynamic:
-        descriptor = ParameterDescriptor(description=spec.description, read_only=spec.read_only,
-                                         dynamic_typing=True)
-        values[spec.name] = node.declare_parameter(spec.name, spec.default, descriptor).value
-    for spec in specs:
-        descriptor = ParameterDescriptor(description=spec.description, read_only=spec.read_only)
-        try:
-            values[spec.name] = node.declare_parameter(spec.name, spec.default, descriptor).value
-        except Exception as exc:  # wrong type in the file: rclpy raises InvalidParameterTypeException
-            raise NodeStartError(f"{spec.name}: {exc}") from None
-    return values
-
-
-def log_unused_parameters(node: Node) -> None:
-    """Log, once, the parameters the file sets for this node that it has not declared (typos)."""
-    overrides = set(getattr(node, "_parameter_overrides", {}))
-    ignored = sorted(name for name in overrides - {"use_sim_time"} if not node.has_parameter(name))
-    if ignored:
-        node.get_logger().info(f"parameters not used by this node (ignored): {', '.join(ignored)}")
+#: every parameter: names, types, defaults, units, valid values (sim_bridge/schemas/sim_bridge.yaml)
+SCHEMA = schema.load_resource("sim_bridge", "schemas/sim_bridge.yaml")
 
 
 _LoopOwned = LoopOwnedGroup  # the subscriptions the stepping loop takes from itself
@@ -285,35 +183,21 @@ def tighten_timer_slack(slack_ns: int = TIMER_SLACK_NS) -> bool:
     return prctl(_PR_SET_TIMERSLACK, slack_ns, 0, 0, 0) == 0
 
 
-def _positive(values: dict[str, Any], name: str, *, allow_zero: bool = False) -> float:
-    value = float(values[name])
-    if not math.isfinite(value) or value < 0 or (value == 0 and not allow_zero):
-        raise NodeStartError(f"{name}: must be {'>= 0' if allow_zero else 'positive'} and finite, got {value}")
-    return value
-
-
 class SimBridge(Node):
     """The simulation bridge node (see the module doc); start() runs the stepping loop in its own thread."""
 
     def __init__(self, **node_kwargs: Any):
         super().__init__(NODE_NAME, **node_kwargs)
-        values = declare_with_dynamic(self, parameter_specs(), SPRING_SPECS)
-        for spec in parameter_specs():
-            # `[]` in a parameter file arrives as "not set", which the scenario would silently read as its default
-            if isinstance(spec.default, list) and values[spec.name] is None:
-                raise NodeStartError(f"{spec.name}: expected {len(spec.default)} values, got an empty list")
+        # each value checked against its type and range; `[]` for a list the scenario needs arrives as "not set",
+        # which the schema refuses (not_empty) rather than letting the scenario read its default
+        values = SCHEMA.declare(self)
         self._configure(values)
         try:
             self.plant = scenario_plant(values)
             self.camera = scenario_camera(values)
         except ScenarioError as exc:
             raise NodeStartError(str(exc)) from None
-        try:
-            joints = self.declare_parameter("joints", list(self.plant.arm_joint_names), ParameterDescriptor(
-                description=JOINTS_DESCRIPTION, read_only=True)).value
-        except Exception as exc:  # not a list of strings
-            raise NodeStartError(f"joints: {exc}") from None
-        log_unused_parameters(self)
+        joints = SCHEMA.declare_deferred(self, "joints", list(self.plant.arm_joint_names))  # the model's order
         self._configure_joints(joints)
         if self.get_parameter("use_sim_time").value:
             # the bridge is the clock: following its own /clock would only load its executor
@@ -328,28 +212,25 @@ class SimBridge(Node):
     # ----- configuration --------------------------------------------------------------------
 
     def _configure(self, values: dict[str, Any]) -> None:
+        # the values passed the schema; what it cannot say, rules between parameters, is checked here
         self.scenario = values["scenario"]
         self.pacing = values["pacing"]
-        if self.pacing not in PACING_MODES:
-            raise NodeStartError(f"pacing: expected one of {', '.join(PACING_MODES)}, got {self.pacing!r}")
         self.lockstep = self.pacing == "lockstep"
-        self.rate_hz = _positive(values, "rate_hz")
-        self.command_timeout_s = _positive(values, "command_timeout_s")
-        truth_rate = _positive(values, "base_truth_rate_hz")
+        self.rate_hz = float(values["rate_hz"])
+        self.command_timeout_s = float(values["command_timeout_s"])
+        truth_rate = float(values["base_truth_rate_hz"])
         if truth_rate > self.rate_hz * (1 + 1e-9):
             raise NodeStartError(f"base_truth_rate_hz: {truth_rate:g} Hz exceeds rate_hz = {self.rate_hz:g} Hz")
         self.truth_every = max(1, math.floor(self.rate_hz / truth_rate + 1e-9))
-        self.duration_s = _positive(values, "duration_s", allow_zero=True)
+        self.duration_s = float(values["duration_s"])
         self.sim_time = bool(values["sim_time"])
         if self.lockstep and not self.sim_time:
             raise NodeStartError("sim_time: lockstep pacing runs at its own speed, so it needs sim_time true")
         self.start_on_command = bool(values["start_on_command"]) or self.lockstep
-        self.command_wait_s = _positive(values, "lockstep.command_wait_s")
-        self.estimator_wait_s = _positive(values, "lockstep.estimator_wait_s")
+        self.command_wait_s = float(values["lockstep.command_wait_s"])
+        self.estimator_wait_s = float(values["lockstep.estimator_wait_s"])
         self.wait_for_estimator = bool(values["lockstep.wait_for_estimator"])
         self.joint_state_subscribers = int(values["lockstep.joint_state_subscribers"])
-        if self.joint_state_subscribers < 1:
-            raise NodeStartError(f"lockstep.joint_state_subscribers: must be >= 1, got {self.joint_state_subscribers}")
 
     def _configure_joints(self, joints: Sequence[str]) -> None:
         model_order = list(self.plant.arm_joint_names)

@@ -8,7 +8,7 @@ from __future__ import annotations
 import math
 import sys
 import time
-from collections.abc import Callable, Mapping, Sequence
+from collections.abc import Callable, Iterable, Mapping, Sequence
 from dataclasses import dataclass
 from typing import Any
 
@@ -72,11 +72,12 @@ class ParamSpec:
     dynamic_typing: bool = False
 
 
-def declare(node: Node, specs: Sequence[ParamSpec]) -> dict[str, Any]:
+def declare(node: Node, specs: Sequence[ParamSpec], also_known: Iterable[str] = (),
+            log_ignored: bool = True) -> dict[str, Any]:
     """Declare the parameters and return their values (from the parameter file where given).
 
-    Parameters the file sets for this node that no spec declares are logged once as ignored,
-    so a typo does not pass silently.
+    Parameters the file sets for this node that neither a spec nor ``also_known`` (those the node
+    declares later) names are logged once as ignored, so a typo does not pass silently.
     """
     values = {}
     for spec in specs:
@@ -87,10 +88,10 @@ def declare(node: Node, specs: Sequence[ParamSpec]) -> dict[str, Any]:
         except Exception as exc:  # wrong type in the file: rclpy raises InvalidParameterTypeException
             raise NodeStartError(f"{spec.name}: {exc}") from None
         values[spec.name] = param.value
-    declared = {spec.name for spec in specs} | {"use_sim_time"}
+    declared = {spec.name for spec in specs} | set(also_known) | {"use_sim_time"}
     overrides = set(getattr(node, "_parameter_overrides", {}))
     ignored = sorted(overrides - declared)
-    if ignored:
+    if ignored and log_ignored:
         node.get_logger().info(f"parameters not used by this node (ignored): {', '.join(ignored)}")
     return values
 

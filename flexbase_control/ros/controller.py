@@ -30,7 +30,6 @@ the base fall back to CI holding the pose, stale joint states switch to the safe
 from __future__ import annotations
 
 import math
-import os
 import struct
 import sys
 import threading
@@ -51,18 +50,18 @@ from sensor_msgs.msg import JointState
 from std_msgs.msg import Float64MultiArray
 
 from flexbase_control.core.controller import (
-    DEFAULT_Q_DESIRED_RAD,
     MODE_RUN,
     BaseInput,
     ControllerConfigError,
     ControllerCore,
 )
 from flexbase_control.core.inputs import HUGE_DISTANCE_M, InputFault, JointStateReader, StampGuard, check_vector
-from flexbase_control.core.laws.params import GAINS, LawParameterError
+from flexbase_control.core.laws.params import LawParameterError
 from flexbase_control.core.model import ModelError, RobotModel
 from flexbase_control.core.realtime import RateStats, run_at_rate, tune_thread
-from flexbase_control.core.safety import SafetyConfig, SafetyConfigError
+from flexbase_control.core.safety import SafetyConfigError
 from flexbase_control.core.stiffness import StiffnessError, stiffness_from_config
+from flexbase_control.ros import schema
 from flexbase_control.ros.common import (
     ERROR,
     OK,
@@ -75,7 +74,6 @@ from flexbase_control.ros.common import (
     MessageWaiter,
     NodeStartError,
     ParamSpec,
-    declare,
     diagnostic_array,
     drop_clock_subscription,
     ignore_message,
@@ -97,7 +95,6 @@ from flexbase_control.ros.wire import (
 )
 from flexbase_control.topics import TOPIC_BASE_STATE, TOPIC_EFFORT_COMMANDS, TOPIC_JOINT_STATES, TOPIC_MOMENTUM
 
-LOOP_MODES = ("thread", "timer", "triggered")
 #: triggered loop: estimates published while it computes must not push out the one the next joint state names
 QOS_ESTIMATES_TRIGGERED = QoSProfile(depth=10, history=HistoryPolicy.KEEP_LAST,
                                      reliability=ReliabilityPolicy.BEST_EFFORT, durability=DurabilityPolicy.VOLATILE)
@@ -156,44 +153,13 @@ class TaggedEstimates:
                 del store[stamp]
         return pair
 _MODE_LOG_PERIOD_S = 0.5
-_SAFETY_DEFAULTS = SafetyConfig()
 
-#: parameters that can change while running (validated by ControllerCore.update_parameters)
-RUNTIME_PARAMETERS = {"law", *(spec.name for spec in GAINS)}
-
-PARAMETERS: tuple[ParamSpec, ...] = (
-    ParamSpec("law", "pa", "control law: ci | ivd | lvd | pa (run-time)"),
-    ParamSpec("rate_hz", 3000.0, "control rate, Hz", read_only=True),
-    ParamSpec("model_file", "miro_flexbase_3d.xml", "robot model (MJCF path or shipped name)", read_only=True),
-    ParamSpec("stiffness.type", "linear", "base spring: linear | cubic", read_only=True),
-    ParamSpec("stiffness.k_n_per_m", 2260.0, "spring stiffness k, N/m", read_only=True),
-    ParamSpec("stiffness.c_per_m2", 0.0, "cubic hardening c, 1/m^2 (cubic springs only)", read_only=True),
-    ParamSpec("task.q_desired_rad", list(DEFAULT_Q_DESIRED_RAD), "arm configuration of the task x_d, rad",
-              read_only=True),
-    *(ParamSpec(spec.name, spec.default, spec.description + " (run-time)", dynamic_typing=True) for spec in GAINS),
-    ParamSpec("enable.mode", "always", "when the law takes over from CI: always | base_above | base_below",
-              read_only=True),
-    ParamSpec("enable.axis", 0, "base coordinate of the enable condition", read_only=True),
-    ParamSpec("enable.threshold_m", 0.0, "enable threshold on b - b_d, m", read_only=True),
-    ParamSpec("safety.effort_limit_scale", _SAFETY_DEFAULTS.effort_limit_scale,
-              "fraction of the model's torque limits allowed", read_only=True),
-    ParamSpec("safety.max_effort_rate_nm_per_s", _SAFETY_DEFAULTS.max_effort_rate_nm_per_s,
-              "largest torque change per second, N m/s", read_only=True),
-    ParamSpec("safety.joint_state_timeout_s", _SAFETY_DEFAULTS.joint_state_timeout_s,
-              "joint states older than this switch to the safe mode, s", read_only=True),
-    ParamSpec("safety.base_state_timeout_s", _SAFETY_DEFAULTS.base_state_timeout_s,
-              "base estimates older than this make the laws fall back to CI, s", read_only=True),
-    ParamSpec("safety.safe_mode_damping_nms_per_rad", _SAFETY_DEFAULTS.safe_mode_damping_nms_per_rad,
-              "joint damping of the safe mode, N m s/rad", read_only=True),
-    ParamSpec("joints", [""], "joint order of the commands (default: the model's arm joints)", read_only=True),
-    ParamSpec("loop.mode", "thread", "thread | timer | triggered (one cycle per joint state)", read_only=True),
-    ParamSpec("loop.estimate_wait_s", 0.5, "triggered: longest wait (wall time) for the base estimate a lockstep "
-              "joint state names, s", read_only=True),
-    ParamSpec("loop.cpu", -1, "pin the loop thread to this CPU (-1: no pinning)", read_only=True),
-    ParamSpec("loop.realtime_priority", 0, "SCHED_FIFO priority of the loop thread (0: normal)", read_only=True),
-    ParamSpec("base_frame_id", "world", "expected frame_id of the base estimate", read_only=True),
-    ParamSpec("diagnostics_period_s", 1.0, "period of /diagnostics, s", read_only=True),
-)
+#: every parameter: names, types, defaults, units, valid values (flexbase_control/ros/schemas/controller.yaml)
+SCHEMA = schema.load("controller")
+#: the declarations made at start
+PARAMETERS: tuple[ParamSpec, ...] = SCHEMA.specs()
+#: parameters that can change while running (validated by the schema, then by ControllerCore.update_parameters)
+RUNTIME_PARAMETERS = SCHEMA.runtime_names()
 
 
 def _stiffness_message(exc: StiffnessError) -> str:
@@ -209,7 +175,7 @@ class ControllerNode(Node):
 
     def __init__(self, **kwargs: Any):
         super().__init__("controller", **kwargs)
-        values = declare(self, PARAMETERS)
+        values = SCHEMA.declare(self)  # each value checked against its type and range
         self.values = values
         try:
             self.robot = RobotModel(values["model_file"])
@@ -230,19 +196,7 @@ class ControllerNode(Node):
             raise NodeStartError(_stiffness_message(exc)) from None
         except (ControllerConfigError, LawParameterError, SafetyConfigError) as exc:
             raise NodeStartError(str(exc)) from None
-        if values["loop.mode"] not in LOOP_MODES:
-            raise NodeStartError(f"loop.mode: expected one of {LOOP_MODES}, got {values['loop.mode']!r}")
-        if not (math.isfinite(values["loop.estimate_wait_s"]) and values["loop.estimate_wait_s"] > 0):
-            raise NodeStartError(f"loop.estimate_wait_s: must be > 0 and finite, got {values['loop.estimate_wait_s']}")
-        if not (math.isfinite(values["diagnostics_period_s"]) and values["diagnostics_period_s"] > 0):
-            raise NodeStartError(f"diagnostics_period_s: must be > 0 and finite, got {values['diagnostics_period_s']}")
-        # refused here rather than ignored (or warned about) by the loop thread once running
-        if values["loop.cpu"] < -1:
-            raise NodeStartError(f"loop.cpu: a CPU number, or -1 for no pinning, got {values['loop.cpu']}")
-        max_priority = os.sched_get_priority_max(os.SCHED_FIFO) if hasattr(os, "SCHED_FIFO") else 99
-        if not 0 <= values["loop.realtime_priority"] <= max_priority:
-            raise NodeStartError(f"loop.realtime_priority: must be 0 (normal) to {max_priority} (SCHED_FIFO), "
-                                 f"got {values['loop.realtime_priority']}")
+        # what the schema cannot say (it needs the model) is checked by the model, the spring, the core and here
         self._setup_joint_order(values["joints"])
         self.period_s = 1.0 / values["rate_hz"]
         self.use_sim_time = bool(self.get_parameter("use_sim_time").value)
@@ -337,6 +291,9 @@ class ControllerNode(Node):
             if param.name not in RUNTIME_PARAMETERS:
                 return SetParametersResult(successful=False,
                                            reason=f"{param.name}: cannot change while running (read-only)")
+            if problem := SCHEMA.problem(param.name, param.value):
+                self.get_logger().warning(f"parameter change refused: {problem}")
+                return SetParametersResult(successful=False, reason=problem)
             changes[param.name] = param.value
         if not changes:
             return SetParametersResult(successful=True)

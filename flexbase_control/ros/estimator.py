@@ -121,6 +121,7 @@ from flexbase_control.core.inputs import (
 )
 from flexbase_control.core.model import ModelError, RobotModel
 from flexbase_control.core.stiffness import StiffnessError, stiffness_from_config
+from flexbase_control.ros import schema
 from flexbase_control.ros.common import (
     ERROR,
     OK,
@@ -133,7 +134,6 @@ from flexbase_control.ros.common import (
     MessageWaiter,
     NodeStartError,
     ParamSpec,
-    declare,
     diagnostic_array,
     drop_clock_subscription,
     ignore_message,
@@ -164,52 +164,10 @@ _HEALTH_LEVEL = {HEALTH_OK: OK, HEALTH_DEGRADED: WARN, HEALTH_UNINITIALISED: WAR
 INTERNAL_ERROR = "internal_error"
 #: what one wake-up of the loop published
 _PUBLISHED_MARKERS, _PUBLISHED_IDLE = "markers", "idle"
-_CONFIG_DEFAULTS = EstimatorConfig()
-#: what each EstimatorConfig field means, for the parameter descriptions (units are in the names)
-_CONFIG_MEANING = {
-    "kind": "filter: model (spring model, KF or EKF) | model_free (constant acceleration)",
-    "measurement_std_m": "camera noise per axis, m",
-    "force_noise_n_sqrt_s": "white force on the momentum, N sqrt(s) (model filter)",
-    "external_force_walk_n_per_sqrt_s": "random walk of the external force, N/sqrt(s) (model filter)",
-    "accel_walk_m_per_s2_per_sqrt_s": "random walk of the acceleration, m/s^2/sqrt(s) (model_free filter)",
-    "gate_probability": "probability that a good measurement passes the outlier gate",
-    "gate_chi2": "Mahalanobis gate d^2 (unset: from gate_probability)",
-    "degraded_timeout_s": "health 'degraded' when the last accepted marker is older than this, s",
-    "lost_timeout_s": "health 'lost' when the last accepted marker is older than this, s",
-    "reinit_after_gated_s": "markers gated without a break this long re-initialise the filter, s",
-    "max_future_s": "stamps further than this ahead of now are refused, s",
-    "history_s": "late markers within this are used at their own time; older stamps are refused, s",
-    "initial_std_b_dot_m_per_s": "initial standard deviation of b-dot, m/s",
-    "initial_std_external_force_n": "initial standard deviation of the external force, N (model filter)",
-    "initial_std_accel_m_per_s2": "initial standard deviation of the acceleration, m/s^2 (model_free filter)",
-}
-
-
-def _config_spec(name: str) -> ParamSpec:
-    default = getattr(_CONFIG_DEFAULTS, name)
-    # a parameter cannot hold None: "unset" (a typed parameter without a value) stands for it
-    return ParamSpec(name, Parameter.Type.DOUBLE if default is None else default, _CONFIG_MEANING[name],
-                     read_only=True)
-
-
-PARAMETERS: tuple[ParamSpec, ...] = (
-    ParamSpec("model_file", "miro_flexbase_3d.xml", "robot model (MJCF path or shipped name)", read_only=True),
-    ParamSpec("stiffness.type", "linear", "base spring: linear | cubic", read_only=True),
-    ParamSpec("stiffness.k_n_per_m", 2260.0, "spring stiffness k, N/m", read_only=True),
-    ParamSpec("stiffness.c_per_m2", 0.0, "cubic hardening c, 1/m^2 (cubic springs only)", read_only=True),
-    *(_config_spec(f.name) for f in fields(EstimatorConfig)),
-    ParamSpec("base_frame_id", "world", "frame_id of the published estimates", read_only=True),
-    ParamSpec("marker_frame_id", "world", "expected frame_id of the marker poses (empty: any)", read_only=True),
-    ParamSpec("marker_origin_m", Parameter.Type.DOUBLE_ARRAY,
-              "world position of the base body origin at b = 0, m (unset or []: from the model)", read_only=True),
-    ParamSpec("idle_publish_period_s", 0.005, "while no marker reaches the filter, publish the prediction "
-              "this often, s", read_only=True),
-    ParamSpec("query_grid_s", 1e-4, "the prediction time is now rounded up to this grid after the filter's "
-              "time, so the filter reuses its discretisations (0: exactly now), s", read_only=True),
-    ParamSpec("clock_jump_tolerance_s", 0.01, "a clock jumping back further than this resets the filter, s",
-              read_only=True),
-    ParamSpec("diagnostics_period_s", 1.0, "period of /diagnostics, s", read_only=True),
-)
+#: every parameter: names, types, defaults, units, valid values (flexbase_control/ros/schemas/estimator.yaml);
+#: the filter's settings are EstimatorConfig's fields under their own names
+SCHEMA = schema.load("estimator")
+PARAMETERS: tuple[ParamSpec, ...] = SCHEMA.specs()
 
 
 def marker_origin_from_model(robot: RobotModel) -> np.ndarray:
@@ -427,7 +385,7 @@ class EstimatorNode(Node):
 
     def __init__(self, **kwargs: Any):
         super().__init__("estimator", **kwargs)
-        values = declare(self, PARAMETERS)
+        values = SCHEMA.declare(self)  # each value checked against its type and range
         self.values = values
         try:
             try:
@@ -447,7 +405,6 @@ class EstimatorNode(Node):
                                            weight=self.robot.weight_on_base(), stiffness=self.stiffness)
         except (ModelError, StiffnessError, EstimatorConfigError, EstimatorInputError) as exc:
             raise NodeStartError(str(exc)) from None
-        self._check_node_parameters(values)
         self.marker_origin = (marker_origin_from_model(self.robot) if not values["marker_origin_m"]
                               else np.array(values["marker_origin_m"], dtype=float))
         self.base_frame_id = values["base_frame_id"]
@@ -521,24 +478,6 @@ class EstimatorNode(Node):
             f"{self.estimator.filter_name} ({self.config.kind}) on {self.robot.path.name}, nb = {self.robot.nb}, "
             f"marker origin ({origin}) m{' [sim time]' if self.use_sim_time else ''}; publishing "
             f"{TOPIC_BASE_STATE} and {TOPIC_MOMENTUM}")
-
-    @staticmethod
-    def _check_node_parameters(values: Mapping[str, Any]) -> None:
-        for name in ("diagnostics_period_s", "idle_publish_period_s"):
-            if not (math.isfinite(values[name]) and values[name] > 0):
-                raise NodeStartError(f"{name}: must be a positive finite number of seconds, got {values[name]}")
-        grid = values["query_grid_s"]
-        if not (math.isfinite(grid) and 0 <= grid <= 1e-3):
-            raise NodeStartError(f"query_grid_s: must lie in [0, 0.001] s, got {grid}")
-        tolerance = values["clock_jump_tolerance_s"]
-        if not (math.isfinite(tolerance) and tolerance >= 0):
-            raise NodeStartError(f"clock_jump_tolerance_s: must be a finite number >= 0 s, got {tolerance}")
-        if not values["base_frame_id"]:
-            raise NodeStartError("base_frame_id: must not be empty (it is the frame_id of the estimates)")
-        origin = values["marker_origin_m"]
-        if origin and (len(origin) != 3 or not all(math.isfinite(v) for v in origin)):
-            raise NodeStartError(f"marker_origin_m: expected 3 finite values in m (or [] for the model's), "
-                                 f"got {list(origin)}")
 
     # ------------------------------------------------------------------ loop
     def _run(self) -> None:

@@ -87,7 +87,6 @@ from diagnostic_msgs.msg import DiagnosticArray
 from rclpy.event_handler import SubscriptionEventCallbacks
 from rclpy.executors import SingleThreadedExecutor
 from rclpy.node import Node
-from rclpy.parameter import Parameter
 from rclpy.qos import DurabilityPolicy, HistoryPolicy, QoSProfile, ReliabilityPolicy
 from rosbags.interfaces import (
     Connection,
@@ -106,6 +105,7 @@ from rosbags.rosbag2.storage_mcap import McapReader, decompress
 
 from flexbase_control.bag import BAG_VERSION, BagError, jazzy_typestore, qos_profile
 from flexbase_control.bag.messages import FLOAT64_MULTI_ARRAY, JOINT_STATE, ODOMETRY, POSE_STAMPED
+from flexbase_control.ros import schema
 from flexbase_control.ros.common import (
     ERROR,
     OK,
@@ -114,8 +114,6 @@ from flexbase_control.ros.common import (
     WARN,
     LoopOwnedGroup,
     NodeStartError,
-    ParamSpec,
-    declare,
     diagnostic_array,
     ignore_message,
     refuse_use_sim_time_changes,
@@ -145,6 +143,9 @@ CONTRACT_TOPIC_TYPES: dict[str, str] = {
 }
 #: other topics whose type is fixed by convention (recorded only when listed)
 KNOWN_TOPIC_TYPES: dict[str, str] = {**CONTRACT_TOPIC_TYPES, "/clock": "rosgraph_msgs/msg/Clock"}
+
+#: every parameter: names, types, defaults, units, valid values (flexbase_control/ros/schemas/recorder.yaml)
+SCHEMA = schema.load("recorder")
 
 #: the ROS distribution whose message definitions the bag carries
 ROS_DISTRO = "jazzy"
@@ -727,22 +728,7 @@ class Recorder(Node):
 
     def __init__(self, **kwargs: Any):
         super().__init__("recorder", **kwargs)
-        values = declare(self, [
-            ParamSpec("output_dir", "", "bag directory to create (must not exist); empty: ./flexbase_<UTC time>",
-                      read_only=True),
-            ParamSpec("topics", list(CONTRACT_TOPIC_TYPES), "topics to record", read_only=True),
-            ParamSpec("reliable_topics", [TOPIC_DIAGNOSTICS], "topics subscribed with reliable QoS (others: "
-                      "best effort)", read_only=True),
-            ParamSpec("queue_depth", 2000, "reader history per topic (keep last), messages", read_only=True),
-            ParamSpec("flush_interval_s", 0.5, "interval at which the MCAP chunk is completed and handed to the "
-                      "OS; bounds what a SIGKILL loses", read_only=True),
-            ParamSpec("min_free_space_mb", 100, "refuse to start, and stop recording, below this free space",
-                      read_only=True),
-            ParamSpec("stop_drain_s", 0.2, "after SIGINT/SIGTERM, keep writing received messages at most this "
-                      "long", read_only=True),
-            ParamSpec("custom_data", Parameter.Type.STRING_ARRAY, "key=value entries for metadata.yaml "
-                      "custom_data", read_only=True),
-        ])
+        values = SCHEMA.declare(self)  # each value checked against its type and range
         self._validate(values)
         self.failed = ""
         self.stop_requested = ""
@@ -790,23 +776,14 @@ class Recorder(Node):
                 out.append(full)
             return out
 
+        # the ranges passed the schema; here what needs rclpy's name rules or the file system
         self.topic_names = resolved("topics", values["topics"])
-        if not self.topic_names:
-            raise NodeStartError("topics: no topic to record")
         self.reliable_topics = set(resolved("reliable_topics", values["reliable_topics"]))
         self.custom_data = _parse_custom_data(values["custom_data"] or [])
         self.queue_depth = int(values["queue_depth"])
-        if not 1 <= self.queue_depth <= 1_000_000:
-            raise NodeStartError(f"queue_depth: must be 1..1000000 messages, got {self.queue_depth}")
         self.flush_interval_s = float(values["flush_interval_s"])
-        if not (math.isfinite(self.flush_interval_s) and 0.0 < self.flush_interval_s <= 3600.0):
-            raise NodeStartError(f"flush_interval_s: must be in (0, 3600] s, got {self.flush_interval_s}")
         self.stop_drain_s = float(values["stop_drain_s"])
-        if not (math.isfinite(self.stop_drain_s) and 0.0 <= self.stop_drain_s <= 60.0):
-            raise NodeStartError(f"stop_drain_s: must be in [0, 60] s, got {self.stop_drain_s}")
         self.min_free_space_mb = int(values["min_free_space_mb"])
-        if self.min_free_space_mb < 0:
-            raise NodeStartError(f"min_free_space_mb: must be >= 0 MB, got {self.min_free_space_mb}")
         output = Path(values["output_dir"]).expanduser() if values["output_dir"] else default_output_dir()
         self.output_dir = output.absolute()
         if self.output_dir.exists() or self.output_dir.is_symlink():

@@ -1,0 +1,319 @@
+# The controller node's parameters (flexbase_control/ros/controller.py), in the format of
+# generate_parameter_library with the additions described in flexbase_control/ros/schema.py.
+# The node declares and validates exactly these; docs/nodes.md's table is written from this file.
+# The gains mirror flexbase_control/core/laws/params.py (GAINS), which the core validates with
+# itself offline; test/test_schemas.py checks that the two agree.
+controller:
+  law:
+    type: string
+    default_value: pa
+    read_only: false
+    description: control law under test
+    validation:
+      one_of<>: [[ci, ivd, lvd, pa]]
+  rate_hz:
+    type: double
+    default_value: 3000.0
+    unit: Hz
+    read_only: true
+    description: control rate
+    validation:
+      gt<>: [0.0]
+  model_file:
+    type: string
+    default_value: miro_flexbase_3d.xml
+    read_only: true
+    description: robot model (MJCF path or shipped name)
+    validation:
+      not_empty<>: []
+    constraints: an MJCF file that loads
+  stiffness:
+    type:
+      type: string
+      default_value: linear
+      read_only: true
+      description: "the base spring the laws assume (cubic: grad psi = k (b + c b^3))"
+      validation:
+        one_of<>: [[linear, cubic]]
+    k_n_per_m:
+      type: double
+      default_value: 2260.0
+      unit: N/m
+      read_only: true
+      description: spring stiffness k
+      validation:
+        gt<>: [0.0]
+      constraints: the spring carries the robot (a rest point within 0.5 m)
+    c_per_m2:
+      type: double
+      default_value: 0.0
+      unit: 1/m^2
+      read_only: true
+      description: cubic hardening c
+      only_when: {stiffness.type: cubic}
+      validation:
+        gt_eq<>: [0.0]
+  task:
+    q_desired_rad:
+      type: double_array
+      default_value: [0.0, 0.6, 0.0, 1.6, 0.0, 0.9, 0.0]
+      unit: rad
+      read_only: true
+      description: arm configuration of the task x_d
+      validation:
+        not_empty<>: []
+      constraints: one value per arm joint of the model, within the joint limits
+    k_pos_n_per_m:
+      type: double
+      default_value: 600.0
+      unit: N/m
+      dynamic_typing: true
+      read_only: false
+      description: K_x position stiffness
+      validation:
+        gt<>: [0.0]
+    k_orient_nm_per_rad:
+      type: double
+      default_value: 24.0
+      unit: N m/rad
+      dynamic_typing: true
+      read_only: false
+      description: K_x orientation stiffness
+      validation:
+        gt<>: [0.0]
+    k_elbow_nm_per_rad:
+      type: double
+      default_value: 18.0
+      unit: N m/rad
+      dynamic_typing: true
+      read_only: false
+      description: K_x elbow stiffness
+      validation:
+        gt<>: [0.0]
+  impedance:
+    d_pos_ns_per_m:
+      type: double
+      default_value: 100.0
+      unit: N s/m
+      dynamic_typing: true
+      read_only: false
+      description: D_x position damping of CI/IVD
+      validation:
+        gt_eq<>: [0.0]
+    d_orient_nms_per_rad:
+      type: double
+      default_value: 5.0
+      unit: N m s/rad
+      dynamic_typing: true
+      read_only: false
+      description: D_x orientation damping of CI/IVD
+      validation:
+        gt_eq<>: [0.0]
+    d_elbow_nms_per_rad:
+      type: double
+      default_value: 0.5
+      unit: N m s/rad
+      dynamic_typing: true
+      read_only: false
+      description: D_x elbow damping of CI/IVD
+      validation:
+        gt_eq<>: [0.0]
+  ivd:
+    d_b_ns_per_m:
+      type: double
+      default_value: 25.0
+      unit: N s/m
+      dynamic_typing: true
+      read_only: false
+      description: D_b base damping of IVD (24)
+      validation:
+        gt_eq<>: [0.0]
+  lvd:
+    kb_n_per_m:
+      type: double
+      default_value: 8000.0
+      unit: N/m
+      dynamic_typing: true
+      read_only: false
+      description: K_b base feedback of LVD (25b)
+      validation:
+        gt_eq<>: [0.0]
+    kr_n_per_m:
+      type: double
+      default_value: 2000.0
+      unit: N/m
+      dynamic_typing: true
+      read_only: false
+      description: K_r CoM stiffness of LVD (25b)
+      validation:
+        gt<>: [0.0]
+    dr_ns_per_m:
+      type: double
+      default_value: 542.54
+      unit: N s/m
+      dynamic_typing: true
+      read_only: false
+      description: D_r CoM damping of LVD (25b)
+      validation:
+        gt<>: [0.0]
+    dn_nms_per_rad:
+      type: double
+      default_value: 25.0
+      unit: N m s/rad
+      dynamic_typing: true
+      read_only: false
+      description: D_v null-space damping of LVD (25c)
+      validation:
+        gt<>: [0.0]
+  pa:
+    kr_n_per_m:
+      type: double
+      default_value: 10000.0
+      unit: N/m
+      dynamic_typing: true
+      read_only: false
+      description: K_r CoM stiffness of PA (14)
+      validation:
+        gt<>: [0.0]
+    dr_ns_per_m:
+      type: double
+      default_value: 1100.0
+      unit: N s/m
+      dynamic_typing: true
+      read_only: false
+      description: D_r CoM damping of PA (14)
+      validation:
+        gt<>: [0.0]
+    dn_nms_per_rad:
+      type: double
+      default_value: 25.0
+      unit: N m s/rad
+      dynamic_typing: true
+      read_only: false
+      description: D_v null-space damping of PA (16)
+      validation:
+        gt<>: [0.0]
+    kp_s_per_kg:
+      type: double
+      default_value: 0.008
+      unit: s/kg
+      dynamic_typing: true
+      read_only: false
+      description: K_p momentum-to-CoM gain of PA (13)
+      validation:
+        gt_eq<>: [0.0]
+  enable:
+    mode:
+      type: string
+      default_value: always
+      read_only: true
+      description: when the law takes over from CI (base_above / base_below a threshold on b - b_d)
+      validation:
+        one_of<>: [[always, base_above, base_below]]
+    axis:
+      type: int
+      default_value: 0
+      read_only: true
+      description: base coordinate of the enable condition
+      validation:
+        gt_eq<>: [0]
+      constraints: below the model's number of base axes
+    threshold_m:
+      type: double
+      default_value: 0.0
+      unit: m
+      read_only: true
+      description: enable threshold on b - b_d
+  safety:
+    effort_limit_scale:
+      type: double
+      default_value: 1.0
+      read_only: true
+      description: fraction of the model's torque limits allowed
+      validation:
+        gt<>: [0.0]
+        lt_eq<>: [1.0]
+    max_effort_rate_nm_per_s:
+      type: double
+      default_value: 2000.0
+      unit: N m/s
+      read_only: true
+      description: largest torque change per second, every joint
+      validation:
+        gt<>: [0.0]
+    joint_state_timeout_s:
+      type: double
+      default_value: 0.005
+      unit: s
+      read_only: true
+      description: older joint states switch to the safe mode (gravity compensation + joint damping)
+      validation:
+        gt<>: [0.0]
+    base_state_timeout_s:
+      type: double
+      default_value: 0.02
+      unit: s
+      read_only: true
+      description: older base estimates make the laws that need them fall back to CI
+      validation:
+        gt<>: [0.0]
+    safe_mode_damping_nms_per_rad:
+      type: double
+      default_value: 2.0
+      unit: N m s/rad
+      read_only: true
+      description: "joint damping of the safe mode (0: gravity compensation alone)"
+      validation:
+        gt_eq<>: [0.0]
+  joints:
+    type: string_array
+    default_value: [""]
+    read_only: true
+    description: 'joint order of the commands ([] or [""]: the model''s arm joint order)'
+    constraints: the model's arm joints, each once
+  loop:
+    mode:
+      type: string
+      default_value: thread
+      read_only: true
+      description: thread (own thread, absolute deadlines), timer (rclpy timer) or triggered (one cycle per
+        joint state, for the sim bridge's lockstep pacing)
+      validation:
+        one_of<>: [[thread, timer, triggered]]
+    estimate_wait_s:
+      type: double
+      default_value: 0.5
+      unit: s
+      read_only: true
+      description: "triggered: longest wait (wall time) for the base estimate a lockstep joint state names; then
+        the newest at hand (counted as estimate_wait_timeouts)"
+      validation:
+        gt<>: [0.0]
+    cpu:
+      type: int
+      default_value: -1
+      read_only: true
+      description: "pin the loop thread to this CPU (-1: no pinning; a CPU the machine lacks: warned, unpinned)"
+      validation:
+        gt_eq<>: [-1]
+    realtime_priority:
+      type: int
+      default_value: 0
+      read_only: true
+      description: "SCHED_FIFO priority of the loop thread (0: normal; 99 is Linux's highest; where not
+        permitted: warned, normal)"
+      validation:
+        bounds<>: [0, 99]
+  base_frame_id:
+    type: string
+    default_value: world
+    read_only: true
+    description: "expected frame_id of the base estimate (empty: not checked)"
+  diagnostics_period_s:
+    type: double
+    default_value: 1.0
+    unit: s
+    read_only: true
+    description: period of /diagnostics
+    validation:
+      gt<>: [0.0]

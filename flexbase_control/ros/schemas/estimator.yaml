@@ -1,0 +1,214 @@
+# The estimator node's parameters (flexbase_control/ros/estimator.py), in the format of
+# generate_parameter_library with the additions described in flexbase_control/ros/schema.py.
+# The filter's settings are the fields of flexbase_control.core.estimation.EstimatorConfig, under
+# their own names; that class validates them itself offline (test/test_schemas.py checks the two agree).
+estimator:
+  model_file:
+    type: string
+    default_value: miro_flexbase_3d.xml
+    read_only: true
+    description: robot model (MJCF path or shipped name)
+    validation:
+      not_empty<>: []
+    constraints: an MJCF file that loads
+  stiffness:
+    type:
+      type: string
+      default_value: linear
+      read_only: true
+      description: the base spring of the filter's model
+      validation:
+        one_of<>: [[linear, cubic]]
+    k_n_per_m:
+      type: double
+      default_value: 2260.0
+      unit: N/m
+      read_only: true
+      description: spring stiffness k (the filter needs no rest point)
+      validation:
+        gt<>: [0.0]
+    c_per_m2:
+      type: double
+      default_value: 0.0
+      unit: 1/m^2
+      read_only: true
+      description: cubic hardening c
+      only_when: {stiffness.type: cubic}
+      validation:
+        gt_eq<>: [0.0]
+  kind:
+    type: string
+    default_value: model
+    read_only: true
+    description: "filter: model (the base dynamics (8c), (10); Kalman filter, EKF for a nonlinear spring) or
+      model_free (constant acceleration)"
+    validation:
+      one_of<>: [[model, model_free]]
+  measurement_std_m:
+    type: double
+    default_value: 0.0005
+    unit: m
+    read_only: true
+    description: camera noise per axis (standard deviation)
+    validation:
+      gt<>: [0.0]
+  force_noise_n_sqrt_s:
+    type: double
+    default_value: 0.5
+    unit: N sqrt(s)
+    read_only: true
+    description: white force on the momentum (model filter)
+    validation:
+      gt_eq<>: [0.0]
+    constraints: with kind model, not 0 together with external_force_walk_n_per_sqrt_s
+  external_force_walk_n_per_sqrt_s:
+    type: double
+    default_value: 5.0
+    unit: N/sqrt(s)
+    read_only: true
+    description: random walk of the unmodelled external force (friction, pushes; model filter)
+    validation:
+      gt_eq<>: [0.0]
+  accel_walk_m_per_s2_per_sqrt_s:
+    type: double
+    default_value: 15.0
+    unit: m/s^2/sqrt(s)
+    read_only: true
+    description: random walk of the acceleration (model_free filter)
+    validation:
+      gt_eq<>: [0.0]
+    constraints: "> 0 with kind model_free"
+  gate_probability:
+    type: double
+    default_value: 0.99999
+    read_only: true
+    description: probability that a good measurement passes the Mahalanobis outlier gate
+    validation:
+      gt<>: [0.0]
+      lt<>: [1.0]
+  gate_chi2:
+    type: double
+    read_only: true
+    description: "Mahalanobis gate threshold d^2 (unset: from gate_probability)"
+    validation:
+      gt<>: [0.0]
+  degraded_timeout_s:
+    type: double
+    default_value: 0.01
+    unit: s
+    read_only: true
+    description: health 'degraded' when the last accepted marker is older than this
+    validation:
+      gt<>: [0.0]
+    constraints: below lost_timeout_s
+  lost_timeout_s:
+    type: double
+    default_value: 0.25
+    unit: s
+    read_only: true
+    description: health 'lost' when the last accepted marker is older than this
+    validation:
+      gt<>: [0.0]
+    constraints: above degraded_timeout_s
+  reinit_after_gated_s:
+    type: double
+    default_value: 0.03
+    unit: s
+    read_only: true
+    description: markers gated without a break this long re-initialise the filter
+    validation:
+      gt<>: [0.0]
+  max_future_s:
+    type: double
+    default_value: 0.002
+    unit: s
+    read_only: true
+    description: "stamps further than this ahead of now are refused (0: none ahead)"
+    validation:
+      gt_eq<>: [0.0]
+  history_s:
+    type: double
+    default_value: 0.05
+    unit: s
+    read_only: true
+    description: "late markers within this are used at their own time; older stamps are refused (0: every late
+      marker)"
+    validation:
+      gt_eq<>: [0.0]
+  initial_std_b_dot_m_per_s:
+    type: double
+    default_value: 1.0
+    unit: m/s
+    read_only: true
+    description: initial standard deviation of b-dot
+    validation:
+      gt<>: [0.0]
+  initial_std_external_force_n:
+    type: double
+    default_value: 10.0
+    unit: N
+    read_only: true
+    description: initial standard deviation of the external force (model filter)
+    validation:
+      gt<>: [0.0]
+  initial_std_accel_m_per_s2:
+    type: double
+    default_value: 20.0
+    unit: m/s^2
+    read_only: true
+    description: initial standard deviation of the acceleration (model_free filter)
+    validation:
+      gt<>: [0.0]
+  base_frame_id:
+    type: string
+    default_value: world
+    read_only: true
+    description: frame_id of the published estimates
+    validation:
+      not_empty<>: []
+  marker_frame_id:
+    type: string
+    default_value: world
+    read_only: true
+    description: "expected frame_id of the marker poses (empty: any)"
+  marker_origin_m:
+    type: double_array
+    unit: m
+    read_only: true
+    description: "world position of the base body origin at b = 0, the marker at rest (unset or []: from the
+      model)"
+    validation:
+      fixed_size<>: [3]
+  idle_publish_period_s:
+    type: double
+    default_value: 0.005
+    unit: s
+    read_only: true
+    description: while no marker reaches the filter, publish the prediction this often
+    validation:
+      gt<>: [0.0]
+  query_grid_s:
+    type: double
+    default_value: 0.0001
+    unit: s
+    read_only: true
+    description: "the prediction time is now rounded up to this grid after the filter's time, so the filter
+      reuses its discretisations (0: exactly now)"
+    validation:
+      bounds<>: [0.0, 0.001]
+  clock_jump_tolerance_s:
+    type: double
+    default_value: 0.01
+    unit: s
+    read_only: true
+    description: a clock jumping back further than this resets the filter
+    validation:
+      gt_eq<>: [0.0]
+  diagnostics_period_s:
+    type: double
+    default_value: 1.0
+    unit: s
+    read_only: true
+    description: period of /diagnostics
+    validation:
+      gt<>: [0.0]
