@@ -57,3 +57,22 @@ def test_share_directory_found_through_the_ament_index(colcon_install):
     assert configs, "the package ships configuration presets"
     for name in configs:
         assert (share / "config" / name).is_file()
+
+
+def test_the_parameter_schemas_are_installed_and_load(colcon_install):
+    """The nodes read their schemas at start: colcon installs them as package data, next to the code."""
+    prefix = colcon_install / "flexbase_control"
+    [site] = prefix.glob("lib/python3*/site-packages")
+    for package in ("flexbase_control/ros", "sim_bridge"):
+        shipped = sorted(p.relative_to(ROOT) for p in (ROOT / package / "schemas").glob("*.yaml"))
+        assert shipped, f"{package} ships no schema"
+        for path in shipped:
+            assert (site / path).is_file(), f"{path} not installed"
+    code = ("import flexbase_control.ros.schema as s; "
+            "print(s.__file__); print(sorted(len(x.parameters) for x in s.all_schemas()))")
+    env = dict(os.environ, PYTHONPATH=str(site))
+    out = subprocess.run([sys.executable, "-c", code], env=env, cwd=colcon_install, capture_output=True, text=True,
+                         check=True)
+    module, counts = out.stdout.split("\n")[:2]
+    assert Path(module).is_relative_to(site), module  # the installed copy, not the source tree
+    assert counts.startswith("[") and "0" not in counts.strip("[]").split(", "), counts

@@ -242,6 +242,62 @@ class ParameterSchema:
         return text
 
 
+def edge_values(param: ParameterSchema) -> list[tuple[str, Any, bool]]:
+    """(kind, value, valid) at and beyond each rule of ``param``: the cases test/test_parameters.py runs.
+
+    Below and above every bound, on an excluded bound, at an included lower bound (valid), outside
+    ``one_of`` (an unknown value, the empty string, the default in the wrong case), a list one short
+    and one long of ``fixed_size``, empty for ``not_empty``, an entry twice for ``unique``, and
+    non-finite numbers. An included upper bound is left to the tests written by hand: running a
+    node at it can be costly (a 60 s drain, SCHED_FIFO priority 99).
+    """
+    out: list[tuple[str, Any, bool]] = []
+    integer = param.type in ("int", "int_array")
+    scalar_numeric = param.type in ("double", "int") or (param.dynamic_typing and param.type == "double_array")
+    if param.type.startswith("double"):
+        if scalar_numeric:
+            out += [("nan", math.nan, False), ("inf", math.inf, False), ("-inf", -math.inf, False)]
+        size = param.validator("fixed_size")
+        base = param.default if isinstance(param.default, list) else ([0.0] * size[0] if size else None)
+        if base:
+            out += [(f"{kind} element", [value, *base[1:]], False)
+                    for kind, value in (("nan", math.nan), ("inf", math.inf), ("-inf", -math.inf))]
+
+    def step(bound: float) -> float:
+        return 1 if integer else (abs(bound) or 1.0)
+
+    for validator, args in param.validation:
+        if validator in ("gt", "gt_eq", "lt", "lt_eq", "bounds") and scalar_numeric:
+            low, high, low_open, high_open = _interval(validator, args)
+            if low is not None:
+                out.append((f"below {_fmt(low)}", low - step(low), False))
+                out.append((f"{_fmt(low)}: excluded", low, False) if low_open
+                           else (f"{_fmt(low)}: the lowest allowed", low, True))
+            if high is not None:
+                out.append((f"above {_fmt(high)}", high + step(high), False))
+                if high_open:
+                    out.append((f"{_fmt(high)}: excluded", high, False))
+        elif validator == "one_of":
+            allowed = list(args[0])
+            out.append(("not one of the allowed", "no_such_value", False))
+            if "" not in allowed:
+                out.append(("empty string", "", False))
+            word = param.default if param.default in allowed else allowed[0]
+            if isinstance(word, str) and word.upper() not in allowed and word.upper() != word:
+                out.append(("wrong case", word.upper(), False))
+        elif validator == "fixed_size":
+            n = args[0]
+            base = param.default if isinstance(param.default, list) else [0 if integer else 0.0] * n
+            if n > 1:
+                out.append(("too short", base[: n - 1], False))
+            out.append(("too long", [*base, base[-1]], False))
+        elif validator == "not_empty":
+            out.append(("empty", None if param.is_array else "", False))
+        elif validator == "unique" and param.default:
+            out.append(("an entry twice", [param.default[0], param.default[0]], False))
+    return out
+
+
 def _interval(validator: str, args: tuple[Any, ...]) -> tuple[Any, Any, bool, bool]:
     """(low, high, low excluded, high excluded) of a comparison validator."""
     if validator in ("bounds", "element_bounds"):
@@ -408,7 +464,7 @@ def parse(tree: Mapping[str, Any], source: str = "<schema>") -> NodeSchema:
 def load_resource(package: str, resource: str) -> NodeSchema:
     """The schema shipped as package data ``resource`` of ``package`` (installed with it, colcon too)."""
     path = importlib.resources.files(package).joinpath(resource)
-    return parse(yaml.safe_load(path.read_text(encoding="utf-8")), f"{package}/{resource}")
+    return parse(yaml.safe_load(path.read_text(encoding="utf-8")), f"{package.replace('.', '/')}/{resource}")
 
 
 def load(node: str) -> NodeSchema:
