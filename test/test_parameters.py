@@ -1,16 +1,17 @@
 """Every kind of invalid value for every parameter of every node, at start-up and at run time.
 
-The table is generated from the nodes' own declarations: the controller's and the estimator's
-PARAMETERS, the sim bridge's parameter_specs() and SPRING_SPECS (plus ``joints``, which it
-declares once the model is loaded) and, for the recorder, whose specs are written inline in its
-constructor, the parameters a constructed recorder declares. Each parameter gets the invalid
-values of its type automatically (wrong type, non-finite, a non-finite element); the values that
-are invalid because of what the parameter means (negative, zero, out of range, unknown names,
-wrong lengths, empty names, missing files) are listed per parameter in the ``*_MEANING`` tables,
-next to ``ok`` entries for the edge values that are valid on purpose (each must start: the
-exclusion is checked, not just claimed). A parameter missing from a meaning table fails
-``test_every_declared_parameter_is_in_the_table``, so a parameter added later is classified,
-not forgotten.
+The table is generated from the nodes' parameter schemas (flexbase_control/ros/schemas/*.yaml,
+sim_bridge/schemas/sim_bridge.yaml), from which the nodes declare their parameters. Each parameter
+gets the invalid values of its type (wrong type), and those of its schema rules
+(flexbase_control.ros.schema.edge_values: non-finite, below and above its bounds, outside its
+allowed values, wrong lengths, empty, an entry twice), with the included lower bound as a value
+that must start. What a schema cannot say, the rules the nodes check in code (a missing model
+file, a spring too weak to carry the robot, joint names, rules between parameters, topic names,
+the file system), is listed per parameter in the ``*_MEANING`` tables, next to ``ok`` entries
+for the edge values that are valid on purpose (each must start: the exclusion is checked, not
+just claimed). A parameter with such code rules, or with no rule at all, must have an entry
+there (``test_every_declared_parameter_is_in_the_table``), so a parameter added later is
+classified, not forgotten.
 
 Start-up: each case builds the node in this process (parameter_overrides, as a parameter file
 gives them) and must raise NodeStartError naming the parameter; a few cases per node run as real
@@ -22,6 +23,7 @@ were; every other parameter of every node is read-only and a change is refused n
 
 from __future__ import annotations
 
+import array
 import math
 import re
 import subprocess
@@ -47,7 +49,9 @@ from flexbase_control.core.laws.params import GAINS
 from flexbase_control.core.model import RobotModel
 from flexbase_control.ros import controller as controller_node
 from flexbase_control.ros import estimator as estimator_node
-from flexbase_control.ros.common import NodeStartError, ParamSpec
+from flexbase_control.ros import recorder as recorder_node
+from flexbase_control.ros import schema
+from flexbase_control.ros.common import NodeStartError
 from flexbase_control.ros.recorder import Recorder
 from sim_bridge import node as sim_bridge_node
 
@@ -82,7 +86,6 @@ WRONG_TYPES: dict[T | None, tuple[tuple[str, Any], ...]] = {
     # dynamic typing: rclpy takes any type, the node must refuse what is not numbers (an integer is a number here)
     None: (("string for a number", "stiff"), ("bool for a number", True), ("strings for numbers", ["a", "b", "c"])),
 }
-NON_FINITE = (("nan", NAN), ("inf", INF), ("-inf", -INF))
 WRONG_TYPE_KINDS = {kind for table in WRONG_TYPES.values() for kind, _ in table}
 
 
@@ -96,19 +99,16 @@ class Declared:
     read_only: bool
 
 
-def from_specs(specs: Sequence[ParamSpec], dynamic: bool = False) -> list[Declared]:
-    """Declared parameters of ParamSpecs (the default's type is the parameter's type)."""
+def from_schema(node: schema.NodeSchema, deferred: Mapping[str, Any] | None = None) -> list[Declared]:
+    """The parameters a schema declares; ``deferred``: the defaults a node takes from its model."""
     out = []
-    for spec in specs:
-        if dynamic:
-            kind, default = None, spec.default
-        elif getattr(spec, "dynamic_typing", False) and isinstance(spec.default, float):
-            kind, default = NUMBER, spec.default
-        elif isinstance(spec.default, T):
-            kind, default = spec.default, None
+    for p in node.parameters:
+        if p.dynamic_typing:
+            kind = NUMBER if p.type == "double" else None  # a dynamic array also takes one number
         else:
-            kind, default = T.from_parameter_value(spec.default), spec.default
-        out.append(Declared(spec.name, kind, default, spec.read_only))
+            kind = p.ros_type
+        default = (deferred or {})[p.name] if p.default_from else p.default
+        out.append(Declared(p.name, kind, default, p.read_only))
     return out
 
 
@@ -146,16 +146,6 @@ def ok(kind: str, value: Any, context: Mapping[str, Any] | None = None) -> Value
     return Value(kind, value, context or {}, valid=True)
 
 
-def positive(*, zero_ok: bool = False) -> list[Value]:
-    """The edges of a quantity that must be > 0 (or >= 0 with ``zero_ok``)."""
-    return [bad("negative", -1.0), ok("zero", 0.0) if zero_ok else bad("zero", 0.0)]
-
-
-def positive_int(*, zero_ok: bool = False) -> list[Value]:
-    """The same for an integer parameter."""
-    return [bad("negative", -1), ok("zero", 0) if zero_ok else bad("zero", 0)]
-
-
 @dataclass(frozen=True)
 class Case:
     """One value of one parameter, with the other overrides it needs."""
@@ -186,25 +176,26 @@ def names_parameter(text: str, name: str) -> bool:
 
 
 def build_table(declared: Sequence[Declared], meaning: Mapping[str, Sequence[Value]],
-                context: Mapping[str, Mapping[str, Any]] | None = None) -> list[Case]:
-    """Every case of every declared parameter: the invalid values of its type, then the values of its meaning."""
+                node: schema.NodeSchema) -> list[Case]:
+    """Every case of every declared parameter: the invalid values of its type and of its schema, then its meaning."""
     cases = []
     for param in declared:
-        ctx = dict((context or {}).get(param.name, {}))
+        rules = node[param.name]
+        ctx = dict(rules.only_when)  # a parameter read only when another has a value is tried with that value
         values = [bad(kind, value) for kind, value in WRONG_TYPES[param.type]]
-        if param.type in (T.DOUBLE, None, NUMBER):
-            values += [bad(kind, value) for kind, value in NON_FINITE]
-        if param.type is T.DOUBLE_ARRAY and param.default:  # unset arrays: their lengths are in the meaning tables
-            values += [bad(f"{kind} element", [value, *param.default[1:]]) for kind, value in NON_FINITE]
+        for kind, value, valid in schema.edge_values(rules):
+            if valid and value == param.default and not ctx:
+                continue  # the default: every baseline starts with it already
+            values.append(ok(kind, value) if valid else bad(kind, value))
         values += meaning.get(param.name, ())
         cases += [Case(param.name, v.kind, v.value, tuple({**ctx, **v.context}.items()), v.also_named, v.valid)
                   for v in values]
     return cases
 
 
-MODEL_FILE = [bad("empty string", ""), bad("missing file", "no_such_robot.xml"),
-              bad("missing path", "/nonexistent/robot.xml"), bad("a directory", str(ROOT)),
-              bad("not an MJCF file", str(ROOT / "package.xml")),
+#: what loading a model refuses (a missing file ...); the empty name is the schema's (not_empty)
+MODEL_FILE = [bad("missing file", "no_such_robot.xml"), bad("missing path", "/nonexistent/robot.xml"),
+              bad("a directory", str(ROOT)), bad("not an MJCF file", str(ROOT / "package.xml")),
               ok("the other shipped model", "miro_linear_guide.xml")]
 
 
@@ -212,143 +203,88 @@ def spring(*, carries_the_robot: bool = True) -> dict[str, list[Value]]:
     """The spring's values; ``carries_the_robot``: the node checks that the spring can hold the robot up."""
     weak = 10.0  # N/m: the 18 kg robot would hang 18 m below the base's origin
     return {
-        "stiffness.type": [bad("unknown enum", "quadratic"), bad("empty string", ""),
-                           ok("cubic", "cubic", {"stiffness.c_per_m2": 100.0})],
-        "stiffness.k_n_per_m": [*positive(), bad("too weak to carry the robot", weak, also_named=("stiffness",))
+        "stiffness.type": [ok("cubic", "cubic", {"stiffness.c_per_m2": 100.0})],
+        "stiffness.k_n_per_m": [bad("too weak to carry the robot", weak, also_named=("stiffness",))
                                 if carries_the_robot else ok("too weak to carry the robot: needs no rest point", weak)],
-        "stiffness.c_per_m2": [bad("negative: a softening spring", -100.0), ok("zero: linear", 0.0)],
     }
 
 
-#: stiffness.c_per_m2 is read for cubic springs only (a linear spring has no such term)
-SPRING_CONTEXT = {"stiffness.c_per_m2": {"stiffness.type": "cubic"}}
 POSE = [0.0, 0.6, 0.0, 1.6, 0.0, 0.9, 0.0]
-ARM_POSE = [bad("too short", POSE[:6]), bad("too long", [*POSE, 0.0]), bad("empty list", None),
+#: what the model says of an arm pose (its length, the joint range); the empty list is the schema's
+ARM_POSE = [bad("too short", POSE[:6]), bad("too long", [*POSE, 0.0]),
             bad("outside the joint range", [*POSE[:6], 100.0])]
 JOINTS = [bad("too few", ARM[:6]), bad("too many", [*ARM, "joint8"]), bad("unknown name", [*ARM[:6], "joint8"]),
           bad("a joint twice", [*ARM[:6], ARM[0]]), bad("an empty name", [*ARM[:6], ""]),
           ok("another order", ARM[::-1])]
 
 # ---------------------------------------------------------------------------------------------------------------
-# controller
+# controller (the gains' bounds are the schema's, which test_schemas.py holds to the core's gain table)
 
 CONTROLLER_MEANING: dict[str, list[Value]] = {
-    "law": [bad("unknown enum", "pid"), bad("empty string", ""), bad("wrong case", "PA"), ok("another law", "lvd")],
-    "rate_hz": positive(),
+    "law": [ok("another law", "lvd")],
     "model_file": MODEL_FILE,
     **spring(),
     "task.q_desired_rad": ARM_POSE,
-    # from the gain table itself: > 0 where strictly_positive, else >= 0 (a zero damping or K_p is a valid choice)
-    **{spec.name: positive(zero_ok=not spec.strictly_positive) for spec in GAINS},
-    "enable.mode": [bad("unknown enum", "sometimes"), bad("empty string", "")],
-    "enable.axis": [bad("negative", -1), bad("out of range (3 base axes)", 3), ok("the last axis", 2)],
+    "enable.axis": [bad("out of range (3 base axes)", 3), ok("the last axis", 2)],
     "enable.threshold_m": [ok("negative: the release experiment's", -0.07)],  # any finite value
-    "safety.effort_limit_scale": [*positive(), bad("above 1", 1.5), ok("one", 1.0)],
-    "safety.max_effort_rate_nm_per_s": positive(),
-    "safety.joint_state_timeout_s": positive(),
-    "safety.base_state_timeout_s": positive(),
-    "safety.safe_mode_damping_nms_per_rad": positive(zero_ok=True),  # zero: gravity compensation alone
     # [] and the default [""] stand for the model's order
     "joints": [*JOINTS, ok("empty list: the model's order", None), ok("the default", [""])],
-    "loop.mode": [bad("unknown enum", "interrupt"), bad("empty string", ""), ok("timer", "timer")],
-    "loop.cpu": [bad("below -1 (-1: no pinning)", -2),
-                 ok("a CPU the machine lacks: warned, runs unpinned (README)", 4096)],
-    "loop.realtime_priority": [bad("negative", -1), bad("above SCHED_FIFO's 99", 100)],
-    "loop.estimate_wait_s": positive(),
+    "loop.mode": [ok("timer", "timer")],
+    "loop.cpu": [ok("a CPU the machine lacks: warned, runs unpinned", 4096)],
     "base_frame_id": [ok("empty: the frame of the base estimate is not checked", "")],
-    "diagnostics_period_s": positive(),
 }
 
 # ---------------------------------------------------------------------------------------------------------------
-# estimator
+# estimator (the filter's bounds are the schema's, which test_schemas.py holds to EstimatorConfig's)
 
 ESTIMATOR_MEANING: dict[str, list[Value]] = {
     "model_file": MODEL_FILE,
     # the filter needs no rest point and checks none (the controller and the sim bridge refuse such a spring)
     **spring(carries_the_robot=False),
-    "kind": [bad("unknown enum", "particle"), bad("empty string", ""), ok("model_free", "model_free")],
-    "measurement_std_m": positive(),
+    "kind": [ok("model_free", "model_free")],
     # zero alone is valid: the other noise keeps the filter listening to the camera; both zero is not
-    "force_noise_n_sqrt_s": [*positive(zero_ok=True),
-                             bad("zero with no external force walk", 0.0, {"external_force_walk_n_per_sqrt_s": 0.0})],
-    "external_force_walk_n_per_sqrt_s": positive(zero_ok=True),
+    "force_noise_n_sqrt_s": [bad("zero with no external force walk", 0.0, {"external_force_walk_n_per_sqrt_s": 0.0})],
     # zero is refused by the model-free filter, the one that uses it
-    "accel_walk_m_per_s2_per_sqrt_s": [*positive(zero_ok=True),
-                                       bad("zero for model_free", 0.0, {"kind": "model_free"})],
-    "gate_probability": [bad("zero", 0.0), bad("one", 1.0), bad("negative", -0.5), bad("above 1", 1.5)],
-    "gate_chi2": [*positive(), ok("a threshold", 30.0)],
-    "degraded_timeout_s": [*positive(), bad("not below lost_timeout_s", 0.5)],
-    "lost_timeout_s": [*positive(), bad("below degraded_timeout_s", 0.005)],
-    "reinit_after_gated_s": positive(),
-    "max_future_s": positive(zero_ok=True),  # zero: no stamp ahead of now is accepted
-    "history_s": positive(zero_ok=True),  # zero: every late marker is refused
-    "initial_std_b_dot_m_per_s": positive(),
-    "initial_std_external_force_n": positive(),
-    "initial_std_accel_m_per_s2": positive(),
-    "base_frame_id": [bad("empty string", "")],
+    "accel_walk_m_per_s2_per_sqrt_s": [bad("zero for model_free", 0.0, {"kind": "model_free"})],
+    "gate_chi2": [ok("a threshold", 30.0)],
+    "degraded_timeout_s": [bad("not below lost_timeout_s", 0.5)],
+    "lost_timeout_s": [bad("below degraded_timeout_s", 0.005)],
     "marker_frame_id": [ok("empty: markers in any frame (documented)", "")],
-    "marker_origin_m": [bad("too short", [0.0, 0.6]), bad("too long", [0.0, 0.0, 0.6, 0.0]),
-                        bad("nan element", [NAN, 0.0, 0.6]), bad("inf element", [0.0, INF, 0.6]),
-                        ok("empty list: the model's origin", None), ok("three values", [0.0, 0.0, 0.6])],
-    "idle_publish_period_s": positive(),
-    "query_grid_s": [*positive(zero_ok=True), bad("above 1 ms", 0.01)],  # zero: predict to exactly now
-    "clock_jump_tolerance_s": positive(zero_ok=True),
-    "diagnostics_period_s": positive(),
+    "marker_origin_m": [ok("empty list: the model's origin", None), ok("three values", [0.0, 0.0, 0.6])],
 }
 
 # ---------------------------------------------------------------------------------------------------------------
 # sim bridge
 
 SIM_BRIDGE_MEANING: dict[str, list[Value]] = {
-    "scenario": [bad("unknown enum", "landing"), bad("empty string", ""), ok("release", "release")],
+    "scenario": [ok("release", "release")],
     "model_file": MODEL_FILE,
     **spring(),
     "stiffness.k_n_per_m": [*spring()["stiffness.k_n_per_m"], bad("wrong number of axes", [2260.0, 2260.0]),
                             ok("an integer", 2260), ok("one per axis", [2260.0, 2260.0, 2260.0])],
-    "guide_viscous_ns_per_m": positive(zero_ok=True),
-    "guide_stiction_n": positive(zero_ok=True),
+    "stiffness.c_per_m2": [bad("set for a linear spring", 100.0, {"stiffness.type": "linear"},
+                               also_named=("stiffness",))],
     "initial.q_m_rad": ARM_POSE,
     "initial.base_offset_m": [bad("too short", [0.0, 0.0]), bad("too long", [0.0] * 4),
                               bad("nan element", [NAN, 0.0, 0.0]), ok("empty list: at the rest point", None)],
-    "release.time_s": [bad("negative", -1.0), ok("zero", 0.0)],
     "disturbance.start_s": [ok("negative: from the start", -1.0)],
     "disturbance.amplitude_n": [ok("negative: half a period of phase", -10.0)],
     "disturbance.omega_rad_s": [ok("zero: no force", 0.0), ok("negative: sin(-w t) = -sin(w t)", -3.0)],
-    "disturbance.direction": [bad("zero vector", [0.0, 0.0, 0.0]), bad("too short", [0.0, 1.0]),
-                              bad("too long", [0.0, 0.0, 1.0, 0.0]), bad("empty list", None)],
-    "disturbance.frame": [bad("unknown enum", "body"), bad("empty string", ""), ok("ee", "ee")],
-    "camera.rate_hz": positive(),
-    "camera.noise_std_m": positive(zero_ok=True),  # zero: a perfect camera
-    "camera.latency_s": positive(zero_ok=True),
-    "camera.dropout_rate_hz": positive(zero_ok=True),
-    "camera.dropout_burst_s": positive(),
-    "camera.outlier_probability": [bad("negative", -0.1), bad("above 1", 1.5), ok("one", 1.0)],
-    "camera.outlier_magnitude_m": positive(zero_ok=True),
-    "camera.seed": [bad("negative", -3)],
+    "disturbance.direction": [bad("zero vector", [0.0, 0.0, 0.0])],
+    "disturbance.frame": [ok("ee", "ee")],
+    "camera.outlier_probability": [ok("one: the upper bound", 1.0)],
     "camera.forced_dropouts": [bad("odd number of values", [0.1]), bad("end before start", [0.2, 0.1]),
                                bad("empty window", [0.1, 0.1]), bad("nan element", [NAN, 0.1]),
                                ok("empty list: none", None), ok("two windows", [0.1, 0.2, 0.5, 0.6])],
-    "rate_hz": [*positive(), bad("physics slower than 3 kHz", 1000.0)],
-    "substeps": positive_int(),
-    "pacing": [bad("unknown enum", "fast"), bad("empty string", ""), ok("lockstep", "lockstep")],
-    "command_timeout_s": positive(),
+    "rate_hz": [bad("physics slower than 3 kHz", 1000.0)],
+    "pacing": [ok("lockstep", "lockstep")],
     "sim_time": [bad("false under lockstep", False, {"pacing": "lockstep"}), ok("false", False)],
-    "base_truth_rate_hz": [*positive(), bad("above rate_hz", 5000.0)],
-    "duration_s": positive(zero_ok=True),  # zero: run until stopped
+    "base_truth_rate_hz": [bad("above rate_hz", 5000.0)],
     "start_on_command": [ok("false", False)],
-    "lockstep.command_wait_s": positive(),
-    "lockstep.joint_state_subscribers": positive_int(),
     "lockstep.wait_for_estimator": [ok("false", False)],
-    "lockstep.estimator_wait_s": positive(),
     "joints": [*JOINTS, bad("empty list", None)],
 }
-SIM_BRIDGE_CONTEXT = {**SPRING_CONTEXT, "release.time_s": {"scenario": "release"}}  # read in that scenario only
-SIM_BRIDGE_DECLARED = [
-    *from_specs(sim_bridge_node.parameter_specs()),
-    *from_specs(sim_bridge_node.SPRING_SPECS, dynamic=True),
-    # declared once the model is loaded, with the model's order as its default
-    Declared("joints", T.STRING_ARRAY, ARM, True),
-]
+SIM_BRIDGE_DECLARED = from_schema(sim_bridge_node.SCHEMA, {"joints": ARM})  # joints: the model's order
 
 # ---------------------------------------------------------------------------------------------------------------
 # recorder
@@ -363,16 +299,12 @@ def recorder_meaning(tmp: Path) -> dict[str, list[Value]]:
         # empty: ./flexbase_<UTC time> (documented; not started here, it would write into the working directory)
         "output_dir": [bad("exists already", str(tmp / "exists")), bad("parent is a file", str(tmp / "a_file" / "b")),
                        bad("parent not writable", unwritable)],
-        "topics": [bad("empty list", None), bad("invalid name", ["/joint_states", "/bad topic"]),
-                   bad("a topic twice", ["/joint_states", "/joint_states"]), bad("empty name", ["/joint_states", ""]),
+        "topics": [bad("invalid name", ["/joint_states", "/bad topic"]), bad("empty name", ["/joint_states", ""]),
+                   bad("the same topic, once relative", ["joint_states", "/joint_states"]),
                    ok("a relative name", ["joint_states"])],
-        "reliable_topics": [bad("invalid name", ["/bad topic"]), bad("a topic twice", ["/diagnostics", "/diagnostics"]),
-                            ok("empty list: every topic best effort", None),
+        "reliable_topics": [bad("invalid name", ["/bad topic"]), ok("empty list: every topic best effort", None),
                             ok("a topic not recorded: changes nothing", ["/not_recorded"])],
-        "queue_depth": [*positive_int(), bad("above 1000000", 2_000_000)],
-        "flush_interval_s": [*positive(), bad("above 3600 s", 7200.0)],
-        "min_free_space_mb": [bad("negative", -1), bad("more than the disk has", 10**12), ok("zero", 0)],
-        "stop_drain_s": [*positive(zero_ok=True), bad("above 60 s", 120.0)],  # zero: close at once
+        "min_free_space_mb": [bad("more than the disk has", 10**12)],
         "custom_data": [bad("no '='", ["scenario=release", "no equals sign"]), bad("empty key", ["=x"]),
                         bad("a key twice", ["a=1", "a=2"]), bad("the recorder's own key", ["recorder.dds_lost={}"]),
                         ok("empty list: nothing", None), ok("an empty value", ["note="])],
@@ -405,14 +337,16 @@ def start_problem(factory: Callable[[list[Parameter]], Node], case: Case) -> str
     return "" if case.valid else "started"
 
 
-#: valid values the baseline of a case needs where the parameter has no default (a cubic spring needs its c)
-BASELINE_VALUES = {"stiffness.c_per_m2": 100.0}
+#: valid values the baseline of a case needs where the parameter has no default: (name, value, when the context
+#: has these values); a cubic spring needs its c (and a linear one must not have one)
+BASELINE_VALUES = (("stiffness.c_per_m2", 100.0, {"stiffness.type": "cubic"}),)
 
 
 def check_start_table(factory: Callable[[list[Parameter]], Node], cases: Sequence[Case]) -> None:
     """Every invalid value refused by name, every valid one accepted; an invalid one's context alone starts."""
-    baselines = {case.context + tuple((name, value) for name, value in BASELINE_VALUES.items()
-                                      if name == case.parameter) for case in cases if not case.valid}
+    baselines = {case.context + tuple((name, value) for name, value, when in BASELINE_VALUES
+                                      if name == case.parameter and when.items() <= dict(case.context).items())
+                 for case in cases if not case.valid}
     for baseline in baselines:  # else a refusal could come from the context, not from the value
         close(factory([Parameter(name, value=value) for name, value in baseline]))
     problems = [f"{case}: {problem}" for case in cases if (problem := start_problem(factory, case))]
@@ -433,32 +367,41 @@ def factory_of(cls: type[Node], context: rclpy.context.Context) -> Callable[[lis
     return lambda overrides: cls(context=context, parameter_overrides=overrides)
 
 
-CONTROLLER_TABLE = build_table(from_specs(controller_node.PARAMETERS), CONTROLLER_MEANING, SPRING_CONTEXT)
-ESTIMATOR_TABLE = build_table(from_specs(estimator_node.PARAMETERS), ESTIMATOR_MEANING, SPRING_CONTEXT)
-SIM_BRIDGE_TABLE = build_table(SIM_BRIDGE_DECLARED, SIM_BRIDGE_MEANING, SIM_BRIDGE_CONTEXT)
+CONTROLLER_TABLE = build_table(from_schema(controller_node.SCHEMA), CONTROLLER_MEANING, controller_node.SCHEMA)
+ESTIMATOR_TABLE = build_table(from_schema(estimator_node.SCHEMA), ESTIMATOR_MEANING, estimator_node.SCHEMA)
+SIM_BRIDGE_TABLE = build_table(SIM_BRIDGE_DECLARED, SIM_BRIDGE_MEANING, sim_bridge_node.SCHEMA)
 
 
 def test_every_declared_parameter_is_in_the_table(context, tmp_path):
-    """The nodes declare exactly the parameters of the tables, of the tables' types: a new one must be classified."""
-    built = {  # node: (class, overrides, meaning table, declarations the table was built from)
-        "controller": (controller_node.ControllerNode, [], CONTROLLER_MEANING, from_specs(controller_node.PARAMETERS)),
-        "estimator": (estimator_node.EstimatorNode, [], ESTIMATOR_MEANING, from_specs(estimator_node.PARAMETERS)),
-        "sim_bridge": (sim_bridge_node.SimBridge, [], SIM_BRIDGE_MEANING, SIM_BRIDGE_DECLARED),
+    """The nodes declare exactly their schemas' parameters, with the schemas' types, defaults and read-only flags;
+    every parameter with rules checked in code (or none at all) has hand-written cases."""
+    built = {  # node: (class, overrides, meaning table, schema, defaults taken from the model)
+        "controller": (controller_node.ControllerNode, [], CONTROLLER_MEANING, controller_node.SCHEMA, {}),
+        "estimator": (estimator_node.EstimatorNode, [], ESTIMATOR_MEANING, estimator_node.SCHEMA, {}),
+        "sim_bridge": (sim_bridge_node.SimBridge, [], SIM_BRIDGE_MEANING, sim_bridge_node.SCHEMA, {"joints": ARM}),
         "recorder": (Recorder, [Parameter("output_dir", value=str(tmp_path / "bag"))], recorder_meaning(tmp_path),
-                     None),  # built from what it declares
+                     recorder_node.SCHEMA, {}),
     }
-    for name, (cls, overrides, meaning, specs) in built.items():
+    for name, (cls, overrides, meaning, node_schema, deferred) in built.items():
         node = cls(context=context, parameter_overrides=overrides)
         try:
-            types = {p.name: p.type for p in from_node(node)}
+            declared = {p.name: p for p in from_node(node)}
         finally:
             close(node)
-        assert set(types) == set(meaning), f"{name}: not in its meaning table, or no longer declared: " \
-                                           f"{sorted(set(types) ^ set(meaning))}"
-        if specs is not None:
-            static = {p.name: p.type for p in specs if p.type is not None}  # a dynamic type is the value's
-            assert {p.name for p in specs} == set(types)
-            assert static == {n: t for n, t in types.items() if n in static}
+        expected = {p.name: p for p in from_schema(node_schema, deferred)}
+        assert set(declared) == set(expected), f"{name}: {sorted(set(declared) ^ set(expected))}"
+        for param in expected.values():
+            got = declared[param.name]
+            if param.type is not None:  # a dynamic type is the value's
+                assert got.type == param.type, f"{name}: {param.name} declared as {got.type}"
+            assert got.read_only == param.read_only, f"{name}: {param.name} read-only {got.read_only}"
+            if param.name not in [p.name for p in overrides]:
+                assert repr(list(got.default) if isinstance(got.default, array.array) else got.default) == \
+                    repr(param.default), f"{name}: {param.name} = {got.default!r}"
+        unclassified = [p.name for p in node_schema.parameters
+                        if (p.constraints or not p.validation) and p.name not in meaning]
+        assert not unclassified, f"{name}: rules in code (or none) but no hand-written case: {unclassified}"
+        assert set(meaning) <= set(expected), f"{name}: no longer declared: {sorted(set(meaning) - set(expected))}"
 
 
 def test_controller_refuses_every_invalid_value_at_start(context):
@@ -474,11 +417,6 @@ def test_sim_bridge_refuses_every_invalid_value_at_start(context):
 
 
 def test_recorder_refuses_every_invalid_value_at_start(context, tmp_path):
-    probe = Recorder(context=context, parameter_overrides=[Parameter("output_dir", value=str(tmp_path / "probe"))])
-    try:
-        declared = from_node(probe)  # its specs are inline in Recorder.__init__: what it declares is the source
-    finally:
-        close(probe)
     bags = iter(range(10**6))
 
     def with_output_dir(overrides: list[Parameter]) -> Recorder:
@@ -487,7 +425,8 @@ def test_recorder_refuses_every_invalid_value_at_start(context, tmp_path):
             overrides = [Parameter("output_dir", value=str(tmp_path / f"bag{next(bags)}")), *overrides]
         return Recorder(context=context, parameter_overrides=overrides)
 
-    check_start_table(with_output_dir, build_table(declared, recorder_meaning(tmp_path)))
+    check_start_table(with_output_dir, build_table(from_schema(recorder_node.SCHEMA), recorder_meaning(tmp_path),
+                                                   recorder_node.SCHEMA))
 
 
 # ---------------------------------------------------------------------------------------------------------------
