@@ -1,11 +1,8 @@
-"""The documentation holds together: the README is a short front door, every relative link in the
-README and docs/ resolves (file and heading), and docs/nodes.md lists exactly the parameters each
-node declares."""
+"""The documentation holds together: the README is a short front door and every relative link in the
+README and docs/ resolves (file and heading). docs/nodes.md against the nodes' schemas: test/test_schemas.py."""
 
 from __future__ import annotations
 
-import ast
-import inspect
 import re
 from pathlib import Path
 
@@ -67,45 +64,3 @@ def test_the_readme_keeps_the_block_flexbase_reproduce_regenerates():
     text = README.read_text(encoding="utf-8")
     assert text.count(README_BEGIN) == 1 and text.count(README_END) == 1
     assert text.index(README_BEGIN) < text.index(README_END)
-
-
-# ---- docs/nodes.md against the nodes' declarations
-
-
-def _documented(node: str) -> list[str]:
-    text = (ROOT / "docs" / "nodes.md").read_text(encoding="utf-8")
-    match = re.search(rf"<!-- params:{node} -->\n(.*?)<!-- /params:{node} -->", text, re.S)
-    assert match, f"docs/nodes.md: no <!-- params:{node} --> ... <!-- /params:{node} --> table"
-    return re.findall(r"(?m)^\| `([^`]+)` \|", match.group(1))
-
-
-def _recorder_declared() -> list[str]:
-    """The recorder declares its parameters inline in its constructor: the names of its ParamSpec calls."""
-    from flexbase_control.ros.recorder import Recorder
-
-    tree = ast.parse(inspect.getsource(Recorder))
-    return [call.args[0].value for call in ast.walk(tree)
-            if isinstance(call, ast.Call) and getattr(call.func, "id", None) == "ParamSpec"]
-
-
-def _declared(node: str) -> list[str]:
-    if node == "controller":
-        from flexbase_control.ros.controller import PARAMETERS
-        return [spec.name for spec in PARAMETERS]
-    if node == "estimator":
-        from flexbase_control.ros.estimator import PARAMETERS
-        return [spec.name for spec in PARAMETERS]
-    if node == "sim_bridge":
-        from sim_bridge.node import SPRING_SPECS, parameter_specs
-        # ``joints`` is declared once the model is loaded (its default is the model's joints)
-        return [spec.name for spec in (*parameter_specs(), *SPRING_SPECS)] + ["joints"]
-    return _recorder_declared()
-
-
-@pytest.mark.parametrize("node", ["controller", "estimator", "sim_bridge", "recorder"])
-def test_nodes_md_lists_every_declared_parameter_once(node):
-    documented, declared = _documented(node), _declared(node)
-    assert len(documented) == len(set(documented)), f"{node}: a parameter is listed twice"
-    assert set(documented) == set(declared), (
-        f"{node}: undocumented {sorted(set(declared) - set(documented))}, "
-        f"not declared {sorted(set(documented) - set(declared))}")
