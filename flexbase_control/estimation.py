@@ -69,6 +69,7 @@ from scipy.linalg import expm
 from scipy.stats import chi2
 
 from flexbase_control import estimation_kernels as kernels
+from flexbase_control.estimation_jumps import JUMP_MODELS, AdaptiveJump, ImmJump, at_rest, resting_covariance
 from flexbase_control.stiffness import LinearStiffness, Stiffness
 
 KINDS = ("model", "model_free")
@@ -139,15 +140,23 @@ class EstimatorConfig:
     initial_std_b_dot_m_per_s: float = 1.0
     initial_std_external_force_n: float = 10.0
     initial_std_accel_m_per_s2: float = 20.0
+    jump_model: str = "adaptive"
+    jump_force_walk_n_per_sqrt_s: float = 2000.0
+    jump_window_s: float = 0.005
+    jump_false_alarm_probability: float = 1e-4
+    jump_rate_hz: float = 1.0
+    jump_dwell_s: float = 0.02
+    static_start_s: float = 0.02
 
     def __post_init__(self) -> None:
         if self.kind not in KINDS:
             raise EstimatorConfigError(f"kind: unknown filter {self.kind!r} (known: {', '.join(KINDS)})")
         positive = ("measurement_std_m", "degraded_timeout_s", "lost_timeout_s", "reinit_after_gated_s",
                     "initial_std_b_dot_m_per_s", "initial_std_external_force_n",
-                    "initial_std_accel_m_per_s2")
+                    "initial_std_accel_m_per_s2", "jump_force_walk_n_per_sqrt_s", "jump_window_s",
+                    "jump_rate_hz", "jump_dwell_s")
         non_negative = ("force_noise_n_sqrt_s", "external_force_walk_n_per_sqrt_s",
-                        "accel_walk_m_per_s2_per_sqrt_s", "max_future_s", "history_s")
+                        "accel_walk_m_per_s2_per_sqrt_s", "max_future_s", "history_s", "static_start_s")
         for name in positive + non_negative:
             value = getattr(self, name)
             if isinstance(value, bool) or not isinstance(value, int | float) or not math.isfinite(value):
@@ -156,6 +165,12 @@ class EstimatorConfig:
                 raise EstimatorConfigError(f"{name}: must be positive, got {value}")
             if value < 0:
                 raise EstimatorConfigError(f"{name}: must not be negative, got {value}")
+        if self.jump_model not in JUMP_MODELS:
+            raise EstimatorConfigError(f"jump_model: unknown {self.jump_model!r} (known: {', '.join(JUMP_MODELS)})")
+        if not (isinstance(self.jump_false_alarm_probability, int | float)
+                and 0.0 < self.jump_false_alarm_probability < 1.0):
+            raise EstimatorConfigError(f"jump_false_alarm_probability: must lie strictly between 0 and 1, "
+                                       f"got {self.jump_false_alarm_probability!r}")
         if not (isinstance(self.gate_probability, int | float) and 0.0 < self.gate_probability < 1.0):
             raise EstimatorConfigError(f"gate_probability: must lie strictly between 0 and 1, "
                                        f"got {self.gate_probability!r}")
@@ -321,23 +336,24 @@ class _History:
     the current run of gated measurements).
     """
 
-    def __init__(self, n: int, nb: int, capacity: int):
+    def __init__(self, n: int, nb: int, capacity: int, n_extra: int = 0):
         self.t = np.empty(capacity)
         self.x = np.empty((capacity, n))
         self.cov = np.empty((capacity, n, n))
         self.z = np.empty((capacity, nb))
         self.books = np.empty((capacity, 2))
+        self.extra = np.empty((capacity, n_extra))  # the jump model's own state (estimation_jumps)
         self.count = 0
 
     def clear(self) -> None:
         self.count = 0
 
     def push(self, t: float, x: np.ndarray, cov: np.ndarray, z: np.ndarray | None,
-             books: tuple[float, float]) -> None:
+             books: tuple[float, float], extra: np.ndarray | None = None) -> None:
         if self.count == self.t.size:
             half = self.count // 2
             keep = self.count - half
-            for arr in (self.t, self.x, self.cov, self.z, self.books):
+            for arr in (self.t, self.x, self.cov, self.z, self.books, self.extra):
                 arr[:keep] = arr[half:self.count]
             self.count = keep
         i = self.count
@@ -346,6 +362,8 @@ class _History:
         self.cov[i] = cov
         self.z[i] = np.nan if z is None else z
         self.books[i] = books
+        if extra is not None:
+            self.extra[i] = extra
         self.count += 1
 
 
@@ -368,6 +386,11 @@ class _SpringMomentumModel:
         self.qc = np.zeros((self.n, self.n))
         self.qc[nb:2 * nb, nb:2 * nb] = config.force_noise_n_sqrt_s**2 * eye
         self.qc[2 * nb:, 2 * nb:] = config.external_force_walk_n_per_sqrt_s**2 * eye
+        # the external force's walk: its steady density, the jump density and a unit density (estimation_jumps)
+        self.walk_steady = config.external_force_walk_n_per_sqrt_s
+        self.walk_jump = config.jump_force_walk_n_per_sqrt_s
+        self.qc_unit = np.zeros((self.n, self.n))
+        self.qc_unit[2 * nb:, 2 * nb:] = eye
         self._initial_cov = np.zeros((self.n, self.n))
         self._initial_cov[:nb, :nb] = config.measurement_std_m**2 * eye
         self._initial_cov[nb:2 * nb, nb:2 * nb] = (m * config.initial_std_b_dot_m_per_s)**2 * eye
@@ -400,6 +423,10 @@ class _SpringMomentumModel:
         """The state from a first measurement of c: base at rest, no external force."""
         x = np.concatenate([z_c, self.m_r * r_dot, np.zeros(self.nb)])
         return x, self._initial_cov.copy()
+
+    def static_state(self, b: np.ndarray, z_c: np.ndarray, r_dot: np.ndarray) -> np.ndarray:
+        """The state of a base at rest at b: b-dot = 0 and f_ext = -F(b), the force that holds it there."""
+        return np.concatenate([z_c, self.m_r * r_dot, self.stiffness.gradient(b) - self.weight])
 
     def outputs(self, x: np.ndarray, cov: np.ndarray, r: np.ndarray, r_dot: np.ndarray) -> dict[str, Any]:
         nb, m = self.nb, self.m
@@ -442,6 +469,11 @@ class _ConstantAccelerationModel:
         self._a[nb:2 * nb, 2 * nb:] = eye
         self.qc = np.zeros((self.n, self.n))
         self.qc[2 * nb:, 2 * nb:] = config.accel_walk_m_per_s2_per_sqrt_s**2 * eye
+        # the acceleration's walk: a jump of force F is one of acceleration F / m
+        self.walk_steady = config.accel_walk_m_per_s2_per_sqrt_s
+        self.walk_jump = config.jump_force_walk_n_per_sqrt_s / m
+        self.qc_unit = np.zeros((self.n, self.n))
+        self.qc_unit[2 * nb:, 2 * nb:] = eye
         self._initial_cov = np.zeros((self.n, self.n))
         self._initial_cov[:nb, :nb] = config.measurement_std_m**2 * eye
         self._initial_cov[nb:2 * nb, nb:2 * nb] = config.initial_std_b_dot_m_per_s**2 * eye
@@ -457,6 +489,10 @@ class _ConstantAccelerationModel:
         """The state from a first measurement of c: base at rest (c-dot = (m_r/m) r-dot)."""
         x = np.concatenate([z_c, self.mu * r_dot, np.zeros(self.nb)])
         return x, self._initial_cov.copy()
+
+    def static_state(self, b: np.ndarray, z_c: np.ndarray, r_dot: np.ndarray) -> np.ndarray:
+        """The state of a base at rest: c-dot = (m_r/m) r-dot, no acceleration."""
+        return np.concatenate([z_c, self.mu * r_dot, np.zeros(self.nb)])
 
     def outputs(self, x: np.ndarray, cov: np.ndarray, r: np.ndarray, r_dot: np.ndarray) -> dict[str, Any]:
         nb, m = self.nb, self.m
@@ -558,17 +594,31 @@ class BaseEstimator:
         self._h = np.zeros((nb, n))
         self._h[:, :nb] = np.eye(nb)
         self._r_meas = config.measurement_std_m**2 * np.eye(nb)
+        # how the third state block follows jumps (estimation_jumps): None, AdaptiveJump or ImmJump
+        self._jump: AdaptiveJump | ImmJump | None = None
+        if config.jump_model == "adaptive":
+            self._jump = AdaptiveJump(nb, self._model.walk_steady, self._model.walk_jump, config.jump_window_s,
+                                      config.jump_false_alarm_probability)
+        elif config.jump_model == "imm":
+            if not self._model.linear:
+                raise EstimatorInputError("jump_model: 'imm' needs a linear model (filterpy's IMMEstimator updates "
+                                          "without the EKF's Jacobians); use 'adaptive' with a nonlinear spring")
+            self._jump = ImmJump(n, nb, self._h, self._r_meas, self._model.walk_steady, self._model.walk_jump,
+                                 config.jump_rate_hz, config.jump_dwell_s)
+        self._imm = isinstance(self._jump, ImmJump)
         self._max_step_s = math.inf if self._model.linear else _MAX_NONLINEAR_STEP_S
         # a linear model's discretisation depends on the step length only
         self._dt_cache: dict[int, tuple[np.ndarray, np.ndarray, np.ndarray]] = {}
         # the histories must cover history_s at the camera's rate and at the joint states' rate
-        self._history = _History(n, nb, max(64, 2 * math.ceil(config.history_s * 2500.0)))
+        self._history = _History(n, nb, max(64, 2 * math.ceil(config.history_s * 2500.0)),
+                                 0 if self._jump is None else self._jump.size)
         self._arm = _ArmComBuffer(nb, max(1024, 2 * math.ceil((config.history_s + 0.1) * 10000.0)))
         self._hjac = lambda _x: self._h
         self._hx = lambda x: x[:nb]
         # The compiled path (estimation_kernels) covers the linear spring model, the filter of every scenario;
         # the EKF and the model-free filter, and compiled=False, take the numpy path, which is its reference.
-        self._compiled = bool(compiled) and config.kind == "model" and self._model.linear
+        # The IMM runs two filterpy filters per marker: numpy path only.
+        self._compiled = bool(compiled) and config.kind == "model" and self._model.linear and not self._imm
         if self._compiled:
             kernels.warm_up()
             self._inputs = np.empty((3, nb))  # z_c, r-dot at the stamp, the step's input u
@@ -614,9 +664,16 @@ class BaseEstimator:
         self._clock = -math.inf
         self._history.clear()
         self._arm.clear()
+        if self._jump is not None:
+            self._jump.reset()
+        # the markers since the last (re)initialisation, while they may still show a base at rest
+        self._rest_watch = False
+        self._rest_t: list[float] = []
+        self._rest_z: list[np.ndarray] = []
+        self._static_at = -math.inf  # stamp of the last static start: the history before it is not replayed
         self.counters: dict[str, int] = dict.fromkeys(MEASUREMENT_OUTCOMES, 0)
         self.counters.update(dict.fromkeys(_ARM_COUNTER.values(), 0))
-        self.counters.update(reinitialised=0, refiltered=0)
+        self.counters.update(reinitialised=0, refiltered=0, static_starts=0)
 
     # ------------------------------------------------------------------ inputs
 
@@ -674,21 +731,32 @@ class BaseEstimator:
 
     # ------------------------------------------------------------------ filter steps
 
-    def _step_matrices(self, x: np.ndarray, t0: float, dt: float) -> tuple[np.ndarray, np.ndarray,
+    def _step_matrices(self, x: np.ndarray, t0: float, dt: float) -> tuple[np.ndarray, np.ndarray, np.ndarray,
                                                                            np.ndarray | float,
                                                                            np.ndarray | float]:
-        """Phi, Qd, and B, u with B u = Gamma (f(x) - A x): one step from t0, r at mid-step."""
+        """Phi, Qd, Qd of a unit walk of the third block, and B, u with B u = Gamma (f(x) - A x): one step from
+        t0, r at mid-step."""
         r_mid, _ = self._arm.at(t0 + 0.5 * dt)
         a = self._model.jacobian(x, r_mid)
         if self._model.linear:
-            phi, qd, b_in = self._linear_discretisation(dt)
+            phi, qd, b_in, qd_unit = self._linear_discretisation(dt)
         else:
             phi, qd, b_in = discretise(a, self._model.qc, dt, self._model.input_matrix)
+            # only a jump model adds the unit walk: the plain filter needs no second exponential
+            qd_unit = qd if self._jump is None else discretise(a, self._model.qc_unit, dt)[1]
         u = self._model.affine_input(x, r_mid)
-        return phi, qd, (0.0 if u is None else b_in), (0.0 if u is None else u)
+        return phi, qd, qd_unit, (0.0 if u is None else b_in), (0.0 if u is None else u)
 
-    def _linear_discretisation(self, dt: float) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-        """(Phi, Qd, Gamma B) of a linear model over dt, cached per dt quantised to _DT_QUANTUM_S."""
+    def _noise(self, qd: np.ndarray, qd_unit: np.ndarray) -> np.ndarray:
+        """The step's process noise: the steady Qd plus the adaptive jump's share of the unit walk."""
+        jump = self._jump
+        if jump is None or jump.scale == 0.0:
+            return qd
+        return qd + jump.scale * qd_unit
+
+    def _linear_discretisation(self, dt: float) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+        """(Phi, Qd, Gamma B, Qd of a unit walk of the third block) of a linear model over dt, cached per dt
+        quantised to _DT_QUANTUM_S (Qd is linear in Qc: the jump models scale the unit part)."""
         key = round(dt / _DT_QUANTUM_S)
         cached = self._dt_cache.get(key)
         if cached is None:
@@ -696,7 +764,8 @@ class BaseEstimator:
                 self._dt_cache.clear()
             # a linear model's Jacobian does not depend on the state or the input
             a = self._model.jacobian(self._kf.x, np.zeros(self.nb))
-            cached = discretise(a, self._model.qc, key * _DT_QUANTUM_S, self._model.input_matrix)
+            cached = (*discretise(a, self._model.qc, key * _DT_QUANTUM_S, self._model.input_matrix),
+                      discretise(a, self._model.qc_unit, key * _DT_QUANTUM_S)[1])
             self._dt_cache[key] = cached
         return cached
 
@@ -708,13 +777,19 @@ class BaseEstimator:
             dt = t1 - t
             if dt > self._max_step_s:
                 dt = dt / math.ceil(dt / self._max_step_s)  # equal sub-steps: none is a sliver
-            phi, qd, b_in, u = self._step_matrices(x, t, dt)
-            x, cov = kalman_predict(x, cov, F=phi, Q=qd, u=u, B=b_in)
+            phi, qd, qd_unit, b_in, u = self._step_matrices(x, t, dt)
+            x, cov = kalman_predict(x, cov, F=phi, Q=self._noise(qd, qd_unit), u=u, B=b_in)
             t = t1 if t1 - (t + dt) < 1e-12 else t + dt
         return x, cov
 
     def _predict_filter(self, t1: float) -> None:
-        self._kf.x, self._kf.P = self._propagate(self._kf.x, self._kf.P, self._t, t1)
+        if self._imm:
+            if t1 > self._t:  # one step: the IMM's models are linear, their discretisation exact for any length
+                phi, qd, qd_unit, b_in, u = self._step_matrices(self._kf.x, self._t, t1 - self._t)
+                self._jump.predict(phi, qd, qd_unit, b_in, u, t1 - self._t)
+                self._kf.x, self._kf.P = self._jump.x.copy(), self._jump.P.copy()
+        else:
+            self._kf.x, self._kf.P = self._propagate(self._kf.x, self._kf.P, self._t, t1)
         self._t = t1
 
     def _apply_measurement(self, stamp: float, z: np.ndarray, replay: bool = False) -> str:
@@ -726,6 +801,13 @@ class BaseEstimator:
         lost = self._t is not None and stamp - self._last_accepted > self.config.lost_timeout_s
         if self._t is None or lost:
             outcome = self._initialise(stamp, z_c, r_dot, count=lost and not replay)
+        elif self._imm:
+            self._predict_filter(stamp)
+            d2 = self._jump.mahalanobis2(z_c)
+            if d2 <= self._gate:  # the gate's rejection keeps the prediction, as below
+                self._jump.update(z_c)
+                self._kf.x, self._kf.P = self._jump.x.copy(), self._jump.P.copy()
+            outcome = self._judge(stamp, d2, (self._kf.x, self._kf.P), z_c, r_dot, replay)
         else:
             self._predict_filter(stamp)
             kf = self._kf
@@ -753,8 +835,8 @@ class BaseEstimator:
             outcome = self._initialise(stamp, z_c, r_dot, count=lost and not replay)
         else:
             if stamp > self._t:  # one step: a linear model's discretisation is exact for any length
-                phi, qd, gamma_b = self._linear_discretisation(stamp - self._t)
-                kf.x, kf.P = kalman_predict(kf.x, kf.P, F=phi, Q=qd, u=u, B=gamma_b)
+                phi, qd, gamma_b, qd_unit = self._linear_discretisation(stamp - self._t)
+                kf.x, kf.P = kalman_predict(kf.x, kf.P, F=phi, Q=self._noise(qd, qd_unit), u=u, B=gamma_b)
                 self._t = stamp
             # filterpy's update binds new arrays to x and P: the prior needs no copy to be restored
             x_prior, cov_prior = kf.x, kf.P
@@ -769,6 +851,9 @@ class BaseEstimator:
                r_dot: np.ndarray, replay: bool) -> str:
         """The outcome of an update whose squared Mahalanobis distance is d2: ACCEPTED within the gate; else the
         filter goes back to ``prior`` and the outcome is GATED, or a re-initialisation once gated for long."""
+        if isinstance(self._jump, AdaptiveJump):
+            # filterpy left this marker's innovation and its covariance: a gated one is evidence of a jump too
+            self._jump.observe(stamp, np.reshape(self._kf.y, self.nb), np.reshape(self._kf.S, (self.nb, self.nb)))
         if d2 <= self._gate:
             return ACCEPTED
         self._kf.x, self._kf.P = prior
@@ -782,27 +867,64 @@ class BaseEstimator:
         if outcome == ACCEPTED:
             self._last_accepted = stamp
             self._gated_since = math.inf
-        self._history.push(stamp, self._kf.x, self._kf.P, z, (self._last_accepted, self._gated_since))
+            if self._rest_watch and (not self._rest_t or stamp > self._rest_t[-1]):
+                self._watch_rest(stamp, z)
+        self._push_history(stamp, z)
         return outcome
+
+    def _push_history(self, t: float, z: np.ndarray | None) -> None:
+        self._history.push(t, self._kf.x, self._kf.P, z, (self._last_accepted, self._gated_since),
+                           None if self._jump is None else self._jump.pack())
 
     def _initialise(self, stamp: float, z_c: np.ndarray, r_dot: np.ndarray, count: bool) -> str:
         if count:
             self.counters["reinitialised"] += 1
         self._kf.x, self._kf.P = self._model.initial(z_c, r_dot)
         self._t = stamp
+        self._start_jump_model()
+        # the markers from this one on may show a base at rest: _watch_rest gathers them (this one in _record)
+        self._rest_watch = self.config.static_start_s > 0
+        self._rest_t, self._rest_z = [], []
         return ACCEPTED
+
+    def _start_jump_model(self) -> None:
+        if self._imm:
+            self._jump.start(self._kf.x, self._kf.P)
+        elif self._jump is not None:
+            self._jump.reset()
+
+    def _watch_rest(self, stamp: float, z: np.ndarray) -> None:
+        """Gather the markers since the (re)initialisation; after static_start_s, start from rest if they show it."""
+        self._rest_t.append(stamp)
+        self._rest_z.append(z.copy())
+        if stamp - self._rest_t[0] < self.config.static_start_s:
+            return
+        t, zs = np.array(self._rest_t), np.array(self._rest_z)
+        self._rest_watch, self._rest_t, self._rest_z = False, [], []
+        if at_rest(t, zs, self.config.measurement_std_m):
+            self._static_start(stamp, zs.mean(axis=0), float(np.median(np.diff(t))))
+
+    def _static_start(self, stamp: float, b: np.ndarray, dt: float) -> None:
+        """The state of a base at rest at b (estimation_jumps, "Static start"), at the marker stamp."""
+        r, r_dot = self._arm.at(stamp)
+        x = self._model.static_state(b, b + self._model.mu * r, r_dot)
+        phi, qd, _, _, _ = self._step_matrices(x, stamp, dt)
+        self._kf.x, self._kf.P = x, resting_covariance(phi, qd, self._h, self._r_meas)
+        self._start_jump_model()
+        self._static_at = stamp
+        self.counters["static_starts"] += 1
 
     def _commit_prediction(self, t1: float) -> None:
         """Move the filter state forward without a measurement (kept in the history)."""
         self._predict_filter(t1)
-        self._history.push(t1, self._kf.x, self._kf.P, None, (self._last_accepted, self._gated_since))
+        self._push_history(t1, None)
 
     def _refilter_with(self, stamp: float, z: np.ndarray) -> str:
         """Use a measurement older than the filter state at its own time, or drop it."""
         hist = self._history
         newest = max(self._clock, self._t)
-        if stamp < newest - self.config.history_s:
-            return LATE_DROPPED
+        if stamp < newest - self.config.history_s or stamp <= self._static_at:
+            return LATE_DROPPED  # (the history before a static start would replay without it)
         times = hist.t[:hist.count]
         i = int(np.searchsorted(times, stamp, side="left"))
         if i < hist.count and times[i] == stamp and np.isfinite(hist.z[i, 0]):
@@ -816,6 +938,8 @@ class BaseEstimator:
         self._kf.P = hist.cov[base].copy()
         self._t = float(hist.t[base])
         self._last_accepted, self._gated_since = (float(v) for v in hist.books[base])
+        if self._jump is not None:
+            self._jump.unpack(hist.extra[base])
         hist.count = i
         outcome = self._apply_measurement(stamp, z)
         for t_event, z_event in zip(later_t, later_z, strict=True):
@@ -868,7 +992,8 @@ class BaseEstimator:
         kf, arm, model, nb = self._kf, self._arm, self._model, self.nb
         dt = t_eval - self._t
         if dt > 0:
-            phi, qd, gamma_b = self._linear_discretisation(dt)
+            phi, qd, gamma_b, qd_unit = self._linear_discretisation(dt)
+            qd = self._noise(qd, qd_unit)
         else:  # no step: placeholders of the kernel's argument types
             phi, qd, gamma_b = kf.P, kf.P, model.input_matrix
         out = np.empty((self._out_rows, nb))

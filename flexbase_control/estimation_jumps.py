@@ -1,0 +1,236 @@
+"""Following jumps of the external force, and the static start, for :class:`flexbase_control.estimation.BaseEstimator`.
+
+The filter's third state block (the external force f_ext of the model-based filter, the
+acceleration of the model-free one) is a random walk whose steady density is small, so that
+the estimate is smooth. A rope cut, a push or a contact changes that force in one step, faster
+than such a walk follows. Two ways of following it, chosen by ``EstimatorConfig.jump_model``:
+
+``"adaptive"`` (innovation-adaptive process noise)
+    The normalised innovations e_k = L_k^-1 y_k (S_k = L_k L_k^T) of a right model are white
+    with unit variance. Their exponentially weighted mean s (time constant ``jump_window_s``)
+    then has variance v = (1 - l)/(1 + l), l = exp(-dt/tau), so D = |s|^2 / v is chi2(nb); a
+    force the walk does not follow makes the innovations one-signed and D grows. Above the
+    threshold D_th (``jump_false_alarm_probability``), the walk's density is raised to the jump
+    density ``jump_force_walk_n_per_sqrt_s`` in proportion to how far D is past it:
+    q^2 = q_steady^2 + (q_jump^2 - q_steady^2) min(1, (D - D_th)/D_th). A gated marker's
+    innovation counts too: at a jump, they are the first evidence.
+
+``"imm"`` (interacting multiple models)
+    filterpy's ``IMMEstimator`` over two Kalman filters that differ only in that density: the
+    steady walk and the jump walk. Switching steady -> jump at ``jump_rate_hz`` and back after a
+    mean ``jump_dwell_s``; the outputs are the mixture's. Linear models only (filterpy's IMM
+    calls ``update(z)`` without the EKF's Jacobians).
+
+``"none"``: the steady walk alone.
+
+Static start. While the first markers after an (re)initialisation show a base at rest (their
+spread is the camera's and their slope is not significant, over ``static_start_s``), the state
+is set from them: b their mean, b-dot = 0, and the third block balancing the model force
+(f_ext = -F(b), so p-dot = F(b) + f_ext = 0; the model-free acceleration 0), with the
+covariance of a filter that has watched that base at rest for long (the discrete Riccati
+equation's fixed point at the markers' rate). Otherwise the filter goes on from its broad prior.
+"""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+from filterpy.kalman import IMMEstimator, KalmanFilter
+from scipy.linalg import solve_discrete_are
+from scipy.stats import chi2
+
+JUMP_MODELS = ("none", "adaptive", "imm")
+#: at rest, the slope of the markers over the window stays within this many standard deviations
+REST_SLOPE_SIGMAS = 3.0
+#: at rest, the markers' spread about their mean passes a chi2 test at this probability
+REST_SPREAD_PROBABILITY = 0.999
+#: the fewest markers a static start is judged on
+REST_MIN_MARKERS = 5
+#: the IMM's probability of the jump model right after an (re)initialisation
+IMM_INITIAL_JUMP_PROBABILITY = 0.01
+
+
+class AdaptiveJump:
+    """Innovation-adaptive density of the third block's random walk (see the module docstring).
+
+    ``scale`` multiplies the unit-density noise added to the steady one: (q^2 - q_steady^2).
+    """
+
+    def __init__(self, nb: int, q_steady: float, q_jump: float, window_s: float, false_alarm: float):
+        self.nb = nb
+        self._extra = max(q_jump**2 - q_steady**2, 0.0)
+        self._tau = window_s
+        self._threshold = float(chi2.ppf(1.0 - false_alarm, nb))
+        self.mean = np.zeros(nb)
+        self.variance = 0.0  # of the weighted mean under a right model; 0 before any innovation
+        self._t: float | None = None
+        self.scale = 0.0
+
+    @property
+    def size(self) -> int:
+        """Length of :meth:`pack`."""
+        return self.nb + 3
+
+    def reset(self) -> None:
+        """Forget the innovations (a new start)."""
+        self.mean[:] = 0.0
+        self.variance = 0.0
+        self._t = None
+        self.scale = 0.0
+
+    def statistic(self) -> float:
+        """D = |s|^2 / v, chi2(nb) under a right model."""
+        return 0.0 if self.variance <= 0 else float(self.mean @ self.mean) / self.variance
+
+    def observe(self, t: float, y: np.ndarray, s: np.ndarray) -> None:
+        """Add the innovation y with covariance s of a marker at t; the walk's scale follows."""
+        if self.nb == 1:
+            e = y / math.sqrt(s[0, 0])
+        else:
+            e = np.linalg.solve(np.linalg.cholesky(s), y)
+        dt = 1e-3 if self._t is None else max(t - self._t, 1e-6)
+        self._t = t
+        lam = math.exp(-dt / self._tau)
+        self.mean = lam * self.mean + (1.0 - lam) * e
+        # variance of the weighted mean of white unit innovations, carried across uneven steps
+        self.variance = lam * lam * self.variance + (1.0 - lam) ** 2
+        excess = (self.statistic() - self._threshold) / self._threshold
+        self.scale = self._extra * min(1.0, max(0.0, excess))
+
+    def pack(self) -> np.ndarray:
+        """The state as a vector (for the replay history)."""
+        return np.concatenate([self.mean, [self.variance, -1.0 if self._t is None else self._t, self.scale]])
+
+    def unpack(self, v: np.ndarray) -> None:
+        """Restore :meth:`pack`'s state."""
+        nb = self.nb
+        self.mean = v[:nb].copy()
+        self.variance = float(v[nb])
+        self._t = None if v[nb + 1] < 0 else float(v[nb + 1])
+        self.scale = float(v[nb + 2])
+
+
+class ImmJump:
+    """filterpy's IMMEstimator over a steady and a jump model of the third block (see the module docstring)."""
+
+    def __init__(self, n: int, nb: int, h: np.ndarray, r: np.ndarray, q_steady: float, q_jump: float,
+                 rate_hz: float, dwell_s: float):
+        self.n, self.nb = n, nb
+        self._extra = (0.0, max(q_jump**2 - q_steady**2, 0.0))
+        self._rate, self._dwell = rate_hz, dwell_s
+        self._h, self._r = h, r
+        self.filters = []
+        for _ in range(2):
+            kf = KalmanFilter(dim_x=n, dim_z=nb)
+            kf.H, kf.R = h, r
+            kf.x = np.zeros(n)
+            self.filters.append(kf)
+        self.imm = IMMEstimator(self.filters, [1.0 - IMM_INITIAL_JUMP_PROBABILITY, IMM_INITIAL_JUMP_PROBABILITY],
+                                np.eye(2))
+        self.scale = 0.0  # the steady model's: estimate() predicts the mixture with the steady noise
+
+    @property
+    def size(self) -> int:
+        """Length of :meth:`pack`."""
+        return 2 + 2 * (self.n + self.n * self.n)
+
+    def start(self, x: np.ndarray, cov: np.ndarray) -> None:
+        """Both models at (x, cov), the steady one the likelier."""
+        for kf in self.filters:
+            kf.x, kf.P = x.copy(), cov.copy()
+        self.imm.mu = np.array([1.0 - IMM_INITIAL_JUMP_PROBABILITY, IMM_INITIAL_JUMP_PROBABILITY])
+        self._mix()
+
+    def reset(self) -> None:
+        """Nothing to forget beyond what :meth:`start` sets."""
+
+    def _mix(self) -> None:
+        # filterpy keeps these consistent after update(); after start() and a changed M they are set here
+        self.imm._compute_mixing_probabilities()
+        self.imm._compute_state_estimate()
+
+    def predict(self, phi: np.ndarray, qd: np.ndarray, qd_unit: np.ndarray, gamma_b, u, dt: float) -> None:
+        """One step of dt: the switching probabilities of dt, then the mixed prediction of each model."""
+        on = 1.0 - math.exp(-self._rate * dt)
+        off = 1.0 - math.exp(-dt / self._dwell)
+        self.imm.M = np.array([[1.0 - on, on], [off, 1.0 - off]])
+        self.imm._compute_mixing_probabilities()
+        for kf, extra in zip(self.filters, self._extra, strict=True):
+            kf.F = phi
+            kf.Q = qd + extra * qd_unit if extra else qd
+            kf.B = None if isinstance(gamma_b, float) else gamma_b
+        self.imm.predict(None if isinstance(gamma_b, float) else u)
+
+    def mahalanobis2(self, z: np.ndarray) -> float:
+        """The smallest squared Mahalanobis distance of z from the models' predictions (the gate's)."""
+        best = math.inf
+        for kf in self.filters:
+            y = z - self._h @ kf.x
+            s = self._h @ kf.P @ self._h.T + self._r
+            best = min(best, float(y @ np.linalg.solve(s, y)))
+        return best
+
+    def update(self, z: np.ndarray) -> None:
+        """The IMM update with z; the mode probabilities follow the models' likelihoods."""
+        self.imm.update(z)
+
+    @property
+    def x(self) -> np.ndarray:
+        """The mixture's mean."""
+        return self.imm.x
+
+    @property
+    def P(self) -> np.ndarray:  # noqa: N802 - filterpy's name
+        """The mixture's covariance."""
+        return self.imm.P
+
+    @property
+    def jump_probability(self) -> float:
+        """The probability of the jump model."""
+        return float(self.imm.mu[1])
+
+    def pack(self) -> np.ndarray:
+        """The state of both models and their probabilities as a vector (for the replay history)."""
+        parts = [self.imm.mu]
+        for kf in self.filters:
+            parts += [kf.x, kf.P.ravel()]
+        return np.concatenate(parts)
+
+    def unpack(self, v: np.ndarray) -> None:
+        """Restore :meth:`pack`'s state."""
+        n = self.n
+        self.imm.mu = v[:2].copy()
+        i = 2
+        for kf in self.filters:
+            kf.x = v[i:i + n].copy()
+            kf.P = v[i + n:i + n + n * n].reshape(n, n).copy()
+            i += n + n * n
+        self._mix()
+
+
+def at_rest(t: np.ndarray, z: np.ndarray, sigma: float) -> bool:
+    """Whether markers z (k, nb) at t (k,) show a base at rest: no significant slope, the camera's spread."""
+    k = t.size
+    if k < REST_MIN_MARKERS:
+        return False
+    tc = t - t.mean()
+    stt = float(tc @ tc)
+    if stt <= 0:
+        return False
+    dz = z - z.mean(axis=0)
+    slope = tc @ dz / stt
+    slope_sigma = sigma / math.sqrt(stt)
+    if np.any(np.abs(slope) > REST_SLOPE_SIGMAS * slope_sigma):
+        return False
+    spread = float(np.sum(dz**2)) / sigma**2
+    return spread <= chi2.ppf(REST_SPREAD_PROBABILITY, (k - 1) * z.shape[1])
+
+
+def resting_covariance(phi: np.ndarray, qd: np.ndarray, h: np.ndarray, r: np.ndarray) -> np.ndarray:
+    """The posterior covariance of a filter that has long watched a still base: the Riccati fixed point."""
+    prior = solve_discrete_are(phi.T, h.T, qd, r)
+    s = h @ prior @ h.T + r
+    gain = prior @ h.T @ np.linalg.inv(s)
+    post = prior - gain @ h @ prior
+    return 0.5 * (post + post.T)
