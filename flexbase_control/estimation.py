@@ -140,12 +140,12 @@ class EstimatorConfig:
     initial_std_b_dot_m_per_s: float = 1.0
     initial_std_external_force_n: float = 10.0
     initial_std_accel_m_per_s2: float = 20.0
-    jump_model: str = "adaptive"
-    jump_force_walk_n_per_sqrt_s: float = 2000.0
+    jump_model: str = "imm"
+    jump_force_walk_n_per_sqrt_s: float = 500.0
     jump_window_s: float = 0.005
     jump_false_alarm_probability: float = 1e-4
-    jump_rate_hz: float = 1.0
-    jump_dwell_s: float = 0.02
+    jump_rate_hz: float = 0.01
+    jump_dwell_s: float = 0.05
     static_start_s: float = 0.02
 
     def __post_init__(self) -> None:
@@ -262,6 +262,29 @@ def discretise(a: np.ndarray, qc: np.ndarray, dt: float,
     phi = e[:n, :n]
     qd = e[:n, n:2 * n] @ phi.T
     return phi, 0.5 * (qd + qd.T), (None if b_in is None else e[:n, 2 * n:])
+
+
+def discretise_with_unit(a: np.ndarray, qc: np.ndarray, qc_unit: np.ndarray, dt: float,
+                         b_in: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+    """(Phi, Qd, Gamma B, Qd of qc_unit): :func:`discretise` of two noise densities from one matrix exponential.
+
+    Each density's Van Loan block is coupled to A alone, so both sit side by side: exp([[A, Qc, Qu, B],
+    [0, -A^T, 0, 0], [0, 0, -A^T, 0], [0, 0, 0, 0]] dt) holds Qd Phi^-T and Qu_d Phi^-T in its first block row.
+    """
+    n = a.shape[0]
+    m_in = b_in.shape[1]
+    block = np.zeros((3 * n + m_in, 3 * n + m_in))
+    block[:n, :n] = a
+    block[:n, n:2 * n] = qc
+    block[:n, 2 * n:3 * n] = qc_unit
+    block[n:2 * n, n:2 * n] = -a.T
+    block[2 * n:3 * n, 2 * n:3 * n] = -a.T
+    block[:n, 3 * n:] = b_in
+    e = expm(block * dt)
+    phi = e[:n, :n]
+    qd = e[:n, n:2 * n] @ phi.T
+    qd_unit = e[:n, 2 * n:3 * n] @ phi.T
+    return phi, 0.5 * (qd + qd.T), e[:n, 3 * n:], 0.5 * (qd_unit + qd_unit.T)
 
 
 def inverse_1x1(s: np.ndarray) -> np.ndarray:
@@ -600,9 +623,6 @@ class BaseEstimator:
             self._jump = AdaptiveJump(nb, self._model.walk_steady, self._model.walk_jump, config.jump_window_s,
                                       config.jump_false_alarm_probability)
         elif config.jump_model == "imm":
-            if not self._model.linear:
-                raise EstimatorInputError("jump_model: 'imm' needs a linear model (filterpy's IMMEstimator updates "
-                                          "without the EKF's Jacobians); use 'adaptive' with a nonlinear spring")
             self._jump = ImmJump(n, nb, self._h, self._r_meas, self._model.walk_steady, self._model.walk_jump,
                                  config.jump_rate_hz, config.jump_dwell_s)
         self._imm = isinstance(self._jump, ImmJump)
@@ -617,8 +637,7 @@ class BaseEstimator:
         self._hx = lambda x: x[:nb]
         # The compiled path (estimation_kernels) covers the linear spring model, the filter of every scenario;
         # the EKF and the model-free filter, and compiled=False, take the numpy path, which is its reference.
-        # The IMM runs two filterpy filters per marker: numpy path only.
-        self._compiled = bool(compiled) and config.kind == "model" and self._model.linear and not self._imm
+        self._compiled = bool(compiled) and config.kind == "model" and self._model.linear
         if self._compiled:
             kernels.warm_up()
             self._inputs = np.empty((3, nb))  # z_c, r-dot at the stamp, the step's input u
@@ -630,6 +649,11 @@ class BaseEstimator:
     def compiled(self) -> bool:
         """Whether the compiled kernels do the arithmetic around the filter (else the numpy reference path)."""
         return self._compiled
+
+    @property
+    def model_count(self) -> int:
+        """How many filterpy filters each marker updates: 2 with the IMM, else 1."""
+        return 2 if self._imm else 1
 
     @property
     def filter_name(self) -> str:
@@ -740,10 +764,12 @@ class BaseEstimator:
         a = self._model.jacobian(x, r_mid)
         if self._model.linear:
             phi, qd, b_in, qd_unit = self._linear_discretisation(dt)
-        else:
+        elif self._jump is None:  # the plain filter needs no unit walk
             phi, qd, b_in = discretise(a, self._model.qc, dt, self._model.input_matrix)
-            # only a jump model adds the unit walk: the plain filter needs no second exponential
-            qd_unit = qd if self._jump is None else discretise(a, self._model.qc_unit, dt)[1]
+            qd_unit = qd
+        else:  # the EKF's step: its Jacobian moves with b (the model-free filter is linear)
+            phi, qd, b_in, qd_unit = discretise_with_unit(a, self._model.qc, self._model.qc_unit, dt,
+                                                          self._model.input_matrix)
         u = self._model.affine_input(x, r_mid)
         return phi, qd, qd_unit, (0.0 if u is None else b_in), (0.0 if u is None else u)
 
@@ -784,10 +810,17 @@ class BaseEstimator:
 
     def _predict_filter(self, t1: float) -> None:
         if self._imm:
-            if t1 > self._t:  # one step: the IMM's models are linear, their discretisation exact for any length
-                phi, qd, qd_unit, b_in, u = self._step_matrices(self._kf.x, self._t, t1 - self._t)
-                self._jump.predict(phi, qd, qd_unit, b_in, u, t1 - self._t)
+            # both models step with the same matrices, a nonlinear spring's relinearised at the mixture; the
+            # measurement is linear, so filterpy's KalmanFilter update is the EKF's
+            t = self._t
+            while t1 - t > 0:
+                dt = t1 - t
+                if dt > self._max_step_s:
+                    dt = dt / math.ceil(dt / self._max_step_s)
+                phi, qd, qd_unit, b_in, u = self._step_matrices(self._kf.x, t, dt)
+                self._jump.predict(phi, qd, qd_unit, b_in, u, dt)
                 self._kf.x, self._kf.P = self._jump.x.copy(), self._jump.P.copy()
+                t = t1 if t1 - (t + dt) < 1e-12 else t + dt
         else:
             self._kf.x, self._kf.P = self._propagate(self._kf.x, self._kf.P, self._t, t1)
         self._t = t1
@@ -803,11 +836,7 @@ class BaseEstimator:
             outcome = self._initialise(stamp, z_c, r_dot, count=lost and not replay)
         elif self._imm:
             self._predict_filter(stamp)
-            d2 = self._jump.mahalanobis2(z_c)
-            if d2 <= self._gate:  # the gate's rejection keeps the prediction, as below
-                self._jump.update(z_c)
-                self._kf.x, self._kf.P = self._jump.x.copy(), self._jump.P.copy()
-            outcome = self._judge(stamp, d2, (self._kf.x, self._kf.P), z_c, r_dot, replay)
+            outcome = self._imm_update(stamp, z_c, r_dot, replay)
         else:
             self._predict_filter(stamp)
             kf = self._kf
@@ -833,6 +862,12 @@ class BaseEstimator:
         lost = self._t is not None and stamp - self._last_accepted > self.config.lost_timeout_s
         if self._t is None or lost:
             outcome = self._initialise(stamp, z_c, r_dot, count=lost and not replay)
+        elif self._imm:
+            if stamp > self._t:  # as _predict_filter, with the kernel's input u
+                phi, qd, gamma_b, qd_unit = self._linear_discretisation(stamp - self._t)
+                self._jump.predict(phi, qd, qd_unit, gamma_b, u, stamp - self._t)
+                self._t = stamp
+            outcome = self._imm_update(stamp, z_c, r_dot, replay)
         else:
             if stamp > self._t:  # one step: a linear model's discretisation is exact for any length
                 phi, qd, gamma_b, qd_unit = self._linear_discretisation(stamp - self._t)
@@ -846,6 +881,16 @@ class BaseEstimator:
             d2 = (y[0] * kf.SI[0, 0]) * y[0] if self.nb == 1 else float(y @ kf.SI @ y)  # = mahalanobis**2
             outcome = self._judge(stamp, d2, (x_prior, cov_prior), z_c, r_dot, replay)
         return self._record(stamp, z, outcome)
+
+    def _imm_update(self, stamp: float, z_c: np.ndarray, r_dot: np.ndarray, replay: bool) -> str:
+        """The IMM's update with a marker at the predicted stamp, behind the gate: a marker that neither model
+        explains (the smaller distance is the gate's) leaves the prediction, as the single filter's gate does."""
+        jump = self._jump
+        d2 = jump.mahalanobis2(z_c)
+        if d2 <= self._gate:
+            jump.update(z_c)
+        self._kf.x, self._kf.P = jump.x.copy(), jump.P.copy()
+        return self._judge(stamp, d2, (self._kf.x, self._kf.P), z_c, r_dot, replay)
 
     def _judge(self, stamp: float, d2: float, prior: tuple[np.ndarray, np.ndarray], z_c: np.ndarray,
                r_dot: np.ndarray, replay: bool) -> str:

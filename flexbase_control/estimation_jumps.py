@@ -34,6 +34,7 @@ equation's fixed point at the markers' rate). Otherwise the filter goes on from 
 from __future__ import annotations
 
 import math
+import sys
 
 import numpy as np
 from filterpy.kalman import IMMEstimator, KalmanFilter
@@ -111,6 +112,30 @@ class AdaptiveJump:
         self.scale = float(v[nb + 2])
 
 
+class _GaussianKF(KalmanFilter):
+    """filterpy's KalmanFilter whose likelihood is the closed-form Gaussian density of its innovation.
+
+    filterpy's own goes through scipy.stats' multivariate_normal (an eigendecomposition, about a
+    quarter of an IMM step); the IMM reads it from both models at every marker.
+    """
+
+    @property
+    def log_likelihood(self) -> float:
+        y = np.reshape(self.y, -1)
+        s = np.reshape(self.S, (y.size, y.size))
+        _, logdet = np.linalg.slogdet(2.0 * np.pi * s)
+        return float(-0.5 * (y @ np.reshape(self.SI, s.shape) @ y + logdet))
+
+    @property
+    def likelihood(self) -> float:
+        # as filterpy: never exactly zero, so the mode probabilities stay defined
+        return max(math.exp(self.log_likelihood), sys.float_info.min)
+
+
+def _inverse_1x1(s: np.ndarray) -> np.ndarray:
+    return 1.0 / s
+
+
 class ImmJump:
     """filterpy's IMMEstimator over a steady and a jump model of the third block (see the module docstring)."""
 
@@ -122,8 +147,10 @@ class ImmJump:
         self._h, self._r = h, r
         self.filters = []
         for _ in range(2):
-            kf = KalmanFilter(dim_x=n, dim_z=nb)
+            kf = _GaussianKF(dim_x=n, dim_z=nb)
             kf.H, kf.R = h, r
+            if nb == 1:
+                kf.inv = _inverse_1x1  # no LAPACK call for a 1 x 1 innovation covariance
             kf.x = np.zeros(n)
             self.filters.append(kf)
         self.imm = IMMEstimator(self.filters, [1.0 - IMM_INITIAL_JUMP_PROBABILITY, IMM_INITIAL_JUMP_PROBABILITY],
@@ -165,10 +192,11 @@ class ImmJump:
     def mahalanobis2(self, z: np.ndarray) -> float:
         """The smallest squared Mahalanobis distance of z from the models' predictions (the gate's)."""
         best = math.inf
+        nb = self.nb
         for kf in self.filters:
-            y = z - self._h @ kf.x
-            s = self._h @ kf.P @ self._h.T + self._r
-            best = min(best, float(y @ np.linalg.solve(s, y)))
+            y = z - kf.x[:nb]  # H = [I 0 0]
+            s = kf.P[:nb, :nb] + self._r
+            best = min(best, float(y[0] * y[0] / s[0, 0]) if nb == 1 else float(y @ np.linalg.solve(s, y)))
         return best
 
     def update(self, z: np.ndarray) -> None:

@@ -407,7 +407,7 @@ def test_steady_state_covariance_and_gain_match_the_dare(kind, nb, spring, filte
     k_matrix = _K3 if nb == 3 else np.array([[K_SPRING]])
     weight = np.zeros(nb)
     weight[-1] = -M * G
-    config = EstimatorConfig(kind=kind)
+    config = EstimatorConfig(kind=kind, jump_model="none")  # the one Kalman filter the DARE describes
     est = BaseEstimator(config, nb=nb, m_b=M_B, m_r=M_R, weight=weight, stiffness=spring)
     assert est.filter_name == filter_name
     ref = _steady_state(kind, config, k_matrix)
@@ -811,8 +811,10 @@ def test_update_and_query_cost(monkeypatch):
         cost[name] = {**calls, "updates": updates, "queries": queries,
                       "refiltered": estimator.counters["refiltered"]}
         assert updates >= 990 and queries == 3000, cost[name]  # the run did what it says
-        assert calls.get("update", 0) <= updates, cost[name]
-        assert calls.get("predict", 0) <= updates + queries, cost[name]
+        # the IMM (the default jump model) predicts and updates each of its models once per marker
+        models = estimator.model_count
+        assert calls.get("update", 0) <= models * updates, cost[name]
+        assert calls.get("predict", 0) <= models * updates + queries, cost[name]
         assert estimator.counters["refiltered"] == 0, cost[name]  # the markers arrive in order
         most_expm = updates + queries if name == "model (EKF)" else 10
         assert calls.get("expm", 0) <= most_expm, cost[name]
@@ -850,8 +852,8 @@ def _replay_all(estimator: BaseEstimator, truth, t_end: float, *, seed: int, dro
     return estimates, outcomes, dict(estimator.counters)
 
 
-@pytest.mark.parametrize("nb", [1, 3])
-def test_the_compiled_path_gives_the_reference_numbers(nb):
+@pytest.mark.parametrize(("nb", "jump_model"), [(1, "imm"), (1, "adaptive"), (1, "none"), (3, "imm")])
+def test_the_compiled_path_gives_the_reference_numbers(nb, jump_model):
     """The numba kernels around filterpy (linear spring model) against the numpy path they replace, on a moving
     arm with outliers, a lasting jump (re-initialisation), a gap long enough to lose the estimate, and late and
     out-of-order markers: the same outcomes and counters, every output equal to round-off."""
@@ -873,8 +875,8 @@ def test_the_compiled_path_gives_the_reference_numbers(nb):
     dropped = range(900, 1300)  # 400 ms without markers: degraded, lost, re-initialised
     runs = {}
     for compiled in (True, False):
-        est = BaseEstimator(EstimatorConfig(), nb=nb, m_b=M_B, m_r=M_R, weight=weight, stiffness=spring,
-                            compiled=compiled)
+        est = BaseEstimator(EstimatorConfig(jump_model=jump_model), nb=nb, m_b=M_B, m_r=M_R, weight=weight,
+                            stiffness=spring, compiled=compiled)
         assert est.compiled is compiled
         runs[compiled] = _replay_all(est, truth, 2.0, seed=91, dropped=dropped, corrupt=corrupt,
                                      arrival_delay=delays)

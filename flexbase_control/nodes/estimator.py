@@ -175,6 +175,13 @@ _CONFIG_MEANING = {
     "initial_std_b_dot_m_per_s": "initial standard deviation of b-dot, m/s",
     "initial_std_external_force_n": "initial standard deviation of the external force, N (model filter)",
     "initial_std_accel_m_per_s2": "initial standard deviation of the acceleration, m/s^2 (model_free filter)",
+    "jump_model": "how the external force follows jumps: imm | adaptive | none",
+    "jump_force_walk_n_per_sqrt_s": "random walk of the external force while it jumps, N/sqrt(s)",
+    "jump_window_s": "adaptive: time constant of the innovations' mean, s",
+    "jump_false_alarm_probability": "adaptive: probability that a right model raises the walk",
+    "jump_rate_hz": "imm: expected switches from the steady to the jump model per second, 1/s",
+    "jump_dwell_s": "imm: mean time in the jump model, s",
+    "static_start_s": "markers showing a base at rest for this long start the filter from rest (0: off), s",
 }
 
 
