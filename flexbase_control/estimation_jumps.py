@@ -209,7 +209,7 @@ class ImmJump:
         return self.imm.x
 
     @property
-    def P(self) -> np.ndarray:  # noqa: N802 - filterpy's name
+    def P(self) -> np.ndarray:
         """The mixture's covariance."""
         return self.imm.P
 
