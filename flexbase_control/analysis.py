@@ -46,7 +46,9 @@ Definitions (after ``t_start_s`` unless stated otherwise):
   successive same-sign peaks (one damped period apart); delta = mean of all delta_k,
   zeta = delta / sqrt(4 pi^2 + delta^2); null with fewer than two peaks of one sign. The
   noise floor is max(1e-5 m, 5 sigma), sigma estimated from the second differences of
-  d_j (MAD / sqrt(6)), unless given as ``noise_floor_m``.
+  d_j (MAD / sqrt(6)), unless given as ``noise_floor_m``;
+- ``estimator_errors`` (``flexbase-analyze`` only): the estimate against the truth per phase,
+  defined in :mod:`flexbase_control.estimator_errors`; null for a bag without both.
 """
 
 from __future__ import annotations
@@ -79,6 +81,7 @@ from flexbase_control.bag import (
     bag_custom_data,
     read_bag,
 )
+from flexbase_control.estimator_errors import format_table, run_estimator_errors
 from flexbase_control.model import RobotModel
 from flexbase_control.stiffness import StiffnessError, stiffness_from_config
 
@@ -922,6 +925,10 @@ def main(argv: Sequence[str] | None = None) -> int:
                 key = f"{run.name} ({_bag_name(run.bag_path)})"
                 metrics["warnings"].append(f"law {run.name!r} appears in several bags; keyed as {key!r}")
             results[key] = metrics
+            # the estimate against the truth, per phase, where the bag has both (estimator_errors.py)
+            metrics["estimator_errors"] = run_estimator_errors(run, metrics)
+            if metrics["estimator_errors"] is not None:
+                print(f"{key}: estimator errors (RMS)\n{format_table(metrics['estimator_errors'])}")
             if not args.no_figures:
                 metrics["figures"] = [p.name for p in save_run_figures(run, metrics, out_dir, key)]
             for warning in metrics["warnings"]:

@@ -144,8 +144,8 @@ class EstimatorConfig:
     jump_force_walk_n_per_sqrt_s: float = 500.0
     jump_window_s: float = 0.005
     jump_false_alarm_probability: float = 1e-4
-    jump_rate_hz: float = 0.01
-    jump_dwell_s: float = 0.05
+    jump_rate_hz: float = 0.001
+    jump_dwell_s: float = 0.1
     static_start_s: float = 0.02
 
     def __post_init__(self) -> None:

@@ -192,3 +192,23 @@ def format_table(errors: Mapping[str, Any]) -> str:
         cells = [f"{scale[q][0] * phase[q]['rms']:.3g}" if q in phase else "-" for q in present]
         lines.append(f"| {name} | {phase['from_s']:.3f} | {phase['to_s']:.3f} | " + " | ".join(cells) + " |")
     return "\n".join(lines)
+
+
+def run_estimator_errors(run, metrics: Mapping[str, Any]) -> dict[str, Any] | None:
+    """:func:`bag_estimator_errors` of an analysed run (``analysis.RunData`` and its metrics), or None.
+
+    The phases start at the run's ``t_start_s`` and settle at its ``base_settling_time_s``; the
+    spring of the bag's facts gives the momentum's truth.
+    """
+    from flexbase_control.stiffness import StiffnessError, stiffness_from_config
+
+    facts = run.facts
+    stiffness = None
+    if facts.stiffness is not None and run.robot is not None:
+        try:
+            stiffness = stiffness_from_config(facts.stiffness, run.robot.nb)
+        except StiffnessError:
+            stiffness = None
+    return bag_estimator_errors(run.bag_path, base_axes=facts.base_axes, t_start_s=float(facts.t_start_s),
+                                settling_s=metrics.get("base_settling_time_s"), robot=run.robot,
+                                stiffness=stiffness)
