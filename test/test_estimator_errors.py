@@ -221,3 +221,55 @@ def test_steady_oscillation_is_as_accurate_as_with_the_plain_filter():
     print("\noscillation:", {name: {q: round(f[q]["rms"], 6) for q in ee.QUANTITIES} for name, f in figures.items()})
     for quantity in ee.QUANTITIES:
         assert figures["default"][quantity]["rms"] <= 1.05 * figures["plain"][quantity]["rms"], quantity
+
+
+# ---------------------------------------------------------------------------- the filter's new parts
+
+
+def _held_estimator(**config):
+    """The 1-axis estimator of test_estimation.py, and markers of a base held 7 cm below its rest point."""
+    from test_estimation import K_SPRING, SIGMA_M, WEIGHT_1D, _estimator
+
+    est = _estimator("model", **config)
+    b_held = LinearStiffness(K_SPRING, nb=1).rest_point(WEIGHT_1D) - 0.07
+    rng = np.random.default_rng(3)
+    return est, b_held, lambda k: b_held + rng.normal(0.0, SIGMA_M, 1), K_SPRING, WEIGHT_1D
+
+
+def test_markers_of_a_base_at_rest_start_the_filter_from_rest():
+    """After static_start_s of markers of a still base: b-dot = 0, f_ext = -F(b) (the holding force), no broad prior."""
+    est, b_held, marker, k, weight = _held_estimator()
+    window = round(est.config.static_start_s * 1e3)
+    for i in range(window + 1):
+        assert est.add_measurement(i * 1e-3, marker(i)) == "accepted"
+    assert est.counters["static_starts"] == 1
+    e = est.estimate(window * 1e-3)
+    holding = k * b_held - weight  # -F(b) = grad psi(b) - w
+    sigma_f = k * est.config.measurement_std_m / np.sqrt(window)  # f_ext from the mean of the markers
+    assert abs(e.f_ext[0] - holding[0]) < 5 * sigma_f
+    assert abs(e.b_dot[0]) < 1e-9  # set to rest at this very marker
+    assert np.sqrt(e.cov_f_ext[0, 0]) < est.config.initial_std_external_force_n
+
+
+def test_a_moving_base_keeps_the_broad_prior():
+    from test_estimation import OscillationTruth, _estimator, _run
+
+    est = _estimator("model")
+    _run(est, OscillationTruth(), t_end=0.2, seed=4)
+    assert est.counters["static_starts"] == 0
+
+
+def test_one_exponential_gives_both_noise_densities():
+    from flexbase_control.estimation import discretise, discretise_with_unit
+
+    rng = np.random.default_rng(2)
+    a = rng.normal(size=(6, 6))
+    qc = np.diag(rng.uniform(0.1, 1.0, 6))
+    qu = np.diag([0.0, 0.0, 0.0, 0.0, 1.0, 1.0])
+    b_in = rng.normal(size=(6, 2))
+    phi, qd, gamma_b, qd_unit = discretise_with_unit(a, qc, qu, 2e-3, b_in)
+    ref_phi, ref_qd, ref_gamma = discretise(a, qc, 2e-3, b_in)
+    np.testing.assert_allclose(phi, ref_phi, rtol=1e-12, atol=1e-15)
+    np.testing.assert_allclose(qd, ref_qd, rtol=1e-10, atol=1e-16)
+    np.testing.assert_allclose(gamma_b, ref_gamma, rtol=1e-12, atol=1e-16)
+    np.testing.assert_allclose(qd_unit, discretise(a, qu, 2e-3)[1], rtol=1e-10, atol=1e-16)
