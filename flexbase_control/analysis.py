@@ -48,7 +48,7 @@ Definitions (after ``t_start_s`` unless stated otherwise):
   noise floor is max(1e-5 m, 5 sigma), sigma estimated from the second differences of
   d_j (MAD / sqrt(6)), unless given as ``noise_floor_m``;
 - ``estimator_errors`` (``flexbase-analyze`` only): the estimate against the truth per phase,
-  defined in :mod:`flexbase_control.estimator_errors`; null for a bag without both.
+  defined in :mod:`flexbase_control.study.estimator_errors`; null for a bag without both.
 """
 
 from __future__ import annotations
@@ -71,19 +71,12 @@ from matplotlib.figure import Figure
 from scipy.signal import find_peaks
 from scipy.spatial.transform import Rotation
 
-from flexbase_control.bag import (
-    TOPIC_BASE_STATE,
-    TOPIC_BASE_TRUTH,
-    TOPIC_EFFORT_COMMANDS,
-    TOPIC_JOINT_STATES,
-    BagError,
-    TopicData,
-    bag_custom_data,
-    read_bag,
-)
-from flexbase_control.estimator_errors import format_table, run_estimator_errors
-from flexbase_control.model import RobotModel
-from flexbase_control.stiffness import StiffnessError, stiffness_from_config
+from flexbase_control.topics import TOPIC_BASE_STATE, TOPIC_BASE_TRUTH, TOPIC_EFFORT_COMMANDS, TOPIC_JOINT_STATES
+
+from flexbase_control.bag import BagError, TopicData, bag_custom_data, read_bag
+from flexbase_control.study.estimator_errors import format_table, run_estimator_errors
+from flexbase_control.core.model import RobotModel
+from flexbase_control.core.stiffness import StiffnessError, stiffness_from_config
 
 SCENARIOS = ("release", "disturbance")
 #: the disturbance of Section V acts for t > 5 s (paper, eq. 26).

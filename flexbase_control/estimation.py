@@ -68,9 +68,9 @@ from filterpy.kalman import predict as kalman_predict
 from scipy.linalg import expm
 from scipy.stats import chi2
 
-from flexbase_control import estimation_kernels as kernels
-from flexbase_control.estimation_jumps import JUMP_MODELS, AdaptiveJump, ImmJump, at_rest, resting_covariance
-from flexbase_control.stiffness import LinearStiffness, Stiffness
+from flexbase_control.core import estimation_kernels as kernels
+from flexbase_control.core.estimation_jumps import JUMP_MODELS, AdaptiveJump, ImmJump, at_rest, resting_covariance
+from flexbase_control.core.stiffness import LinearStiffness, Stiffness
 
 KINDS = ("model", "model_free")
 

@@ -24,8 +24,8 @@ import scipy.linalg
 from filterpy.kalman import ExtendedKalmanFilter, KalmanFilter
 from scipy.integrate import solve_ivp
 
-from flexbase_control import estimation
-from flexbase_control.estimation import (
+from flexbase_control.core import estimation
+from flexbase_control.core.estimation import (
     BaseEstimator,
     EstimatorConfig,
     EstimatorConfigError,
@@ -33,7 +33,7 @@ from flexbase_control.estimation import (
     discretise,
     inverse_1x1,
 )
-from flexbase_control.stiffness import CubicStiffness, LinearStiffness, Stiffness
+from flexbase_control.core.stiffness import CubicStiffness, LinearStiffness, Stiffness
 
 M_B, M_R = 10.2, 8.2
 M = M_B + M_R

@@ -1,10 +1,10 @@
-"""Estimator errors per phase against the truth (flexbase_control.estimator_errors), and the jump-following filter.
+"""Estimator errors per phase against the truth (flexbase_control.study.estimator_errors), and the jump-following filter.
 
 The first tests check the computation on made-up signals whose errors are known. The scenario
 tests then run it, through ``flexbase-analyze`` on the bags of offline runs, on the release
 scenario, the disturbance scenario (its onset moved to 1 s to keep the run short), a steady
 oscillation and a plant whose masses and spring differ from the filter's model, each with the
-default filter (the IMM of flexbase_control/estimation_jumps.py with the static start) and with
+default filter (the IMM of flexbase_control/core/estimation_jumps.py with the static start) and with
 the filter without either (jump_model none, static_start_s 0). The targets are those of
 docs/results.md ("The base estimate through releases and pushes"). Run with ``-s`` for the tables.
 """
@@ -19,9 +19,9 @@ import numpy as np
 import pytest
 
 from flexbase_control import analysis, experiment
-from flexbase_control import estimator_errors as ee
-from flexbase_control.experiment import Scenario, run_offline
-from flexbase_control.stiffness import LinearStiffness
+from flexbase_control.study import estimator_errors as ee
+from flexbase_control.study.experiment import Scenario, run_offline
+from flexbase_control.core.stiffness import LinearStiffness
 
 #: the filter before jump models and the static start
 PLAIN = {"jump_model": "none", "static_start_s": 0.0}
@@ -260,7 +260,7 @@ def test_a_moving_base_keeps_the_broad_prior():
 
 
 def test_one_exponential_gives_both_noise_densities():
-    from flexbase_control.estimation import discretise, discretise_with_unit
+    from flexbase_control.core.estimation import discretise, discretise_with_unit
 
     rng = np.random.default_rng(2)
     a = rng.normal(size=(6, 6))

@@ -35,8 +35,8 @@ from rosutil import fresh_domain_id, node_process, ros_env
 from rosutil import test_context as ros_context
 from sensor_msgs.msg import JointState
 
-from flexbase_control.bag import TOPIC_BASE_STATE, TOPIC_JOINT_STATES, TOPIC_MARKER_POSE, TOPIC_MOMENTUM
-from flexbase_control.estimation import (
+from flexbase_control.topics import TOPIC_BASE_STATE, TOPIC_JOINT_STATES, TOPIC_MARKER_POSE, TOPIC_MOMENTUM
+from flexbase_control.core.estimation import (
     HEALTH_DEGRADED,
     HEALTH_LOST,
     HEALTH_OK,
@@ -45,10 +45,10 @@ from flexbase_control.estimation import (
     BaseEstimate,
     EstimatorConfig,
 )
-from flexbase_control.model import RobotModel
-from flexbase_control.nodes import estimator as estimator_node
-from flexbase_control.nodes.common import QOS_HIGH_RATE, QOS_RELIABLE, TOPIC_CLOCK, TOPIC_DIAGNOSTICS, s_to_stamp
-from flexbase_control.nodes.estimator import (
+from flexbase_control.core.model import RobotModel
+from flexbase_control.ros import estimator as estimator_node
+from flexbase_control.ros.common import QOS_HIGH_RATE, QOS_RELIABLE, TOPIC_CLOCK, TOPIC_DIAGNOSTICS, s_to_stamp
+from flexbase_control.ros.estimator import (
     PARAMETERS,
     EstimatorNode,
     OdometryMessage,
@@ -69,7 +69,7 @@ TICK_S = 1.0 / 3000.0
 DIAGNOSTICS_PERIOD_S = 0.05
 Q_ARM = [0.0, 0.6, 0.0, 1.6, 0.0, 0.9, 0.0]
 PYTHON = Path(sys.executable).name
-NODE = ["-m", "flexbase_control.nodes.estimator", "--ros-args"]
+NODE = ["-m", "flexbase_control.ros.estimator", "--ros-args"]
 #: RMS bounds: a few times what the core reaches offline (0.12 mm, a few mm/s) at 1 kHz, 0.5 mm noise
 B_RMS_BOUND_M = 0.4e-3
 B_DOT_RMS_BOUND_M_S = 12e-3

@@ -42,13 +42,13 @@ from rclpy.parameter import Parameter
 from rosutil import BIN, fresh_domain_id, ros_env
 from rosutil import test_context as ros_context
 
-from flexbase_control.controller import DEFAULT_Q_DESIRED_RAD
-from flexbase_control.laws.params import GAINS
-from flexbase_control.model import RobotModel
-from flexbase_control.nodes import controller as controller_node
-from flexbase_control.nodes import estimator as estimator_node
-from flexbase_control.nodes.common import NodeStartError, ParamSpec
-from flexbase_control.nodes.recorder import Recorder
+from flexbase_control.core.controller import DEFAULT_Q_DESIRED_RAD
+from flexbase_control.core.laws.params import GAINS
+from flexbase_control.core.model import RobotModel
+from flexbase_control.ros import controller as controller_node
+from flexbase_control.ros import estimator as estimator_node
+from flexbase_control.ros.common import NodeStartError, ParamSpec
+from flexbase_control.ros.recorder import Recorder
 from sim_bridge import node as sim_bridge_node
 
 pytestmark = pytest.mark.ros

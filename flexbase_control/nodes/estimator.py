@@ -23,7 +23,7 @@ so the controller always sees the estimator's state. /diagnostics (reliable, eve
 ``diagnostics_period_s``) carries the health, the filter, the core's counters, the refused
 inputs per topic and fault, the marker-to-publish latency and the cycle cost.
 
-The filter is flexbase_control.estimation.BaseEstimator; this node only moves messages in and
+The filter is flexbase_control.core.estimation.BaseEstimator; this node only moves messages in and
 out of it. The measurement is b = S^T (marker position - marker_origin), marker_origin the
 world position of the base body's origin at b = 0 (from the model unless ``marker_origin_m``
 gives it). The arm's CoM (r, r-dot) comes from the joint states through ArmCom.
@@ -97,9 +97,9 @@ from rclpy.time import Time as RosTime
 from rosgraph_msgs.msg import Clock
 from sensor_msgs.msg import JointState
 
-from flexbase_control.bag import TOPIC_BASE_STATE, TOPIC_JOINT_STATES, TOPIC_MARKER_POSE, TOPIC_MOMENTUM
-from flexbase_control.coordinates import ArmCom
-from flexbase_control.estimation import (
+from flexbase_control.topics import TOPIC_BASE_STATE, TOPIC_JOINT_STATES, TOPIC_MARKER_POSE, TOPIC_MOMENTUM
+from flexbase_control.core.coordinates import ArmCom
+from flexbase_control.core.estimation import (
     ARM_OUTCOMES,
     HEALTH_DEGRADED,
     HEALTH_LOST,
@@ -112,9 +112,9 @@ from flexbase_control.estimation import (
     EstimatorConfigError,
     EstimatorInputError,
 )
-from flexbase_control.inputs import HUGE_DISTANCE_M, InputFault, JointStateReader, StampGuard, check_frame, check_vector
-from flexbase_control.model import ModelError, RobotModel
-from flexbase_control.nodes.common import (
+from flexbase_control.core.inputs import HUGE_DISTANCE_M, InputFault, JointStateReader, StampGuard, check_frame, check_vector
+from flexbase_control.core.model import ModelError, RobotModel
+from flexbase_control.ros.common import (
     ERROR,
     OK,
     QOS_HIGH_RATE,
@@ -138,8 +138,8 @@ from flexbase_control.nodes.common import (
     take_all,
     take_latest,
 )
-from flexbase_control.nodes.wire import TAG_ANY, parse_lockstep_tag, zero_padded
-from flexbase_control.stiffness import StiffnessError, stiffness_from_config
+from flexbase_control.ros.wire import TAG_ANY, parse_lockstep_tag, zero_padded
+from flexbase_control.core.stiffness import StiffnessError, stiffness_from_config
 
 #: the markers queue up to history_s at 1 kHz: after a stall each is still used at its own stamp
 #: (best effort like every high-rate topic, so any publisher's QoS matches)

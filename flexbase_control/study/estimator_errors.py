@@ -125,13 +125,8 @@ def bag_estimator_errors(bag_path: str | Path, *, base_axes: np.ndarray, t_start
     ``robot`` (a RobotModel) and ``stiffness`` give p, p-dot and p-ddot their truth (from the
     joint states); without them only b and b-dot are compared.
     """
-    from flexbase_control.bag import (
-        TOPIC_BASE_STATE,
-        TOPIC_BASE_TRUTH,
-        TOPIC_JOINT_STATES,
-        TOPIC_MOMENTUM,
-        read_bag,
-    )
+    from flexbase_control.topics import TOPIC_BASE_STATE, TOPIC_BASE_TRUTH, TOPIC_JOINT_STATES, TOPIC_MOMENTUM
+    from flexbase_control.bag import read_bag
 
     topics = read_bag(bag_path, [TOPIC_BASE_STATE, TOPIC_BASE_TRUTH, TOPIC_MOMENTUM, TOPIC_JOINT_STATES])
     truth_topic, state = topics.get(TOPIC_BASE_TRUTH), topics.get(TOPIC_BASE_STATE)
@@ -160,7 +155,7 @@ def bag_estimator_errors(bag_path: str | Path, *, base_axes: np.ndarray, t_start
 
 def _arm_com_rate(robot, joints, t_s: np.ndarray) -> np.ndarray | None:
     """r-dot (k, nb) at t_s from the recorded joint states (ArmCom), None when the arm joints are missing."""
-    from flexbase_control.coordinates import ArmCom
+    from flexbase_control.core.coordinates import ArmCom
 
     recorded = list(joints["names"])
     names = list(robot.arm_joint_names)
@@ -200,7 +195,7 @@ def run_estimator_errors(run, metrics: Mapping[str, Any]) -> dict[str, Any] | No
     The phases start at the run's ``t_start_s`` and settle at its ``base_settling_time_s``; the
     spring of the bag's facts gives the momentum's truth.
     """
-    from flexbase_control.stiffness import StiffnessError, stiffness_from_config
+    from flexbase_control.core.stiffness import StiffnessError, stiffness_from_config
 
     facts = run.facts
     stiffness = None

@@ -1,4 +1,4 @@
-"""Following jumps of the external force, and the static start, for :class:`flexbase_control.estimation.BaseEstimator`.
+"""Following jumps of the external force, and the static start, for :class:`flexbase_control.core.estimation.BaseEstimator`.
 
 The filter's third state block (the external force f_ext of the model-based filter, the
 acceleration of the model-free one) is a random walk whose steady density is small, so that
