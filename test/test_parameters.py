@@ -249,6 +249,7 @@ ESTIMATOR_MEANING: dict[str, list[Value]] = {
     "gate_chi2": [ok("a threshold", 30.0)],
     "degraded_timeout_s": [bad("not below lost_timeout_s", 0.5)],
     "lost_timeout_s": [bad("below degraded_timeout_s", 0.005)],
+    "jump_model": [ok("adaptive", "adaptive"), ok("none", "none")],
     "marker_frame_id": [ok("empty: markers in any frame (documented)", "")],
     "marker_origin_m": [ok("empty list: the model's origin", None), ok("three values", [0.0, 0.0, 0.6])],
 }

@@ -18,6 +18,7 @@ from flexbase_control.study.analysis import (
     metrics_from_run,
     write_metrics_json,
 )
+from flexbase_control.study.estimator_errors import format_table, run_estimator_errors
 from flexbase_control.study.figures import save_run_figures
 
 # ---------------------------------------------------------------------------------------------
@@ -71,6 +72,10 @@ def main(argv: Sequence[str] | None = None) -> int:
                 key = f"{run.name} ({bag_name(run.bag_path)})"
                 metrics["warnings"].append(f"law {run.name!r} appears in several bags; keyed as {key!r}")
             results[key] = metrics
+            # the estimate against the truth, per phase, where the bag has both (study/estimator_errors.py)
+            metrics["estimator_errors"] = run_estimator_errors(run, metrics)
+            if metrics["estimator_errors"] is not None:
+                print(f"{key}: estimator errors (RMS)\n{format_table(metrics['estimator_errors'])}")
             if not args.no_figures:
                 metrics["figures"] = [p.name for p in save_run_figures(run, metrics, out_dir, key)]
             for warning in metrics["warnings"]:

@@ -46,7 +46,9 @@ Definitions (after ``t_start_s`` unless stated otherwise):
   successive same-sign peaks (one damped period apart); delta = mean of all delta_k,
   zeta = delta / sqrt(4 pi^2 + delta^2); null with fewer than two peaks of one sign. The
   noise floor is max(1e-5 m, 5 sigma), sigma estimated from the second differences of
-  d_j (MAD / sqrt(6)), unless given as ``noise_floor_m``.
+  d_j (MAD / sqrt(6)), unless given as ``noise_floor_m``;
+- ``estimator_errors`` (``flexbase-analyze`` only): the estimate against the truth per phase,
+  defined in :mod:`flexbase_control.study.estimator_errors`; null for a bag without both.
 """
 
 from __future__ import annotations

@@ -159,6 +159,61 @@ estimator:
     description: initial standard deviation of the acceleration (model_free filter)
     validation:
       gt<>: [0.0]
+  jump_model:
+    type: string
+    default_value: imm
+    read_only: true
+    description: "how the external force follows jumps: imm (a steady and a jump model mixed by filterpy's IMMEstimator) | adaptive (the walk raised while the innovations stay one-signed) | none"
+    validation:
+      one_of<>: [[imm, adaptive, none]]
+  jump_force_walk_n_per_sqrt_s:
+    type: double
+    default_value: 500.0
+    unit: N/sqrt(s)
+    read_only: true
+    description: random walk of the external force while it jumps (model filter)
+    validation:
+      gt<>: [0.0]
+  jump_window_s:
+    type: double
+    default_value: 0.005
+    unit: s
+    read_only: true
+    description: "adaptive: time constant of the innovations' mean"
+    validation:
+      gt<>: [0.0]
+  jump_false_alarm_probability:
+    type: double
+    default_value: 0.0001
+    read_only: true
+    description: "adaptive: probability that a right model raises the walk"
+    validation:
+      gt<>: [0.0]
+      lt<>: [1.0]
+  jump_rate_hz:
+    type: double
+    default_value: 0.001
+    unit: Hz
+    read_only: true
+    description: "imm: expected switches from the steady to the jump model per second"
+    validation:
+      gt<>: [0.0]
+  jump_dwell_s:
+    type: double
+    default_value: 0.1
+    unit: s
+    read_only: true
+    description: "imm: mean time in the jump model"
+    validation:
+      gt<>: [0.0]
+  static_start_s:
+    type: double
+    default_value: 0.02
+    unit: s
+    read_only: true
+    description: "markers showing a base at rest for this long start the filter from rest: b their mean, b-dot 0, f_ext balancing F(b) (0: off)"
+    validation:
+      gt_eq<>: [0.0]
   base_frame_id:
     type: string
     default_value: world
