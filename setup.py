@@ -1,3 +1,4 @@
+# SPDX-License-Identifier: BSD-3-Clause
 """Build script of the flexbase_control ament_python package.
 
 The Python dependencies are declared here, once, as extras: on a full ROS 2 install

@@ -1,3 +1,4 @@
+# SPDX-License-Identifier: BSD-3-Clause
 # Control gains of Table I of the paper (simulation, Section V), in SI units.
 # The paper's unit labels have typos: D_r is N s/m, D_n (its D_v, the null-space damping)
 # is N m s/rad and K_p maps momentum to metres, s/kg (docs/design.md, "What the package decides where the paper is silent").

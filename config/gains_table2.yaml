@@ -1,3 +1,4 @@
+# SPDX-License-Identifier: BSD-3-Clause
 # Control gains of Table II of the paper (experiment, Section VI), in SI units.
 # K_x is the one of Table I (the paper: "the task-space stiffness K_x was selected to be
 # the same for all approaches (see Table I)").  Unit typos as noted in gains_table1.yaml.

@@ -1,3 +1,4 @@
+# SPDX-License-Identifier: BSD-3-Clause
 # Section V of the paper: the arm on a 3-DoF base, linear stiffness 2.26e3 N/m on every axis,
 # at rest at its task pose; from t = 5 s the force of eq. (26), d_z(t) = 10 N sin(sqrt(2260/m) t),
 # acts along z on the end-effector (world z: the paper's "z-direction of the end-effector").

@@ -1,3 +1,4 @@
+# SPDX-License-Identifier: BSD-3-Clause
 # Section VI of the paper: the arm on a vertical linear guide, the base released from 7.5 cm
 # below its rest point; the law under test is enabled when the base passes -7.0 cm on its way up,
 # until then CI holds the arm's pose.  Camera at 1 kHz, torque interface at 3 kHz.  Gains: Table II.

@@ -1,3 +1,4 @@
+# SPDX-License-Identifier: BSD-3-Clause
 """Offline example: PA damps the released base on the MuJoCo plant; plots b - b_d to a PNG.
 
     python examples/offline_release.py [OUT.png] [DURATION_S]

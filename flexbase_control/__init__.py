@@ -1,3 +1,4 @@
+# SPDX-License-Identifier: BSD-3-Clause
 """flexbase_control: vibration-damping torque control of an arm on a translationally flexible base.
 
 The mathematics (model, stiffness, coordinates, laws, estimation, safety) is plain

@@ -1,3 +1,4 @@
+# SPDX-License-Identifier: BSD-3-Clause
 """Where the package's models and configuration presets live, on every kind of install."""
 
 from __future__ import annotations

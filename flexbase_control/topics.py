@@ -1,3 +1,4 @@
+# SPDX-License-Identifier: BSD-3-Clause
 """The contract topics: the names every node, bag and study uses for the same data.
 
 Topic contract (README.md, "Topics", plus the momentum topic of the estimator):

@@ -1,3 +1,4 @@
+# SPDX-License-Identifier: BSD-3-Clause
 """The simulated system on a full ROS 2 install: sim bridge, estimator, controller and recorder.
 
     ros2 launch flexbase_control flexbase_sim.launch.py scenario:=release law:=pa

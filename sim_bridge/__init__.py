@@ -1,3 +1,4 @@
+# SPDX-License-Identifier: BSD-3-Clause
 """sim_bridge: the MuJoCo plant and camera model standing in for the real robot, guide and tracker.
 
 It knows nothing of the control laws, the coordinate transformation or the estimator

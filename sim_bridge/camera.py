@@ -1,3 +1,4 @@
+# SPDX-License-Identifier: BSD-3-Clause
 """Camera model: the base marker position as a motion-capture camera delivers it.
 
 Samples the true marker position on a ``rate_hz`` clock (1 kHz in the paper's Section VI),

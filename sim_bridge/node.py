@@ -1,3 +1,4 @@
+# SPDX-License-Identifier: BSD-3-Clause
 """The ``sim_bridge`` ROS 2 node: the MuJoCo plant and camera model on the robot's topics.
 
 ``ros2 run flexbase_control sim_bridge --ros-args --params-file config/scenario_release.yaml``

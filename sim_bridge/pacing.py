@@ -1,3 +1,4 @@
+# SPDX-License-Identifier: BSD-3-Clause
 """The sim bridge's waits for its partners' answers: the lockstep protocol (sim_bridge.node's module doc).
 
 A realtime bridge steps on wall-clock deadlines (flexbase_control.core.realtime.Deadlines) and only

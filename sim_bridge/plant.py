@@ -1,3 +1,4 @@
+# SPDX-License-Identifier: BSD-3-Clause
 """The MuJoCo plant: arm on a translationally flexible base, stepped at the torque-loop rate.
 
 This is the simulated robot behind both transports (the offline experiment calls it

@@ -1,3 +1,4 @@
+# SPDX-License-Identifier: BSD-3-Clause
 """A scenario's parameters as a plant and a camera: what the sim bridge simulates, without ROS.
 
 The parameters are the flat, dotted names of the ``sim_bridge:`` section of a scenario file

@@ -1,3 +1,4 @@
+# SPDX-License-Identifier: BSD-3-Clause
 """Shared fixtures: robot models and an isolated ROS environment for tests that start nodes."""
 
 from __future__ import annotations

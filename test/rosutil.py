@@ -1,3 +1,4 @@
+# SPDX-License-Identifier: BSD-3-Clause
 """Helpers for tests that run ROS 2 nodes as processes over DDS, isolated on localhost and their own domain."""
 
 from __future__ import annotations

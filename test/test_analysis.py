@@ -1,3 +1,4 @@
+# SPDX-License-Identifier: BSD-3-Clause
 """Metrics from bags: settling time and damping of a known oscillator, task error, effort, the CLI."""
 
 from __future__ import annotations

@@ -1,3 +1,4 @@
+# SPDX-License-Identifier: BSD-3-Clause
 """Bad input on every topic the controller subscribes to, sent over DDS while it runs.
 
 The controller runs as a process (law PA on the linear guide, Table II gains, wall clock; a second

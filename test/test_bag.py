@@ -1,3 +1,4 @@
+# SPDX-License-Identifier: BSD-3-Clause
 """rosbag2 writing and reading: round trip, Jazzy types and metadata, foreign bags, speed."""
 
 from __future__ import annotations

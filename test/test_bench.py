@@ -1,3 +1,4 @@
+# SPDX-License-Identifier: BSD-3-Clause
 """flexbase-bench's pieces on short inputs: the JSON's keys, the machine it names, the figures' sanity.
 
 The timings themselves are the benchmark's to measure (a unit test on a shared machine cannot judge

@@ -1,3 +1,4 @@
+# SPDX-License-Identifier: BSD-3-Clause
 """The camera model: capture rate, latency, noise statistics, seeding, dropouts and outliers."""
 
 from __future__ import annotations

@@ -1,3 +1,4 @@
+# SPDX-License-Identifier: BSD-3-Clause
 """The claim checks on synthetic figures: each one where the claim holds and where it does not."""
 
 from __future__ import annotations

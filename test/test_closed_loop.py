@@ -1,3 +1,4 @@
+# SPDX-License-Identifier: BSD-3-Clause
 """Closed-loop physics of the laws against the MuJoCo plant (true base state unless said otherwise).
 
 Each test simulates at 3 kHz (zero-order hold, as the real torque interface) and checks what

@@ -1,3 +1,4 @@
+# SPDX-License-Identifier: BSD-3-Clause
 """The ROS-free controller cycle: modes, enable condition, run-time changes, and the torque guard."""
 
 from __future__ import annotations

@@ -1,3 +1,4 @@
+# SPDX-License-Identifier: BSD-3-Clause
 """The controller node as a process over DDS: its 3 kHz rate, run-time law changes, and the watchdog.
 
 A harness node in this process plays the robot and the estimator: it publishes /joint_states

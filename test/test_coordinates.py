@@ -1,3 +1,4 @@
+# SPDX-License-Identifier: BSD-3-Clause
 """The change of coordinates: identities that hold to round-off when T(q) is right, checked independently."""
 
 from __future__ import annotations

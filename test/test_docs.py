@@ -1,3 +1,4 @@
+# SPDX-License-Identifier: BSD-3-Clause
 """The documentation holds together: the README is a short front door and every relative link in the
 README and docs/ resolves (file and heading). docs/nodes.md against the nodes' schemas: test/test_schemas.py."""
 

@@ -1,3 +1,4 @@
+# SPDX-License-Identifier: BSD-3-Clause
 """Base estimator: closed-form steady state, accuracy against independent truths, timing and bad input.
 
 The truths are built here, independently of the filter: a base oscillating at the natural

@@ -1,3 +1,4 @@
+# SPDX-License-Identifier: BSD-3-Clause
 """Estimator errors per phase against the truth (study/estimator_errors.py), and the jump-following filter.
 
 The first tests check the computation on made-up signals whose errors are known. The scenario

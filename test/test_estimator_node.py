@@ -1,3 +1,4 @@
+# SPDX-License-Identifier: BSD-3-Clause
 """The estimator node as a process over DDS: tracking, health over a marker gap, bad input, clock jumps, refusals.
 
 A harness node in this process publishes what a camera and a still arm would: a base oscillating

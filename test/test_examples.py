@@ -1,3 +1,4 @@
+# SPDX-License-Identifier: BSD-3-Clause
 """The scripts in examples/ run as a user runs them (a subprocess), on a short duration."""
 
 from __future__ import annotations

@@ -1,3 +1,4 @@
+# SPDX-License-Identifier: BSD-3-Clause
 """flexbase-experiment --transport offline: bags with the contract topics, metrics from the bags, figures."""
 
 from __future__ import annotations

@@ -1,3 +1,4 @@
+# SPDX-License-Identifier: BSD-3-Clause
 """Faults of the running system, one test each, over DDS with the nodes as processes.
 
 - A simulation clock that jumps back by several seconds (controller and estimator under

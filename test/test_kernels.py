@@ -1,3 +1,4 @@
+# SPDX-License-Identifier: BSD-3-Clause
 """The compiled per-cycle core (flexbase_control/core/kernels.py) against the numpy reference.
 
 Every law is run on both implementations on the same states: 10,000 random states per law over

@@ -1,3 +1,4 @@
+# SPDX-License-Identifier: BSD-3-Clause
 """The launch file for a full ROS 2 install, imported here with the launch modules stubbed (not on PyPI)."""
 
 from __future__ import annotations

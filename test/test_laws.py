@@ -1,3 +1,4 @@
+# SPDX-License-Identifier: BSD-3-Clause
 """The four laws: static torque at the equilibrium, parameter validation, and the PA reference (13)."""
 
 from __future__ import annotations

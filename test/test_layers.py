@@ -1,3 +1,4 @@
+# SPDX-License-Identifier: BSD-3-Clause
 """The package's layers hold: each module imports only its own layer and those below, with no circles.
 
 The layers, from the ground up (README.md, "Layout"): the shared names (``flexbase_control``,

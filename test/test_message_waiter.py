@@ -1,3 +1,4 @@
+# SPDX-License-Identifier: BSD-3-Clause
 """nodes.common.MessageWaiter: the loops' way to sleep until a message arrives, without an executor."""
 
 from __future__ import annotations

@@ -1,3 +1,4 @@
+# SPDX-License-Identifier: BSD-3-Clause
 """The shared robot description: pinocchio and MuJoCo agree, and bad files are refused clearly."""
 
 from __future__ import annotations

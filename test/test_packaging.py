@@ -1,3 +1,4 @@
+# SPDX-License-Identifier: BSD-3-Clause
 """The package builds with colcon as an ament_python package, and ros2 run would find its executables."""
 
 from __future__ import annotations
@@ -76,3 +77,15 @@ def test_the_parameter_schemas_are_installed_and_load(colcon_install):
     module, counts = out.stdout.split("\n")[:2]
     assert Path(module).is_relative_to(site), module  # the installed copy, not the source tree
     assert counts.startswith("[") and "0" not in counts.strip("[]").split(", "), counts
+
+
+def test_every_source_file_names_its_licence():
+    """Each Python and YAML file of the repository starts with the package's SPDX licence line (LICENSE)."""
+    root = Path(__file__).resolve().parents[1]
+    files = subprocess.run(["git", "ls-files", "*.py", "*.yaml"], cwd=root, capture_output=True, text=True,
+                           check=True).stdout.split()
+    assert files
+    missing = [f for f in files if (root / f).is_file()
+               and "# SPDX-License-Identifier: BSD-3-Clause" not in (root / f).read_text().splitlines()[:2]]
+    assert not missing, f"no SPDX line: {missing}"
+    assert "Redistribution and use in source and binary forms" in (root / "LICENSE").read_text()

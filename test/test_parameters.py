@@ -1,3 +1,4 @@
+# SPDX-License-Identifier: BSD-3-Clause
 """Every kind of invalid value for every parameter of every node, at start-up and at run time.
 
 The table is generated from the nodes' parameter schemas (flexbase_control/ros/schemas/*.yaml,

@@ -1,3 +1,4 @@
+# SPDX-License-Identifier: BSD-3-Clause
 """A regression guard of the 3 kHz cycle that does not depend on wall-clock time.
 
 A slow or busy machine can neither fail nor hide it: it counts what one controller cycle

@@ -1,3 +1,4 @@
+# SPDX-License-Identifier: BSD-3-Clause
 """The MuJoCo plant against physics: spring oscillation, equilibrium, momentum balance, hold/release, events."""
 
 from __future__ import annotations

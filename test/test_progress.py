@@ -1,3 +1,4 @@
+# SPDX-License-Identifier: BSD-3-Clause
 """The progress of simulated time: a tqdm bar on a terminal, a few plain lines in a log."""
 
 from __future__ import annotations

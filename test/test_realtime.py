@@ -1,3 +1,4 @@
+# SPDX-License-Identifier: BSD-3-Clause
 """The deadline loop and its statistics on a virtual clock: the schedule the controller's thread keeps."""
 
 import os

@@ -1,3 +1,4 @@
+# SPDX-License-Identifier: BSD-3-Clause
 """The recorder node loses nothing on SIGINT/SIGTERM, little and a known amount on SIGKILL, and refuses bad starts.
 
 The node runs as a process over DDS (localhost, a domain of its own); a publisher thread in the

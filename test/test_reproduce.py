@@ -1,3 +1,4 @@
+# SPDX-License-Identifier: BSD-3-Clause
 """flexbase-reproduce: the friction search, the config writer, the claims from a reproduction, the Markdown."""
 
 from __future__ import annotations

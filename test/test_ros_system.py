@@ -1,3 +1,4 @@
+# SPDX-License-Identifier: BSD-3-Clause
 """The whole system as separate processes over DDS: sim bridge, estimator, controller and recorder.
 
 Run through flexbase_control.study.ros_runs.run_ros, as ``flexbase-experiment --transport ros`` does.

@@ -1,3 +1,4 @@
+# SPDX-License-Identifier: BSD-3-Clause
 """The nodes' parameter schemas: well formed, written into docs/nodes.md, and in agreement with the core.
 
 The core (flexbase_control/core) validates its own settings offline and cannot read the schemas

@@ -1,3 +1,4 @@
+# SPDX-License-Identifier: BSD-3-Clause
 """The sim_bridge node over DDS, and the ROS-free scenario builder it shares with the offline experiment.
 
 Node tests run ``python -m sim_bridge.node`` as a process on a ROS domain of their own (localhost

@@ -1,3 +1,4 @@
+# SPDX-License-Identifier: BSD-3-Clause
 """Simplified case (Section II): trajectory vs. an independent integration, convergence, energy, CLI."""
 
 from __future__ import annotations

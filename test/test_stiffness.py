@@ -1,3 +1,4 @@
+# SPDX-License-Identifier: BSD-3-Clause
 """Base spring models: gradient and Hessian are consistent with the potential, rest points, refusals."""
 
 from __future__ import annotations

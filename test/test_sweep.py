@@ -1,3 +1,4 @@
+# SPDX-License-Identifier: BSD-3-Clause
 """flexbase-sweep: in-memory metrics against the bag pipeline, the linearisation against MuJoCo, the CLI."""
 
 from __future__ import annotations

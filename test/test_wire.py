@@ -1,3 +1,4 @@
+# SPDX-License-Identifier: BSD-3-Clause
 """The raw CDR readers and writers of the nodes agree with rclpy's own (de)serialisation."""
 
 from __future__ import annotations

@@ -1,3 +1,4 @@
+# SPDX-License-Identifier: BSD-3-Clause
 """rosbag2 bags of the contract topics: writing, reading, live recording and recovery."""
 
 from flexbase_control.bag.messages import BagError, jazzy_typestore

@@ -1,3 +1,4 @@
+# SPDX-License-Identifier: BSD-3-Clause
 """A rosbag2 bag written while messages arrive, that stays recoverable: MCAP chunks and metadata.yaml.
 
 Used by the recorder node (flexbase_control.ros.recorder), which documents what a stop or a kill can lose.

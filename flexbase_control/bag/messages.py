@@ -1,3 +1,4 @@
+# SPDX-License-Identifier: BSD-3-Clause
 """What the bag writer, the reader and the ROS wire code share: message type names and definitions."""
 
 from __future__ import annotations

@@ -1,3 +1,4 @@
+# SPDX-License-Identifier: BSD-3-Clause
 """rosbag2 reading of the contract topics into numpy arrays, with the `rosbags` library.
 
 :func:`read_bag` turns the contract topics of any rosbag2 bag that rosbags reads (MCAP or

@@ -1,3 +1,4 @@
+# SPDX-License-Identifier: BSD-3-Clause
 """Recovery of a killed recorder's bag: the MCAP summary and metadata.yaml rebuilt from the complete chunks.
 
 The MCAP format (https://mcap.dev/spec) is records of opcode (u8), length (u64), body; a summary and a

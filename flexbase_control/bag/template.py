@@ -1,3 +1,4 @@
+# SPDX-License-Identifier: BSD-3-Clause
 """Messages of fixed layout kept serialised (CDR): their fields located once, then patched in place.
 
 Serialising a message costs rosbags about 15 us and rclpy's conversion of a nested Python

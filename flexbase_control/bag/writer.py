@@ -1,3 +1,4 @@
+# SPDX-License-Identifier: BSD-3-Clause
 """rosbag2 (MCAP) writing of the contract topics, with the `rosbags` library.
 
 :class:`BagWriter` produces a rosbag2 directory (metadata version 9, as ROS 2 Jazzy writes

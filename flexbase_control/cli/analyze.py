@@ -1,3 +1,4 @@
+# SPDX-License-Identifier: BSD-3-Clause
 """``flexbase-analyze``: the metrics and figures of recorded bags (flexbase_control.study.analysis)."""
 
 from __future__ import annotations

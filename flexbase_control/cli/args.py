@@ -1,3 +1,4 @@
+# SPDX-License-Identifier: BSD-3-Clause
 """argparse types shared by the command lines: law lists and positive numbers, refused with a clear message."""
 
 from __future__ import annotations

@@ -1,3 +1,4 @@
+# SPDX-License-Identifier: BSD-3-Clause
 """``flexbase-bench``: the performance figures of this machine (flexbase_control.study.bench)."""
 
 from __future__ import annotations

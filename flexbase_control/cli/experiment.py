@@ -1,3 +1,4 @@
+# SPDX-License-Identifier: BSD-3-Clause
 """``flexbase-experiment``: run a scenario of the paper for several laws (flexbase_control.study.experiment)."""
 
 from __future__ import annotations

@@ -1,3 +1,4 @@
+# SPDX-License-Identifier: BSD-3-Clause
 """``flexbase-recover-bag BAG_DIR [BAG_DIR ...]``: make the bags of a killed recorder readable again."""
 
 from __future__ import annotations

@@ -1,3 +1,4 @@
+# SPDX-License-Identifier: BSD-3-Clause
 """``flexbase-reproduce``: the command line of the paper's reproduction (flexbase_control.study.reproduce)."""
 
 from __future__ import annotations

@@ -1,3 +1,4 @@
+# SPDX-License-Identifier: BSD-3-Clause
 """``flexbase-simplified``: the paper's simplified two-mass case (Fig. 3) as a CSV and a figure."""
 
 from __future__ import annotations

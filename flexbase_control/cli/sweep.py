@@ -1,3 +1,4 @@
+# SPDX-License-Identifier: BSD-3-Clause
 """``flexbase-sweep``: the command line of the gain sweeps in flexbase_control.study.sweep."""
 
 from __future__ import annotations

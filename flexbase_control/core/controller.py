@@ -1,3 +1,4 @@
+# SPDX-License-Identifier: BSD-3-Clause
 """One controller cycle without ROS: the law under test, CI holding the pose, the watchdog and the guard.
 
 The ROS controller node and the offline experiment both drive this class, so a law cannot

@@ -1,3 +1,4 @@
+# SPDX-License-Identifier: BSD-3-Clause
 """The paper's change of coordinates (7), (27)-(29): T(q) = [J_p; J_r; N], its inverse, Lambda, Gamma.
 
 With q = col(b, q_m) (nb base translations along the axes S, then n arm joints) the new

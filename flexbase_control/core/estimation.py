@@ -1,3 +1,4 @@
+# SPDX-License-Identifier: BSD-3-Clause
 """Base state and momentum estimation from the camera's base position (paper Section VI-A/B).
 
 The controller needs the base position b, its rate b-dot and, for LVD, IVD and PA, the total

@@ -1,3 +1,4 @@
+# SPDX-License-Identifier: BSD-3-Clause
 """Following jumps of the external force, and the static start, for the base estimator (core.estimation).
 
 The filter's third state block (the external force f_ext of the model-based filter, the

@@ -1,3 +1,4 @@
+# SPDX-License-Identifier: BSD-3-Clause
 """Compiled (numba) per-marker arithmetic around the Kalman filter of :mod:`flexbase_control.core.estimation`.
 
 The filter step itself -- predict to the marker's stamp and the measurement update -- stays

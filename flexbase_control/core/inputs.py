@@ -1,3 +1,4 @@
+# SPDX-License-Identifier: BSD-3-Clause
 """Checks of every input a node receives, without ROS: a message is used, reordered, or refused with a fault.
 
 A fault is a short name (``wrong_length``, ``non_finite``, ``missing_joints`` ...) that the

@@ -1,3 +1,4 @@
+# SPDX-License-Identifier: BSD-3-Clause
 """The per-cycle mathematics compiled with numba: the transformation T(q), its inverse, Gamma,
 Lambda_r and the null-space terms, the task error, the four laws' torques and the torque guard.
 

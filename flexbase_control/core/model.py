@@ -1,3 +1,4 @@
+# SPDX-License-Identifier: BSD-3-Clause
 """Robot description for the controller: an MJCF file loaded into pinocchio with q = col(b, q_m).
 
 The same MJCF file is loaded by MuJoCo in the simulator; this module reads it for the

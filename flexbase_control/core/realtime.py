@@ -1,3 +1,4 @@
+# SPDX-License-Identifier: BSD-3-Clause
 """The real-time side of a loop, free of ROS: absolute-deadline scheduling, thread tuning and loop statistics.
 
 The controller's ``thread`` loop runs :func:`run_at_rate`; ``flexbase-bench --loop-floor`` runs the

@@ -1,3 +1,4 @@
+# SPDX-License-Identifier: BSD-3-Clause
 """What stands between a law and the motors: finite values, effort limits, an effort-rate limit, staleness.
 
 Every torque the controller publishes leaves through :class:`TorqueGuard`, whatever

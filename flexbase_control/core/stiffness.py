@@ -1,3 +1,4 @@
+# SPDX-License-Identifier: BSD-3-Clause
 """Base spring models psi(b): potential, gradient, Hessian and the rest point b_d.
 
 Sign convention: b is the base position in its slide-joint coordinates (b = 0 is the

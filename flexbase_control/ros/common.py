@@ -1,3 +1,4 @@
+# SPDX-License-Identifier: BSD-3-Clause
 """What every flexbase_control node shares: QoS, the main() wrapper, parameters, diagnostics, fault logs.
 
 Kept thin on purpose: the nodes convert messages to arrays and back and call the core.

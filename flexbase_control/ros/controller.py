@@ -1,3 +1,4 @@
+# SPDX-License-Identifier: BSD-3-Clause
 """The controller node: the selected law at 3 kHz on the latest joint state and base estimate.
 
 ``ros2 run flexbase_control controller --ros-args --params-file config/gains_table2.yaml

@@ -1,3 +1,4 @@
+# SPDX-License-Identifier: BSD-3-Clause
 """The estimator node: the base state and momentum from the camera marker and the joint states.
 
 ``ros2 run flexbase_control estimator --ros-args --params-file config/scenario_release.yaml``

@@ -1,3 +1,4 @@
+# SPDX-License-Identifier: BSD-3-Clause
 """The ``recorder`` node: records topics into a rosbag2 bag (MCAP storage, Jazzy metadata) without decoding them.
 
 ``ros2 run flexbase_control recorder --ros-args -p output_dir:=run1 -p custom_data:="['scenario=release']"``

@@ -1,3 +1,4 @@
+# SPDX-License-Identifier: BSD-3-Clause
 """The nodes' parameter schemas: one YAML file per node states every parameter once.
 
 A schema is written in the format of generate_parameter_library: a mapping named after the

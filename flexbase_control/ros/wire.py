@@ -1,3 +1,4 @@
+# SPDX-License-Identifier: BSD-3-Clause
 """The contract messages read from, and written to, their CDR bytes directly.
 
 rclpy builds a Python object per message and per nested field: taking one nav_msgs/Odometry

@@ -1,1 +1,2 @@
+# SPDX-License-Identifier: BSD-3-Clause
 """Studies: the offline closed loop, metrics, claims, figures, linearisation, sweeps, reproduction."""

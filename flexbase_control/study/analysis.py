@@ -1,3 +1,4 @@
+# SPDX-License-Identifier: BSD-3-Clause
 """Metrics of a run computed from its rosbag2 bag, the per-run figures, and ``flexbase-analyze``.
 
 Everything here is measured from the recorded contract topics (see :mod:`flexbase_control.bag`),

@@ -1,3 +1,4 @@
+# SPDX-License-Identifier: BSD-3-Clause
 """``flexbase-bench [--json] [--quick]``: where the 3 kHz budget goes, measured in one run on one machine.
 
 Figures (all from this run, on this machine; the JSON has exactly these keys):

@@ -1,3 +1,4 @@
+# SPDX-License-Identifier: BSD-3-Clause
 """The paper's claims about the four laws, each as a check on measured figures.
 
 Each function takes the figures it needs (metrics, per-axis statistics, eigenvalues; never a

@@ -1,3 +1,4 @@
+# SPDX-License-Identifier: BSD-3-Clause
 """ROS 2 parameter files read without ROS: the same YAML drives the nodes and the offline experiment.
 
 A parameter file maps node names to ``ros__parameters``; ``/**`` applies to every node.

@@ -1,3 +1,4 @@
+# SPDX-License-Identifier: BSD-3-Clause
 """Errors of the base-state estimate against the simulator's truth, per phase of a run.
 
 The estimator's accuracy differs by phase: a base held still, the first moments after the

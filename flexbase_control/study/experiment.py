@@ -1,3 +1,4 @@
+# SPDX-License-Identifier: BSD-3-Clause
 """Run the paper's scenarios for several laws and record them as rosbag2 bags: ``flexbase-experiment``.
 
 Two transports run the same law objects (flexbase_control.core.controller.ControllerCore):

@@ -1,3 +1,4 @@
+# SPDX-License-Identifier: BSD-3-Clause
 """The per-run figures: base deflection and task errors, drawn from a run's arrays."""
 
 from __future__ import annotations

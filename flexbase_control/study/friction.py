@@ -1,3 +1,4 @@
+# SPDX-License-Identifier: BSD-3-Clause
 """The guide friction (not given in the paper), identified once from CI's release settling time.
 
 ``flexbase-reproduce identify-friction [--write-config]`` runs :func:`identify_friction` and can write

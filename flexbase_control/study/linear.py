@@ -1,3 +1,4 @@
+# SPDX-License-Identifier: BSD-3-Clause
 """The closed loop linearised about its equilibrium: the base-mode eigenvalues of a law and its gains.
 
 State x = (q, q_dot), q = col(b, q_m); the arm torque is the law's own ``compute`` on the true state

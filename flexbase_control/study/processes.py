@@ -1,3 +1,4 @@
+# SPDX-License-Identifier: BSD-3-Clause
 """The four nodes of a simulated run as separate processes over DDS: start, watch and stop them.
 
 One implementation for every caller that runs the whole system (``flexbase-experiment

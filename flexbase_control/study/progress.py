@@ -1,3 +1,4 @@
+# SPDX-License-Identifier: BSD-3-Clause
 """Progress of simulated time while runs go on: a tqdm bar on a terminal, plain lines in logs.
 
 ``with SimulatedTime(total_s, "pa") as meter: ... meter.set(t_s)`` (or ``meter.advance(dt_s)``

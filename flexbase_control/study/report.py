@@ -1,3 +1,4 @@
+# SPDX-License-Identifier: BSD-3-Clause
 """The paper's figures from the bags of one experiment, written to ``DIR/report/``.
 
 Fig. 3 (the simplified case), Fig. 5 (base position x, y, z in the disturbance scenario),

@@ -1,3 +1,4 @@
+# SPDX-License-Identifier: BSD-3-Clause
 """Reproduce the paper's comparison with one command: ``flexbase-reproduce``.
 
 ``flexbase-reproduce [run] [--out DIR] [--quick]`` runs both scenarios for the four laws

@@ -1,3 +1,4 @@
+# SPDX-License-Identifier: BSD-3-Clause
 """The Markdown of ``docs/results.md``, rendered from a reproduction's record (flexbase_control.study.reproduce)."""
 
 from __future__ import annotations

@@ -1,3 +1,4 @@
+# SPDX-License-Identifier: BSD-3-Clause
 """``flexbase-experiment --transport ros``: the four nodes as separate processes over DDS, one law at a time.
 
 For each law it starts ``recorder``, ``estimator``, ``controller`` and ``sim_bridge`` with the

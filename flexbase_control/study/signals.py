@@ -1,3 +1,4 @@
+# SPDX-License-Identifier: BSD-3-Clause
 """Metrics of plain signal arrays, reusable without a bag: settling time, noise, log decrement, RMS.
 
 The definitions are those of flexbase_control.study.analysis (its module docstring).

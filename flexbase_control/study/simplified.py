@@ -1,3 +1,4 @@
+# SPDX-License-Identifier: BSD-3-Clause
 """The paper's simplified case (Section II, Fig. 3): two masses, a nonlinear base spring, control law (2).
 
 The base mass m1 hangs on a spring psi(q1); the "manipulator" mass m2 is driven by an internal force f:

@@ -1,3 +1,4 @@
+# SPDX-License-Identifier: BSD-3-Clause
 """Gain studies, ``flexbase-sweep``: one gain of one law varied over a range, offline, in parallel.
 
 For each value the scenario runs in one process (the offline closed loop of

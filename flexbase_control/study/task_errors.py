@@ -1,3 +1,4 @@
+# SPDX-License-Identifier: BSD-3-Clause
 """The end-effector task error of a run, in the base frame and the inertial frame, with pinocchio.
 
 The definitions are those of flexbase_control.study.analysis (its module docstring).

@@ -1,3 +1,4 @@
+# SPDX-License-Identifier: BSD-3-Clause
 """Worker processes for independent offline runs: one pool for every study that runs many."""
 
 from __future__ import annotations

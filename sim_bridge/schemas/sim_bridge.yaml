@@ -1,3 +1,4 @@
+# SPDX-License-Identifier: BSD-3-Clause
 # The sim bridge node's parameters (sim_bridge/node.py), in the format of generate_parameter_library
 # with the additions described in flexbase_control/ros/schema.py. The scenario parameters mean the
 # same to the offline experiment (sim_bridge/scenario.py, sim_bridge/camera.py), which validates

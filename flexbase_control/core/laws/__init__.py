@@ -1,3 +1,4 @@
+# SPDX-License-Identifier: BSD-3-Clause
 """The four control laws behind one interface, ``law.compute(state) -> tau``, chosen by name."""
 
 from __future__ import annotations

@@ -1,3 +1,4 @@
+# SPDX-License-Identifier: BSD-3-Clause
 """What every control law shares: the state it is given, the task x_t, and the law interface."""
 
 from __future__ import annotations

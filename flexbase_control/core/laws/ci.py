@@ -1,3 +1,4 @@
+# SPDX-License-Identifier: BSD-3-Clause
 """Cartesian impedance control (CI), eq. (23): the task held by a spring-damper in the base frame."""
 
 from __future__ import annotations

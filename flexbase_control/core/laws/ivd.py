@@ -1,3 +1,4 @@
+# SPDX-License-Identifier: BSD-3-Clause
 """Inertial vibration damping (IVD), eq. (24): CI plus an arm inertial force against the base velocity."""
 
 from __future__ import annotations

@@ -1,3 +1,4 @@
+# SPDX-License-Identifier: BSD-3-Clause
 """The linear vibration damper (LVD), eqs. (25a-c): feedback-linearised CoM with base-state feedback."""
 
 from __future__ import annotations

@@ -1,3 +1,4 @@
+# SPDX-License-Identifier: BSD-3-Clause
 """The paper's momentum-based approach (PA), eqs. (13), (14), (16), (17)."""
 
 from __future__ import annotations

@@ -1,3 +1,4 @@
+# SPDX-License-Identifier: BSD-3-Clause
 """The controller's gain parameters: names (a contract: docs/nodes.md, "controller"), defaults, valid ranges.
 
 One table serves the core (laws validate their gains on construction) and the ROS node

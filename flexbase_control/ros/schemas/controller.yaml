@@ -1,3 +1,4 @@
+# SPDX-License-Identifier: BSD-3-Clause
 # The controller node's parameters (flexbase_control/ros/controller.py), in the format of
 # generate_parameter_library with the additions described in flexbase_control/ros/schema.py.
 # The node declares and validates exactly these; docs/nodes.md's table is written from this file.

@@ -1,3 +1,4 @@
+# SPDX-License-Identifier: BSD-3-Clause
 # The estimator node's parameters (flexbase_control/ros/estimator.py), in the format of
 # generate_parameter_library with the additions described in flexbase_control/ros/schema.py.
 # The filter's settings are the fields of flexbase_control.core.estimation.EstimatorConfig, under

@@ -1,3 +1,4 @@
+# SPDX-License-Identifier: BSD-3-Clause
 # The recorder node's parameters (flexbase_control/ros/recorder.py), in the format of
 # generate_parameter_library with the additions described in flexbase_control/ros/schema.py.
 recorder:
