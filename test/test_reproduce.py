@@ -200,7 +200,12 @@ def test_a_short_run_end_to_end_and_its_rerendering(tmp_path):
     axis_rms = reproduction["disturbance"]["laws"]["pa"]["base_axis_rms_m"]
     assert axis_rms["base_z"] > max(axis_rms["base_x"], axis_rms["base_y"])
     assert (out / "release" / "report" / "fig7_base_release.png").is_file()
+    # the release runs on the estimated state: the estimate follows the truth through it (within 2 mm RMS)
+    estimate = reproduction["release"]["laws"]["pa"]["estimator_errors"]["phases"]
+    assert 0 < estimate["whole"]["b"]["rms"] < 2e-3 and estimate["after_start"]["from_s"] == pytest.approx(0.5)
+    assert reproduction["disturbance"]["laws"]["pa"]["estimator_errors"] is None  # true state: nothing to judge
     text = results.read_text()
+    assert "## The base estimate in the release runs" in text and "| PA |" in text.split("release runs")[1]
     assert "| CI | 2.5 s |" in text and "| PA | less than 1.5 s |" in text
     assert main(argv) == 1  # the bags exist: refused without --overwrite
     rerendered = tmp_path / "again.md"

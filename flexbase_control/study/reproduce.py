@@ -39,6 +39,7 @@ from flexbase_control.study.claims import (
     claim_d_release_order,
     claim_e_ivd_tuning,
 )
+from flexbase_control.study.estimator_errors import run_estimator_errors
 from flexbase_control.study.experiment import Scenario
 from flexbase_control.study.friction import ReproduceError
 from flexbase_control.study.linear import linearize
@@ -93,7 +94,9 @@ def run_bag_task(task: BagTask) -> dict[str, Any]:
     return {"law": task.law, "bag": str(result.bag), "wall_s": result.wall_s, "simulated_s": result.simulated_s,
             "notes": result.notes,
             "metrics": metrics, "base_axis_rms_m": base_axis_rms(run),
-            "task_position_rms_m": task_position_rms(metrics)}
+            "task_position_rms_m": task_position_rms(metrics),
+            # the estimate against the truth, per phase (None when the run used the true state)
+            "estimator_errors": run_estimator_errors(run, metrics) if task.state_source == "estimated" else None}
 
 
 def base_axis_rms(run: RunData) -> dict[str, float]:

@@ -126,6 +126,7 @@ def render_results(reproduction: Mapping[str, Any], friction_record: Mapping[str
         "- peak effort ratio: max over time and joints of |tau_i| / limit_i of the commanded torque.",
         "",
     ]
+    lines += _render_estimator(reproduction.get("release", {}), laws)
     lines += _render_linear(reproduction.get("linear"), laws)
     lines += _render_claims(reproduction.get("claims", []))
     lines += _render_friction(friction, friction_record)
@@ -147,6 +148,29 @@ def render_results(reproduction: Mapping[str, Any], friction_record: Mapping[str
         lines += [f"- `{path}`" for path in reproduction["figures"]]
         lines.append("")
     return "\n".join(lines).rstrip() + "\n"
+
+
+def _render_estimator(release: Mapping[str, Any], laws: Sequence[str]) -> list[str]:
+    """The base estimate against the truth in the release runs, per phase (study/estimator_errors.py)."""
+    runs = {law: release.get("laws", {}).get(law, {}).get("estimator_errors") for law in laws}
+    runs = {law: errors for law, errors in runs.items() if errors}
+    if not runs:
+        return []
+    lines = ["## The base estimate in the release runs", "",
+             "RMS errors of `/flexbase/base_state` against `/flexbase/sim/base_truth` per phase "
+             "(flexbase_control.study.estimator_errors: hold = from 50 ms after the first estimate to the "
+             "release; after start = the 200 ms after it; settling = to the law's settling time; steady = after "
+             "it), b in mm / b-dot in mm/s. The jump models of the filter are compared in "
+             "[estimator.md](estimator.md).", "",
+             "| law | hold | after start | settling | steady | whole run |", "|---|---|---|---|---|---|"]
+    for law, errors in runs.items():
+        cells = []
+        for phase in ("hold", "after_start", "settling", "steady", "whole"):
+            values = errors["phases"].get(phase)
+            cells.append("-" if not values else
+                         f"{1e3 * values['b']['rms']:.3g} / {1e3 * values['b_dot']['rms']:.3g}")
+        lines.append(f"| {law.upper()} | " + " | ".join(cells) + " |")
+    return [*lines, ""]
 
 
 def _render_linear(linear: Mapping[str, Any] | None, laws: Sequence[str]) -> list[str]:
