@@ -157,6 +157,7 @@ class ImmJump:
         self.imm = IMMEstimator(self.filters, [1.0 - IMM_INITIAL_JUMP_PROBABILITY, IMM_INITIAL_JUMP_PROBABILITY],
                                 np.eye(2))
         self.scale = 0.0  # the steady model's: estimate() predicts the mixture with the steady noise
+        self._step_cache: dict[tuple[float, int], tuple] = {}
 
     @property
     def size(self) -> int:
@@ -180,15 +181,25 @@ class ImmJump:
 
     def predict(self, phi: np.ndarray, qd: np.ndarray, qd_unit: np.ndarray, gamma_b, u, dt: float) -> None:
         """One step of dt: the switching probabilities of dt, then the mixed prediction of each model."""
-        on = 1.0 - math.exp(-self._rate * dt)
-        off = 1.0 - math.exp(-dt / self._dwell)
-        self.imm.M = np.array([[1.0 - on, on], [off, 1.0 - off]])
+        # markers come at a steady rate: the switching matrix and the jump model's noise of one dt (and
+        # the same discretisation arrays) are built once, not per marker
+        key = (dt, id(qd))
+        cached = self._step_cache.get(key)
+        if cached is None or cached[0] is not qd:
+            on = 1.0 - math.exp(-self._rate * dt)
+            off = 1.0 - math.exp(-dt / self._dwell)
+            noises = tuple(qd + extra * qd_unit if extra else qd for extra in self._extra)
+            if len(self._step_cache) >= 16:
+                self._step_cache.clear()
+            cached = self._step_cache[key] = (qd, np.array([[1.0 - on, on], [off, 1.0 - off]]), noises)
+        self.imm.M = cached[1]
         self.imm._compute_mixing_probabilities()
-        for kf, extra in zip(self.filters, self._extra, strict=True):
+        b_in = None if isinstance(gamma_b, float) else gamma_b
+        for kf, noise in zip(self.filters, cached[2], strict=True):
             kf.F = phi
-            kf.Q = qd + extra * qd_unit if extra else qd
-            kf.B = None if isinstance(gamma_b, float) else gamma_b
-        self.imm.predict(None if isinstance(gamma_b, float) else u)
+            kf.Q = noise
+            kf.B = b_in
+        self.imm.predict(None if b_in is None else u)
 
     def mahalanobis2(self, z: np.ndarray) -> float:
         """The smallest squared Mahalanobis distance of z from the models' predictions (the gate's)."""
