@@ -47,6 +47,7 @@ CONSOLE_SCRIPTS = [
     "flexbase-reproduce = flexbase_control.cli.reproduce:main",
     "flexbase-bench = flexbase_control.cli.bench:main",
     "flexbase-recover-bag = flexbase_control.cli.recover_bag:main",
+    "flexbase-lifecycle = flexbase_control.cli.lifecycle:main",
     "controller = flexbase_control.ros.controller:main",
     "estimator = flexbase_control.ros.estimator:main",
     "recorder = flexbase_control.ros.recorder:main",

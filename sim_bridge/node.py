@@ -85,6 +85,14 @@ state every 0.1 s, until the first valid command: the arm does not fall while th
 starts. A controller whose loop is a timer on simulation time never fires while /clock stands
 still; run such a controller with ``start_on_command: false``.
 
+Life cycle (a managed node, flexbase_control.ros.lifecycle): *configure* reads and validates the
+parameters, builds the plant and the camera (t = 0) and creates the publishers and subscriptions;
+*activate* starts stepping (the first time, with the start-up above); *deactivate* pauses at the end of
+the step in progress (nothing is published while paused; /clock stands still; in realtime pacing the
+commands held go stale in wall time, so the brakes are on when it resumes until a new command comes);
+*activate* again resumes where it paused; *cleanup* ends the run and releases everything (the next
+configure starts again from t = 0). ``autostart`` (default true) configures and activates at start.
+
 ``duration_s`` > 0 ends the run (and the process, exit code 0) after that much simulated time.
 Bad parameters stop the node at start with exit code 2 and a message naming the parameter.
 The module imports no control law, coordinate transformation or estimator.
@@ -104,7 +112,6 @@ from diagnostic_msgs.msg import DiagnosticArray
 from geometry_msgs.msg import PoseStamped
 from nav_msgs.msg import Odometry
 from rclpy.executors import SingleThreadedExecutor
-from rclpy.node import Node
 from rclpy.parameter import Parameter
 from rosgraph_msgs.msg import Clock
 from sensor_msgs.msg import JointState
@@ -128,6 +135,7 @@ from flexbase_control.ros.common import (
     s_to_stamp,
     status,
 )
+from flexbase_control.ros.lifecycle import ManagedNode
 from flexbase_control.ros.wire import (
     TAG_NONE,
     PatchedMessage,
@@ -154,6 +162,8 @@ START_REPEAT_S = 0.1
 DIAGNOSTICS_PERIOD_S = 1.0
 #: timer slack asked of Linux for the loop thread (the default 50 us would be 15 % of a period)
 TIMER_SLACK_NS = 1000
+#: deactivation: longest wait (wall time) for the loop to pause, beyond the waits of one lockstep step
+PAUSE_WAIT_S = 2.0
 #: floating-point tolerance of time comparisons (ages, durations)
 _TIME_EPS_S = 1e-9
 
@@ -167,11 +177,20 @@ _LoopOwned = LoopOwnedGroup  # the subscriptions the stepping loop takes from it
 
 
 
-class SimBridge(Node):
-    """The simulation bridge node (see the module doc); start() runs the stepping loop in its own thread."""
+class SimBridge(ManagedNode):
+    """The simulation bridge node, a managed node (see the module doc); activate runs the stepping loop."""
 
     def __init__(self, **node_kwargs: Any):
         super().__init__(NODE_NAME, **node_kwargs)
+        self._thread: threading.Thread | None = None
+        self._stop = threading.Event()
+        self._finished = threading.Event()
+        self._pause_requested = threading.Event()
+        self._paused = threading.Event()
+        self.autostart()
+
+    def configure(self) -> None:
+        """Parameters, the plant and the camera at t = 0, and the interfaces; NodeStartError names a problem."""
         # each value checked against its type and range; `[]` for a list the scenario needs arrives as "not set",
         # which the schema refuses (not_empty) rather than letting the scenario read its default
         values = SCHEMA.declare(self)
@@ -288,9 +307,11 @@ class SimBridge(Node):
         self._deadlines: Deadlines | None = None
         self.state = "starting"
         self.timer_slack_tightened = False
-        self._stop = threading.Event()
-        self._finished = threading.Event()
-        self._thread: threading.Thread | None = None
+        self._stop.clear()
+        self._finished.clear()
+        self._pause_requested.clear()
+        self._paused.clear()
+        self.pauses = 0
         self._error: BaseException | None = None
         self._next_diag_s = 0.0
         self._diag_mark: tuple[float, float] | None = None
@@ -298,22 +319,61 @@ class SimBridge(Node):
 
     # ----- life cycle -----------------------------------------------------------------------
 
-    def start(self) -> None:
-        """Start the stepping loop thread."""
+    def activate(self) -> None:
+        """Start stepping, or resume where deactivate paused."""
         if self._thread is None:
             self._thread = threading.Thread(target=self._loop_main, name="sim_bridge_loop", daemon=True)
             self._thread.start()
+        else:
+            self._pause_requested.clear()
+
+    def deactivate(self) -> None:
+        """Pause at the end of the step in progress (bounded wait); nothing is published while paused."""
+        self._pause_requested.set()
+        limit = time.monotonic() + PAUSE_WAIT_S + self.command_wait_s + self.estimator_wait_s
+        while not (self._paused.is_set() or self._finished.is_set()) and time.monotonic() < limit:
+            self._paused.wait(0.01)
+        if not (self._paused.is_set() or self._finished.is_set()):
+            self.get_logger().warning("the stepping loop did not pause in time; it pauses at the end of its step")
+
+    def release(self) -> None:
+        """End the run: stop the loop thread (the next configure starts again from t = 0)."""
+        self._stop.set()
+        if self._thread is not None:
+            self._thread.join(timeout=5.0)
+            self._thread = None
 
     @property
     def running(self) -> bool:
         """Whether the stepping loop still runs."""
         return self._thread is not None and not self._finished.is_set()
 
-    def close(self) -> None:
-        """Stop the loop thread (called by run_node before the node is destroyed)."""
-        self._stop.set()
-        if self._thread is not None:
-            self._thread.join(timeout=5.0)
+    @property
+    def run_ended(self) -> bool:
+        """Whether the loop ended by itself (duration_s reached, or a failure): the process is done."""
+        return self._finished.is_set() and not self._stop.is_set()
+
+    def _pause_if_asked(self) -> bool:
+        """Deactivated: wait, publishing nothing, until activated again (True) or stopped (False)."""
+        if not self._pause_requested.is_set():
+            return True
+        state = self.state
+        self.state = "paused"
+        self.pauses += 1
+        self._paused.set()
+        self.get_logger().info(f"paused at t = {self.plant.time_s:.4f} s")
+        while self._pause_requested.is_set():
+            if self._stopping():
+                return False
+            self._housekeeping_while_waiting()
+            time.sleep(0.01)
+        self._paused.clear()
+        self.state = state
+        self._anchor_wall_clock()  # wall-clock stamps go on from the wall's now, not from before the pause
+        if self._deadlines is not None:
+            self._deadlines.restart()
+        self.get_logger().info(f"resumed at t = {self.plant.time_s:.4f} s")
+        return True
 
     def raise_loop_error(self) -> None:
         """Re-raise, in the caller's thread, an exception that ended the loop."""
@@ -347,6 +407,8 @@ class SimBridge(Node):
         self._anchor_wall_clock()
         deadlines = self._deadlines = Deadlines(self.plant.control_dt_s, MAX_CATCH_UP_S)
         while not self._stopping():
+            if not self._pause_if_asked():
+                return
             # lockstep waits for the controller's answer while it answers; realtime (or a lockstep bridge
             # whose controller went quiet) steps on the wall clock's deadlines
             in_lockstep = self.lockstep and waits.controller_present
@@ -382,7 +444,7 @@ class SimBridge(Node):
         if self.lockstep:
             self.state = "waiting for partners"
             while not self._partners_matched():
-                if self._stopping():
+                if self._stopping() or not self._pause_if_asked():
                     return False
                 self._housekeeping_while_waiting()
                 time.sleep(0.01)
@@ -393,6 +455,8 @@ class SimBridge(Node):
         self._emit_state()
         repeat_s = self.command_wait_s if self.lockstep else START_REPEAT_S
         while not self._stopping():
+            if not self._pause_if_asked():
+                return False
             if self.waits.await_command(repeat_s, counting=False):
                 self._answered = True
                 return True
@@ -550,7 +614,8 @@ class SimBridge(Node):
             rtf = (sim_now - self._diag_mark[1]) / (now_mono_s - self._diag_mark[0])
         self._diag_mark = (now_mono_s, sim_now)
         values: dict[str, Any] = {
-            "pacing": self.pacing, "state": self.state, "real_time_factor": rtf, "sim_time_s": sim_now,
+            "pacing": self.pacing, "state": self.state, "lifecycle_state": self.lifecycle_state, "pauses": self.pauses,
+            "real_time_factor": rtf, "sim_time_s": sim_now,
             "steps": self.step_index,
         }
         values.update(self.stats.summary(now_mono_s))
@@ -586,12 +651,14 @@ class SimBridge(Node):
 
 
 def spin(node: SimBridge) -> None:
-    """Run the node: the loop thread steps, an executor in this thread serves the parameter services."""
+    """Run the node: the loop thread steps, an executor in this thread serves the parameter and lifecycle services.
+
+    The process ends when the run does (duration_s), when the node is shut down, or on SIGINT/SIGTERM.
+    """
     executor = SingleThreadedExecutor(context=node.context)
     executor.add_node(node)
-    node.start()
     try:
-        while node.context.ok() and node.running:
+        while node.context.ok() and not node.finalized and not node.run_ended:
             executor.spin_once(timeout_sec=0.1)
     finally:
         executor.remove_node(node)

@@ -229,8 +229,12 @@ JOINT_CASES = [
     Case("joint_missing", TOPIC_JOINTS, "missing_joints", SAFE,
          lambda w: w.joint_state(names=w.names[:-1], position=Q_HELD[:-1])),
     Case("joint_renamed", TOPIC_JOINTS, "missing_joints", SAFE, _renamed),
-    Case("joint_extra", TOPIC_JOINTS, "extra_joints", SAFE,
-         lambda w: w.joint_state(names=[*w.names, "gripper"], position=[*Q_HELD, 0.0])),
+    # a robot's broadcaster publishes its other joints too: the arm's are taken by name, the others ignored
+    Case("joint_extra", TOPIC_JOINTS, None, RUN,
+         lambda w: w.joint_state(names=[*w.names, "gripper"], position=[*Q_HELD, 0.0]), q=tuple(Q_HELD)),
+    # another device's joint state on the same topic: skipped, not a fault (the arm's go stale: safe mode)
+    Case("other_device", TOPIC_JOINTS, None, SAFE,
+         lambda w: w.joint_state(names=["finger_1", "finger_2"], position=[0.01, 0.01])),
     Case("joint_twice", TOPIC_JOINTS, "duplicate_joints", SAFE, _doubled),
     Case("empty", TOPIC_JOINTS, "empty", SAFE, lambda w: w.joint_state(names=[], position=[])),
     Case("huge_position", TOPIC_JOINTS, "huge_values", SAFE, _joints(position=_q_with(3, 1e3))),

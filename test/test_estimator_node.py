@@ -324,7 +324,7 @@ def test_every_filter_setting_is_a_parameter_of_the_same_name_and_default():
         defaults[name] = None if value is None else default
     assert estimator_config(defaults) == _CONFIG
     unitless = {"kind", "gate_probability", "gate_chi2", "model_file", "stiffness.type", "base_frame_id",
-                "marker_frame_id", "jump_model", "jump_false_alarm_probability"}
+                "marker_frame_id", "jump_model", "jump_false_alarm_probability", "autostart"}
     for spec in PARAMETERS:  # every other setting carries its SI unit in its name
         assert spec.name in unitless or re.search(r"_(s|m|n|n_per_m|per_m2|sqrt_s|m_per_s|m_per_s2|hz)$", spec.name), \
             spec.name
@@ -626,7 +626,6 @@ def _bad_joints(kind: str):
         names = list(h.robot.arm_joint_names)
         bad = {
             "missing": lambda: h.joint_state(now, names[:-1], Q_ARM[:-1]),
-            "extra": lambda: h.joint_state(now, [*names, "gripper"], [*Q_ARM, 0.0]),
             "renamed": lambda: h.joint_state(now, [*names[:-1], "joint_x"]),
             "empty": lambda: h.joint_state(now, [], []),
             "wrong_length": lambda: h.joint_state(now, names, Q_ARM, [0.0] * 6),
@@ -641,7 +640,7 @@ def _bad_joints(kind: str):
     return hook
 
 
-JOINT_FAULTS = {"missing": "missing_joints", "extra": "extra_joints", "renamed": "missing_joints", "empty": "empty",
+JOINT_FAULTS = {"missing": "missing_joints", "renamed": "missing_joints", "empty": "empty",
                 "wrong_length": "wrong_length", "nan": "non_finite", "huge": "huge_values", "future": "future_stamp",
                 "backwards": "stamp_backwards", "duplicate": "duplicate"}
 

@@ -618,8 +618,9 @@ def test_every_parameter_of_the_other_nodes_is_read_only_while_running(context, 
         node = estimator_node.EstimatorNode(context=context)
         alive = node._thread.is_alive  # the filter's loop thread
     elif which == "sim_bridge":
+        # autostart: configured and active, realtime, held at t = 0 until a command: the loop runs, repeating the
+        # initial state
         node = sim_bridge_node.SimBridge(context=context)
-        node.start()  # realtime, held at t = 0 until a command: the loop runs, repeating the initial state
 
         def alive() -> bool:
             return node.running

@@ -7,7 +7,9 @@ tell which transport feeds it.  Each cycle picks a mode:
 - ``safe``: joint states are stale (or a law failed): gravity compensation with joint damping;
 - ``hold``: the enable condition has not been met yet: CI holds the arm's pose;
 - ``fallback``: the law needs the base state but the estimate is stale or ``lost``: CI holds the pose;
-- ``run``: the selected law.
+- ``run``: the selected law;
+- ``handover``: the node is being deactivated: gravity compensation with joint damping (the safe
+  mode's torque) for a while, reached within the rate limit, before the commands stop.
 
 Whatever the mode, the torque leaves through the :class:`~flexbase_control.core.safety.TorqueGuard`
 (finite, within limits, within the rate limit), so a mode or law change never jumps.
@@ -32,7 +34,7 @@ from flexbase_control.core.model import RobotModel
 from flexbase_control.core.safety import SafetyConfig, SafetyConfigError, TorqueGuard, all_finite
 from flexbase_control.core.stiffness import Stiffness
 
-MODE_SAFE, MODE_HOLD, MODE_FALLBACK, MODE_RUN = "safe", "hold", "fallback", "run"
+MODE_SAFE, MODE_HOLD, MODE_FALLBACK, MODE_RUN, MODE_HANDOVER = "safe", "hold", "fallback", "run", "handover"
 USABLE_HEALTH = ("ok", "degraded")
 
 #: the pose both scenarios hold: MIRO-like arm bent over the base (assumption; the paper does not give it)
@@ -147,7 +149,9 @@ class ControllerCore:
         self.b_rest = stiffness.rest_point(robot.weight_on_base())
         self.enabled = self.enable.mode == "always"
         self.mode = MODE_HOLD
-        self.mode_counts = dict.fromkeys((MODE_SAFE, MODE_HOLD, MODE_FALLBACK, MODE_RUN), 0)
+        self.mode_counts = dict.fromkeys((MODE_SAFE, MODE_HOLD, MODE_FALLBACK, MODE_RUN, MODE_HANDOVER), 0)
+        #: set while the node hands over (deactivation): every cycle is a handover cycle
+        self.handing_over = False
         self.law_failures = 0
         self.last_failure = ""
         self._pending: tuple[str, _LawSet] | None = None
@@ -192,6 +196,29 @@ class ControllerCore:
                 self.robot, self.stiffness, gains, self.task, self.coords, self.backend)
             self._pending = (law_name, law_set)
 
+    def set_task_pose(self, q_desired: Any) -> None:
+        """Take the task x_d from the arm configuration ``q_desired`` (n,), from the next cycle on.
+
+        The laws are rebuilt around the new task (their compiled kernels are loaded already, so this
+        takes milliseconds, never inside a cycle); LawParameterError for a configuration outside the
+        joint range. Queued like a parameter change, with any change still pending.
+        """
+        task = Task(self.robot, q_desired)
+        with self._lock:
+            law_name, pending_set = self._pending or (self.law_name, self._laws)
+            self.task = task
+            self._pending = (law_name, _LawSet(self.robot, self.stiffness, pending_set.gains, task, self.coords,
+                                               self.backend))
+
+    def restart(self) -> None:
+        """Start again as after construction, keeping the law, the gains, the task and the enable state.
+
+        The first command after it is again the gravity torque where the arm stands (a controller that
+        is activated again takes over from whatever held the arm meanwhile), and no handover is on.
+        """
+        self._primed = False
+        self.handing_over = False
+
     def _apply_pending(self) -> None:
         if self._pending is None:  # the usual cycle: no lock taken (reading a reference is atomic)
             return
@@ -203,6 +230,8 @@ class ControllerCore:
     # ------------------------------------------------------------------ the cycle
     def select_mode(self, base: BaseInput | None, joint_age_s: float, base_age_s: float) -> str:
         """The mode of this cycle from the freshness of the inputs and the enable condition."""
+        if self.handing_over:
+            return MODE_HANDOVER
         if not joint_age_s <= self.safety.joint_state_timeout_s:  # also catches NaN ages
             return MODE_SAFE
         base_usable = (base is not None and base_age_s <= self.safety.base_state_timeout_s
@@ -221,7 +250,7 @@ class ControllerCore:
         self._apply_pending()
         mode = self.select_mode(base, joint_age_s, base_age_s)
         raw = None
-        if mode != MODE_SAFE:
+        if mode not in (MODE_SAFE, MODE_HANDOVER):
             try:
                 raw = self._law_torque(mode, t_s, q_m, dq_m, base)
                 # a compiled law returns None for a torque that is not finite (its kernel checked every entry)
@@ -235,7 +264,7 @@ class ControllerCore:
                 raw = None
             if raw is None:
                 mode = MODE_SAFE
-        if mode == MODE_SAFE:
+        if mode in (MODE_SAFE, MODE_HANDOVER):
             raw = self._safe_torque(q_m, dq_m)
         if not self._primed:
             # the first command holds the arm where it is (gravity compensation), as a robot's drives do when

@@ -34,8 +34,12 @@ class InputFault(ValueError):
 class JointStateReader:
     """Maps /joint_states onto the configured joint order (by name), or raises InputFault.
 
-    A message with the same joints in another order is reordered; one with joints missing
-    or extra, with arrays of the wrong length, empty, non-finite or huge is refused.
+    A robot's joint state broadcaster publishes every joint it has (gripper fingers, a guide's
+    encoder, other devices), sometimes in several messages on the same topic: the configured joints
+    are taken by name wherever they stand, the others ignored. A message with none of them (another
+    device's) is not ours: :meth:`read` returns None and no fault is counted. One with some but not
+    all of them, with arrays of the wrong length, empty, or with non-finite or huge values for the
+    configured joints, is refused.
     """
 
     def __init__(self, joint_names: Sequence[str]):
@@ -46,8 +50,8 @@ class JointStateReader:
         self.n = len(self.joint_names)
 
     def read(self, names: Sequence[str], position: Sequence[float],
-             velocity: Sequence[float]) -> tuple[np.ndarray, np.ndarray]:
-        """(q, dq) in the configured order, new arrays."""
+             velocity: Sequence[float]) -> tuple[np.ndarray, np.ndarray] | None:
+        """(q, dq) in the configured order, new arrays; None for a message that names none of the joints."""
         names = list(names)
         if not names and len(position) == 0:
             raise InputFault("empty", "no joints in the message")
@@ -55,6 +59,8 @@ class JointStateReader:
             raise InputFault("wrong_length", f"{len(names)} names, {len(position)} positions, "
                              f"{len(velocity)} velocities")
         order = self._order if names == self._last_names else self._map(names)
+        if order is None:
+            return None
         q = np.asarray(position, dtype=float)[order]
         dq = np.asarray(velocity, dtype=float)[order]
         # the largest magnitudes answer both questions: NaN and Inf propagate through max
@@ -65,16 +71,15 @@ class JointStateReader:
             raise InputFault("huge_values", f"|q| up to {largest_q:.3g} rad, |dq| up to {largest_dq:.3g} rad/s")
         return q, dq
 
-    def _map(self, names: list[str]) -> np.ndarray:
+    def _map(self, names: list[str]) -> np.ndarray | None:
         if len(set(names)) != len(names):
             raise InputFault("duplicate_joints", f"a joint is named twice: {names}")
-        missing = [name for name in self.joint_names if name not in names]
-        extra = [name for name in names if name not in self._index]
-        if missing:
-            raise InputFault("missing_joints", f"missing {missing}" + (f", unknown {extra}" if extra else ""))
-        if extra:
-            raise InputFault("extra_joints", f"unknown joints {extra}")
         position_of = {name: i for i, name in enumerate(names)}
+        missing = [name for name in self.joint_names if name not in position_of]
+        if len(missing) == len(self.joint_names):
+            return None  # another device's joints: not a fault, nothing to read
+        if missing:
+            raise InputFault("missing_joints", f"missing {missing} (the message names {names})")
         order = np.array([position_of[name] for name in self.joint_names])
         self._order, self._last_names = order, names
         return order

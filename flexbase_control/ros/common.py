@@ -209,6 +209,15 @@ class MessageWaiter:
         wait_set.wait(max(0, int(timeout_s * 1e9)))
 
 
+def take_all_raw(subscription, msg_type) -> list[bytes]:
+    """The bytes of every message waiting on a raw ``subscription``, oldest first."""
+    taken = []
+    take = subscription.handle.take_message
+    while (item := take(msg_type, True)) is not None:
+        taken.append(item[0])
+    return taken
+
+
 def take_all(subscription, msg_type) -> list:
     """Every message waiting on ``subscription``, oldest first."""
     taken = []

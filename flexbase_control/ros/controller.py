@@ -23,6 +23,22 @@ Loop modes (parameter ``loop.mode``):
   ``use_sim_time`` its time is the stamp of the joint state it answers (in lockstep /clock is never
   ahead of it): it does not subscribe to /clock, so the 3 kHz clock does not wake the process.
 
+Life cycle (a managed node, flexbase_control.ros.lifecycle): *configure* reads and validates the
+parameters, loads the model, builds the core (its compiled kernels loaded or compiled) and creates the
+subscriptions and the command publisher; *activate* starts the loop, whose first command is the
+gravity torque where the arm stands, the rate limit governing from there (with ``task.desired_from:
+current`` it first takes x_d from the newest joint state); *deactivate* hands over: the safe-mode
+torque (gravity compensation and joint damping), reached within the rate limit, for
+``lifecycle.handover_s``, then no more commands, so that the robot's own command timeout takes over;
+*cleanup* releases everything. While inactive, parameter changes are checked and taken and
+/diagnostics goes on, but no command is published. ``autostart`` (default true) configures and
+activates at start.
+
+Joint states: the arm's joints are taken by name from any message that names them all (a robot's
+broadcaster publishes its other joints too); a message that names none of them (another device's) is
+skipped without a fault. Outside triggered mode the loop takes every waiting joint state and uses the
+newest of the arm.
+
 Base estimate health: the estimator marks a ``lost`` estimate with pose covariance[0] = -1
 (the ROS convention for "no estimate"); stale or lost estimates make the laws that need
 the base fall back to CI holding the pose, stale joint states switch to the safe mode.
@@ -51,6 +67,7 @@ from sensor_msgs.msg import JointState
 from std_msgs.msg import Float64MultiArray
 
 from flexbase_control.core.controller import (
+    MODE_HANDOVER,
     MODE_RUN,
     BaseInput,
     ControllerConfigError,
@@ -81,8 +98,10 @@ from flexbase_control.ros.common import (
     run_node,
     status,
     steady_clock,
+    take_all_raw,
     take_latest,
 )
+from flexbase_control.ros.lifecycle import ManagedNode, spin_managed
 from flexbase_control.ros.wire import (
     TAG_ANY,
     TAG_NONE,
@@ -101,6 +120,15 @@ QOS_ESTIMATES_TRIGGERED = QoSProfile(depth=10, history=HistoryPolicy.KEEP_LAST,
                                      reliability=ReliabilityPolicy.BEST_EFFORT, durability=DurabilityPolicy.VOLATILE)
 #: triggered loop: estimates kept while no joint state asked for them (a few steps' worth is plenty)
 _ESTIMATES_KEPT = 32
+#: thread and timer loops: joint states kept between two cycles, so that another device's messages on the
+#: same topic (a gripper's) do not push out the arm's before the loop takes them
+QOS_JOINT_STATES = QoSProfile(depth=10, history=HistoryPolicy.KEEP_LAST, reliability=ReliabilityPolicy.BEST_EFFORT,
+                              durability=DurabilityPolicy.VOLATILE)
+#: task.desired_from current: longest wait (wall time) at activation for a joint state of the arm, s
+TASK_POSE_WAIT_S = 2.0
+#: deactivation: a handover whose loop publishes nothing for this long (wall time) has no robot left to hand
+#: over to (no joint states come): it ends there
+HANDOVER_STALL_S = 0.5
 
 
 class TaggedEstimates:
@@ -171,11 +199,23 @@ def _stiffness_message(exc: StiffnessError) -> str:
     return f"stiffness.{text}" if text.startswith(("k_n_per_m", "c_per_m2")) else f"stiffness: {text}"
 
 
-class ControllerNode(Node):
-    """rclpy adapter of ControllerCore; see the module docstring."""
+class ControllerNode(ManagedNode):
+    """rclpy adapter of ControllerCore, a managed node; see the module docstring."""
 
     def __init__(self, **kwargs: Any):
         super().__init__("controller", **kwargs)
+        self.io: Node | None = None
+        self._thread: threading.Thread | None = None
+        self._loop_timer = None
+        self._stop = threading.Event()
+        self._handover_done = threading.Event()
+        self._handover_left = 0
+        self.cycles_published = 0
+        self._first_joint_msg: bytes | None = None
+        self.autostart()
+
+    def configure(self) -> None:
+        """Parameters, model, core (kernels compiled or loaded) and the interfaces; NodeStartError names a problem."""
         values = SCHEMA.declare(self)  # each value checked against its type and range
         self.values = values
         try:
@@ -188,7 +228,8 @@ class ControllerNode(Node):
                 spring["c_per_m2"] = values["stiffness.c_per_m2"]
             self.stiffness = stiffness_from_config(spring, self.robot.nb)
             core_params = {name: value for name, value in values.items()
-                           if name in RUNTIME_PARAMETERS or name.split(".")[0] in ("task", "enable", "safety")}
+                           if (name in RUNTIME_PARAMETERS or name.split(".")[0] in ("task", "enable", "safety"))
+                           and name != "task.desired_from"}  # the node's, read at activation
             # the laws' compiled kernels are compiled here, or loaded from numba's cache, before any cycle runs
             started = time.monotonic()
             self.core = ControllerCore(self.robot, self.stiffness, core_params, rate_hz=values["rate_hz"])
@@ -227,7 +268,10 @@ class ControllerNode(Node):
         self._last_error_log = -math.inf
         self._last_mode_log = -math.inf
         self._mode_changes_unlogged = 0
-        self._stop = threading.Event()
+        self.task_from = values["task.desired_from"]
+        self.handover_cycles = max(1, round(values["lifecycle.handover_s"] * values["rate_hz"]))
+        self.handovers = 0
+        self.activations = 0
 
         # The hot subscriptions live on a node of their own that no executor spins: the loop takes
         # their newest messages itself (in triggered mode, woken by a wait set on the joint states).
@@ -236,9 +280,10 @@ class ControllerNode(Node):
                                     context=self.context, start_parameter_services=False,
                                     parameter_overrides=io_overrides, enable_rosout=False)
         # no executor spins the I/O node: every loop mode takes from these subscriptions itself
-        self.sub_joints = self.io.create_subscription(JointState, TOPIC_JOINT_STATES, ignore_message, QOS_HIGH_RATE,
-                                                      raw=True)
         triggered = values["loop.mode"] == "triggered"
+        # triggered: one cycle per joint state, the newest (a lockstep bridge waits for each answer)
+        self.sub_joints = self.io.create_subscription(JointState, TOPIC_JOINT_STATES, ignore_message,
+                                                      QOS_HIGH_RATE if triggered else QOS_JOINT_STATES, raw=True)
         # triggered (lockstep): the estimate a joint state asks for must not be overwritten by the next one
         # before the loop takes it, so those readers keep a few
         estimate_qos = QOS_ESTIMATES_TRIGGERED if triggered else QOS_HIGH_RATE
@@ -260,19 +305,98 @@ class ControllerNode(Node):
         self.add_on_set_parameters_callback(self._on_set_parameters)
         # steady timers: under use_sim_time the node's own clock is not fed (the loop reads /clock itself)
         self.create_timer(values["diagnostics_period_s"], self._publish_diagnostics, clock=steady_clock())
-        self._thread: threading.Thread | None = None
+        self.get_logger().info(f"kernels compiled or loaded in {self.kernel_load_s:.2f} s; law {self.core.law_name} "
+                               f"on {self.robot.path.name}")
+
+    def activate(self) -> None:
+        """Start the loop; its first command is the gravity torque where the arm stands.
+
+        With ``task.desired_from: current`` the task is first taken from the newest joint state of the arm.
+        """
+        values = self.values
+        if self.task_from == "current":
+            self._take_task_from_current()
+        self.core.restart()
+        self._handover_left = 0
+        self._handover_done.clear()
+        self._stop.clear()
+        self.activations += 1
         if values["loop.mode"] == "thread":
             self._thread = threading.Thread(target=self._run_thread, name="control-loop", daemon=True)
             self._thread.start()
         elif values["loop.mode"] == "timer":
-            self.create_timer(self.period_s, self._timer_cycle, clock=steady_clock())
+            self._loop_timer = self.create_timer(self.period_s, self._timer_cycle, clock=steady_clock())
         else:
             self._thread = threading.Thread(target=self._run_triggered, name="control-loop", daemon=True)
             self._thread.start()
         self.get_logger().info(
-            f"ready: kernels compiled or loaded in {self.kernel_load_s:.2f} s; "
-            f"law {self.core.law_name} at {values['rate_hz']:.0f} Hz ({values['loop.mode']} loop) on "
+            f"ready: law {self.core.law_name} at {values['rate_hz']:.0f} Hz ({values['loop.mode']} loop) on "
             f"{self.robot.path.name}; enable: {self.core.enable.mode}; commands on {TOPIC_EFFORT_COMMANDS}")
+
+    def deactivate(self) -> None:
+        """Hand over: the safe-mode torque within the rate limit for lifecycle.handover_s, then no more commands."""
+        self.handovers += 1
+        self._handover_left = self.handover_cycles
+        self.core.handing_over = True
+        watch = _HandoverWatch(self, self.values["lifecycle.handover_s"])
+        if self._loop_timer is not None:
+            # the executor that ran the timer is busy with this transition: the handover's cycles run here
+            self.destroy_timer(self._loop_timer)
+            self._loop_timer = None
+            run_at_rate(self.period_s, self._timer_cycle, watch.going, self.stats)
+        else:
+            while watch.going():
+                self._handover_done.wait(0.01)
+        self._stop_loop()
+        self.get_logger().info(f"handed over: {watch.published} commands of the safe-mode torque"
+                               + (f" ({watch.why_ended})" if watch.why_ended else "")
+                               + "; no more commands (the robot's command timeout takes over)")
+
+    def release(self) -> None:
+        """Stop the loop and destroy the I/O node (the base class destroys the node's own entities)."""
+        self._stop_loop()
+        if self.io is not None:
+            self.io.destroy_node()
+            self.io = None
+
+    def _stop_loop(self) -> None:
+        self._stop.set()
+        if self._thread is not None:
+            self._thread.join(timeout=2.0)
+            self._thread = None
+        if self._loop_timer is not None:
+            self.destroy_timer(self._loop_timer)
+            self._loop_timer = None
+
+    def _take_task_from_current(self) -> None:
+        """task.desired_from current: x_d from the newest joint state of the arm (waited for, bounded)."""
+        waiter = MessageWaiter(self.sub_joints, self.context)
+        deadline = time.monotonic() + TASK_POSE_WAIT_S
+        reader = JointStateReader(self.robot.arm_joint_names)  # the loop's reader keeps its own cache
+        wire = JointStateWire()
+        while True:
+            for raw in reversed(take_all_raw(self.sub_joints, JointState)):
+                try:
+                    _, names, position, velocity, _ = wire.read(raw)
+                    read = reader.read(names, position, velocity)
+                except (WireError, InputFault):
+                    continue
+                if read is None:
+                    continue
+                try:
+                    self.core.set_task_pose(read[0])
+                except LawParameterError as exc:
+                    raise NodeStartError(f"task.desired_from current: {exc}") from None
+                # the loop answers this joint state too (triggered: it is the one a lockstep bridge waits on)
+                self._first_joint_msg = raw
+                q_text = ", ".join(f"{v:.4f}" for v in read[0])
+                self.get_logger().info(f"task.desired_from current: the task is the pose at q = [{q_text}] rad")
+                return
+            remaining = deadline - time.monotonic()
+            if remaining <= 0:
+                raise NodeStartError(f"task.desired_from current: no joint state of the arm on {TOPIC_JOINT_STATES} "
+                                     f"within {TASK_POSE_WAIT_S:g} s")
+            waiter.wait(min(remaining, 0.05))
 
     # ------------------------------------------------------------------ configuration
     def _setup_joint_order(self, joints: Sequence[str]) -> None:
@@ -335,6 +459,9 @@ class ControllerNode(Node):
         self._tune_thread()
         waiter = MessageWaiter(self.sub_joints, self.context)
         take = self.sub_joints.handle.take_message
+        first, self._first_joint_msg = self._first_joint_msg, None
+        if first is not None:
+            self._on_joint_state_triggered(first)
         while not self._stop.is_set() and self.context.ok():
             try:
                 waiter.wait(0.05)
@@ -381,7 +508,13 @@ class ControllerNode(Node):
     def _cycle(self, joint_msg: bytes | None = None) -> None:
         # the inputs are taken before the clock is read, so none is newer than "now": read first, a thread
         # preempted between the two (a loaded machine) refused good messages as future_stamp
-        msg = joint_msg if joint_msg is not None else take_latest(self.sub_joints, JointState, raw=True)
+        if self._handover_done.is_set():
+            return  # handed over: the robot's command timeout has the arm now
+        if joint_msg is None:
+            waiting = take_all_raw(self.sub_joints, JointState)
+            if self._first_joint_msg is not None:
+                waiting.insert(0, self._first_joint_msg)
+                self._first_joint_msg = None
         if self.estimates is None:
             base_msg = take_latest(self.sub_base, Odometry, raw=True)
             momentum_msg = take_latest(self.sub_momentum, Odometry, raw=True)
@@ -400,13 +533,20 @@ class ControllerNode(Node):
         if now is None:
             return  # simulation time has not started
         tag = None
-        if msg is not None:
-            if self._read_joint_state(msg, now):
+        if joint_msg is not None:
+            read = self._read_joint_state(joint_msg, now)
+            if read is None:
+                return  # another device's joint state: not one to answer
+            if read:
                 tag = parse_lockstep_tag(self.joint_wire.frame_id)
-            if joint_msg is not None:
-                # triggered (lockstep): this cycle answers that joint state, so it is the time of the cycle even
-                # if its /clock has not arrived yet (the two topics need not arrive in order)
-                now = max(now, self.joint_stamp_s)
+            # triggered (lockstep): this cycle answers that joint state, so it is the time of the cycle even
+            # if its /clock has not arrived yet (the two topics need not arrive in order)
+            now = max(now, self.joint_stamp_s)
+        else:
+            # the newest joint state of the arm decides (a fault in it is counted, older ones are not read)
+            for raw in reversed(waiting):
+                if self._read_joint_state(raw, now) is not None:
+                    break
         if self.estimates is not None:
             base_msg, momentum_msg = self._tagged_estimates(tag)
         if base_msg is not None:
@@ -425,16 +565,24 @@ class ControllerNode(Node):
             return  # nothing to act on yet: publish nothing rather than a guess
         tau = self.core.step(now, self.q_m, self.dq_m, self.base if self.have_base else None, joint_age, base_age)
         self.pub_command.publish(self.command.write(tau[self._command_order]))
+        self.cycles_published += 1
+        if self._handover_left:
+            self._handover_left -= 1
+            if not self._handover_left:
+                self._handover_done.set()
         mode = self.core.mode
         if mode != self.last_mode:
             self._log_mode(mode)
             self.last_mode = mode
 
-    def _read_joint_state(self, raw: bytes, now: float) -> bool:
-        """Take the joint state in (True), or count its fault (False)."""
+    def _read_joint_state(self, raw: bytes, now: float) -> bool | None:
+        """Take the joint state in (True), count its fault (False), or skip another device's (None)."""
         try:
             stamp, names, position, velocity, _ = self.joint_wire.read(raw)
-            q, dq = self.reader.read(names, position, velocity)
+            read = self.reader.read(names, position, velocity)
+            if read is None:
+                return None
+            q, dq = read
             self.joint_stamps.check(stamp, now)
         except WireError as exc:
             self.faults.report(TOPIC_JOINT_STATES, "malformed", str(exc))
@@ -543,7 +691,8 @@ class ControllerNode(Node):
                 "hold": "holding the pose with CI until the enable condition is met",
                 "fallback": "FALLBACK to CI holding the pose: the base estimate is stale or lost "
                             f"({self.core.law_name} needs it)",
-                "run": f"running {self.core.law_name}"}[mode]
+                "run": f"running {self.core.law_name}",
+                MODE_HANDOVER: "HANDOVER (deactivating): the safe-mode torque, then no more commands"}[mode]
         if self.core.last_failure and mode == "safe":
             text += f" (last failure: {self.core.last_failure})"
         if changes > 1:
@@ -564,9 +713,17 @@ class ControllerNode(Node):
         summary = self.stats.summary(time.monotonic())
         core = self.core
         mode = core.mode
-        level = OK if mode in ("run", "hold") else (WARN if mode == "fallback" else ERROR)
-        values = {"ready": "true", "kernel_load_s": round(self.kernel_load_s, 3), "law": core.law_name,
-                  "mode": mode, **summary, "law_failures": core.law_failures,
+        state = self.lifecycle_state
+        if state != "active":
+            level = OK
+            mode = "inactive"  # nothing published: no mode of the law's
+        else:
+            level = OK if mode in ("run", "hold") else (WARN if mode in ("fallback", MODE_HANDOVER) else ERROR)
+        values = {"ready": str(state == "active").lower(), "lifecycle_state": state,
+                  "kernel_load_s": round(self.kernel_load_s, 3), "law": core.law_name,
+                  "mode": mode, **summary, "task_from": self.task_from,
+                  "task_q_desired_rad": "[" + ", ".join(f"{v:.4f}" for v in core.task.q_desired) + "]",
+                  "activations": self.activations, "handovers": self.handovers, "law_failures": core.law_failures,
                   "estimate_wait_timeouts": self.estimate_wait_timeouts,
                   "internal_errors": self.internal_errors,
                   "torques_clamped": core.guard.clamped, "torques_rate_limited": core.guard.rate_limited,
@@ -577,17 +734,42 @@ class ControllerNode(Node):
         self.pub_diagnostics.publish(diagnostic_array(self, [status(f"{self.get_name()}: control loop", level,
                                                                       message, values)], stamp))
 
-    def close(self) -> None:
-        """Stop the loop thread and release the I/O node."""
-        self._stop.set()
-        if self._thread is not None:
-            self._thread.join(timeout=2.0)
-        self.io.destroy_node()
+
+
+class _HandoverWatch:
+    """Deactivation: whether the handover goes on (not done, the loop still publishing, within a wall bound)."""
+
+    def __init__(self, node: ControllerNode, handover_s: float):
+        self.node = node
+        self.started = time.monotonic()
+        # the loop's time may run slower than the wall's (lockstep on a loaded machine): a generous bound
+        self.limit = self.started + 50.0 * handover_s + 1.0
+        self._mark = (node.cycles_published, self.started)
+        self.why_ended = ""
+        self.published = 0
+
+    def going(self) -> bool:
+        """True while the handover's cycles remain to be published."""
+        node = self.node
+        now = time.monotonic()
+        count = node.cycles_published
+        if node._handover_done.is_set():
+            return False
+        if count != self._mark[0]:
+            self.published += count - self._mark[0]
+            self._mark = (count, now)
+        elif now - self._mark[1] > HANDOVER_STALL_S:
+            self.why_ended = f"no joint states for {HANDOVER_STALL_S:g} s: ended early"
+            return False
+        if now > self.limit:
+            self.why_ended = "its wall-clock bound passed: ended early"
+            return False
+        return True
 
 
 def main(args: Sequence[str] | None = None) -> int:
     """Entry point of ``ros2 run flexbase_control controller``."""
-    return run_node(ControllerNode, args)
+    return run_node(ControllerNode, args, spin=spin_managed)
 
 
 if __name__ == "__main__":

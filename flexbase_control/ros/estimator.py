@@ -48,8 +48,18 @@ paused or restarted simulation does not stop it); under ``use_sim_time`` rclpy's
 subscription of that node is removed (the loop reads /clock) and use_sim_time cannot change
 while running. OpenBLAS is limited to one thread unless the environment says otherwise.
 
-Bad input on either topic (NaN or Inf, wrong array lengths, empty messages, joints missing or
-extra (a reordered set is reordered by name), a wrong frame_id, huge values, stamps from the
+Joint states: the arm's joints are taken by name (a robot's broadcaster publishes its other joints
+too, sometimes in messages of their own on the same topic): of the joint states waiting, the newest
+that names the arm's joints is used, and one naming none of them is skipped without a fault.
+
+Life cycle (a managed node, flexbase_control.ros.lifecycle): *configure* reads and validates the
+parameters, loads the model, builds the filter and creates the subscriptions and publishers;
+*activate* starts the loop thread, with the filter started afresh; *deactivate* stops it (nothing is
+published while inactive; /diagnostics goes on); *cleanup* releases everything. ``autostart``
+(default true) configures and activates at start.
+
+Bad input on either topic (NaN or Inf, wrong array lengths, empty messages, some of the arm's joints
+missing (a reordered set is reordered by name), a wrong frame_id, huge values, stamps from the
 future, going backwards, repeated or older than ``history_s``) is dropped before the filter,
 counted per topic and fault on /diagnostics and logged, throttled, naming the topic.
 
@@ -138,8 +148,10 @@ from flexbase_control.ros.common import (
     stamp_to_s,
     status,
     take_all,
+    take_all_raw,
     take_latest,
 )
+from flexbase_control.ros.lifecycle import ManagedNode, spin_managed
 from flexbase_control.ros.wire import TAG_ANY, parse_lockstep_tag, zero_padded
 from flexbase_control.topics import TOPIC_BASE_STATE, TOPIC_JOINT_STATES, TOPIC_MARKER_POSE, TOPIC_MOMENTUM
 
@@ -148,6 +160,9 @@ from flexbase_control.topics import TOPIC_BASE_STATE, TOPIC_JOINT_STATES, TOPIC_
 QOS_MARKERS = QoSProfile(depth=50, history=HistoryPolicy.KEEP_LAST, reliability=ReliabilityPolicy.BEST_EFFORT,
                          durability=DurabilityPolicy.VOLATILE)
 
+#: the joint states waiting between two markers (3 at the contract rates; more where other devices publish too)
+QOS_JOINT_STATES = QoSProfile(depth=20, history=HistoryPolicy.KEEP_LAST, reliability=ReliabilityPolicy.BEST_EFFORT,
+                              durability=DurabilityPolicy.VOLATILE)
 #: lockstep: longest wait (wall time) for the joint state the bridge sent with a marker, s (as the bridge's waits)
 JOINT_TAG_WAIT_S = 1.0
 _TIME_EPS_S = 1e-9
@@ -363,11 +378,19 @@ class _Window:
         return [float(v) for v in np.percentile(filled, q)]
 
 
-class EstimatorNode(Node):
-    """rclpy adapter of BaseEstimator; see the module docstring."""
+class EstimatorNode(ManagedNode):
+    """rclpy adapter of BaseEstimator, a managed node; see the module docstring."""
 
     def __init__(self, **kwargs: Any):
         super().__init__("estimator", **kwargs)
+        self.io: Node | None = None
+        self._thread: threading.Thread | None = None
+        self._stop = threading.Event()
+        self.activations = 0
+        self.autostart()
+
+    def configure(self) -> None:
+        """Parameters, model, filter and the interfaces; NodeStartError names a problem."""
         values = SCHEMA.declare(self)  # each value checked against its type and range
         self.values = values
         try:
@@ -401,11 +424,11 @@ class EstimatorNode(Node):
 
         self.arm_com = ArmCom(self.robot)
         self.reader = JointStateReader(self.robot.arm_joint_names)
+        self._arm_joints = frozenset(self.robot.arm_joint_names)
         self.marker_stamps = StampGuard(max_future_s=self.config.max_future_s)
         self.joint_stamps = StampGuard(max_future_s=self.config.max_future_s)
         self.faults = FaultLog(self)
         self._lock = threading.Lock()  # the loop's bookkeeping, read by the diagnostics timer
-        self._stop = threading.Event()
         self._counts_before_reset = dict.fromkeys(self.estimator.counters, 0)
         self.clock_resets = 0
         self.internal_errors = 0
@@ -435,7 +458,9 @@ class EstimatorNode(Node):
                                     start_parameter_services=False, parameter_overrides=io_overrides,
                                     enable_rosout=False)
         self.sub_marker = self.io.create_subscription(PoseStamped, TOPIC_MARKER_POSE, ignore_message, QOS_MARKERS)
-        self.sub_joints = self.io.create_subscription(JointState, TOPIC_JOINT_STATES, ignore_message, QOS_HIGH_RATE)
+        # raw, several deep: the newest of the arm is picked from what waits (another device's may be newer)
+        self.sub_joints = self.io.create_subscription(JointState, TOPIC_JOINT_STATES, ignore_message, QOS_JOINT_STATES,
+                                                      raw=True)
         self.sub_clock = (self.io.create_subscription(Clock, TOPIC_CLOCK, ignore_message, QOS_HIGH_RATE)
                           if self.use_sim_time else None)
         self._tag_waiter = MessageWaiter(self.sub_joints, self.context, self.sub_marker)
@@ -454,13 +479,49 @@ class EstimatorNode(Node):
         self.add_on_set_parameters_callback(refuse_use_sim_time_changes)
         self.create_timer(values["diagnostics_period_s"], self._publish_diagnostics,
                           clock=RosClock(clock_type=ClockType.STEADY_TIME))
-        self._thread = threading.Thread(target=self._run, name="estimator-loop", daemon=True)
-        self._thread.start()
         origin = ", ".join(f"{v:.4f}" for v in self.marker_origin)
         self.get_logger().info(
             f"{self.estimator.filter_name} ({self.config.kind}) on {self.robot.path.name}, nb = {self.robot.nb}, "
             f"marker origin ({origin}) m{' [sim time]' if self.use_sim_time else ''}; publishing "
             f"{TOPIC_BASE_STATE} and {TOPIC_MOMENTUM}")
+
+    def activate(self) -> None:
+        """Start filtering: the loop thread, with the filter and the stamp checks started afresh after a pause."""
+        if self.activations:
+            with self._lock:
+                self._reset_filter()
+        self.activations += 1
+        self._stop.clear()
+        self._thread = threading.Thread(target=self._run, name="estimator-loop", daemon=True)
+        self._thread.start()
+
+    def deactivate(self) -> None:
+        """Stop filtering: the loop thread ends (nothing is published while inactive)."""
+        self._stop_loop()
+
+    def release(self) -> None:
+        """Stop the loop and destroy the I/O node (the base class destroys the node's own entities)."""
+        self._stop_loop()
+        if self.io is not None:
+            self.io.destroy_node()
+            self.io = None
+
+    def _stop_loop(self) -> None:
+        self._stop.set()
+        if self._thread is not None:
+            self._thread.join(timeout=2.0)
+            self._thread = None
+
+    def _take_joint_state(self) -> JointState | None:
+        """The newest waiting joint state that names any of the arm's joints (another device's are skipped).
+
+        One naming no joint at all is not another device's but a broken message: the reader counts it.
+        """
+        for raw in reversed(take_all_raw(self.sub_joints, JointState)):
+            msg = deserialize_message(raw, JointState)
+            if not msg.name or not self._arm_joints.isdisjoint(msg.name):
+                return msg
+        return None
 
     # ------------------------------------------------------------------ loop
     def _run(self) -> None:
@@ -496,7 +557,7 @@ class EstimatorNode(Node):
         if not markers and not idle:
             return None
         # the clock is read after the inputs are taken: none of them can be newer than "now"
-        taken = take_latest(self.sub_joints, JointState)
+        taken = self._take_joint_state()
         if taken is not None:
             self._joint_seen = taken  # kept until a marker uses it (lockstep) or used now
         now = self._now_s()
@@ -564,7 +625,7 @@ class EstimatorNode(Node):
         deadline = time.monotonic() + JOINT_TAG_WAIT_S
         while self._joint_seen is None and time.monotonic() < deadline and not self._stop.is_set():
             self._tag_waiter.wait(min(deadline - time.monotonic(), 0.05))
-            self._joint_seen = take_latest(self.sub_joints, JointState)
+            self._joint_seen = self._take_joint_state()
 
     def _tagged_joint_state(self, markers: list[PoseStamped]) -> tuple[list[PoseStamped], JointState | None]:
         """Lockstep: the markers of this step and the joint state the bridge sent with the newest of them.
@@ -594,7 +655,7 @@ class EstimatorNode(Node):
             if remaining <= 0:
                 break
             self._tag_waiter.wait(min(remaining, 0.05))
-            taken = take_latest(self.sub_joints, JointState)
+            taken = self._take_joint_state()
             if taken is not None:
                 self._joint_seen = taken
         self.tag_wait_timeouts += 1
@@ -695,7 +756,10 @@ class EstimatorNode(Node):
 
     def _use_joint_state(self, msg: JointState, now: float) -> None:
         try:
-            q_m, dq_m = self.reader.read(msg.name, msg.position, msg.velocity)
+            read = self.reader.read(msg.name, msg.position, msg.velocity)
+            if read is None:
+                return  # another device's joints only
+            q_m, dq_m = read
             stamp = stamp_to_s(msg.header.stamp)
             self._check_age(stamp, now)
             self.joint_stamps.check(stamp, now)
@@ -768,7 +832,8 @@ class EstimatorNode(Node):
             now = self._newest_now if math.isfinite(self._newest_now) else math.inf
             est = self._last_estimate
             values: dict[str, Any] = {
-                "health": health, "kind": self.config.kind, "filter": self.estimator.filter_name,
+                "health": health, "lifecycle_state": self.lifecycle_state, "kind": self.config.kind,
+                "filter": self.estimator.filter_name,
                 "publish_rate_hz": (self.published - last_published) / elapsed if elapsed > 0 else 0.0,
                 "marker_rate_hz": (self.markers_received - last_markers) / elapsed if elapsed > 0 else 0.0,
                 "markers_received": self.markers_received, "joint_states_used": self.joint_states_used,
@@ -800,11 +865,6 @@ class EstimatorNode(Node):
             message += ", no recent joint states"
         return status(f"{self.get_name()}: base estimator", level, message, values)
 
-    def close(self) -> None:
-        """Stop the loop thread and release the I/O node."""
-        self._stop.set()
-        self._thread.join(timeout=2.0)
-        self.io.destroy_node()
 
 
 def _stamp_ns(msg) -> int:
@@ -824,7 +884,7 @@ def _set_vector(target, values: np.ndarray) -> None:
 
 def main(args: Sequence[str] | None = None) -> int:
     """Entry point of ``ros2 run flexbase_control estimator``."""
-    return run_node(EstimatorNode, args)
+    return run_node(EstimatorNode, args, spin=spin_managed)
 
 
 if __name__ == "__main__":

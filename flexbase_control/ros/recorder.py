@@ -31,6 +31,14 @@ Parameters (units in the names):
   recorder adds ``recorder.dds_lost``: JSON {topic: count} of the messages the DDS layer reported
   lost before they reached the recorder (see below), kept current at every flush.
 
+Life cycle (a managed node, flexbase_control.ros.lifecycle): *configure* checks the parameters and
+the output directory and subscribes to the topics (so that discovery is done before recording
+starts; what arrives while the recorder is not active is taken and dropped, counted as
+``dropped_while_stopped``); *activate* opens the bag; *deactivate* writes every message received
+until then (draining the readers as after a signal, below) and closes the bag, nothing lost; a later
+*activate* opens a new bag, ``<output_dir>_2``, ``<output_dir>_3``, ...; *cleanup* releases
+everything. ``autostart`` (default true) configures and activates at start, as before.
+
 How much a stop can lose:
 
 - Messages can be lost before they reach the recorder: with Fast DDS on one machine, a recorder
@@ -83,7 +91,6 @@ import rclpy.signals
 from diagnostic_msgs.msg import DiagnosticArray
 from rclpy.event_handler import SubscriptionEventCallbacks
 from rclpy.executors import SingleThreadedExecutor
-from rclpy.node import Node
 from rclpy.qos import DurabilityPolicy, HistoryPolicy, QoSProfile, ReliabilityPolicy
 from rosbags.interfaces import (
     Connection,
@@ -114,6 +121,7 @@ from flexbase_control.ros.common import (
     run_node,
     status,
 )
+from flexbase_control.ros.lifecycle import ManagedNode
 from flexbase_control.topics import (
     TOPIC_BASE_STATE,
     TOPIC_BASE_TRUTH,
@@ -217,11 +225,20 @@ def _parse_custom_data(entries: Sequence[str]) -> dict[str, str]:
     return custom
 
 
-class Recorder(Node):
-    """Records topics, undecoded, into a rosbag2 MCAP bag that a SIGKILL leaves recoverable."""
+class Recorder(ManagedNode):
+    """Records topics, undecoded, into a rosbag2 MCAP bag that a SIGKILL leaves recoverable; a managed node."""
 
     def __init__(self, **kwargs: Any):
         super().__init__("recorder", **kwargs)
+        self.failed = ""
+        self.stop_requested = ""
+        self.bag: LiveBag | None = None
+        self._recording = False
+        self._topics: dict[str, _Topic] = {}
+        self.autostart()
+
+    def configure(self) -> None:
+        """Check the parameters and the output directory, subscribe to the topics; NodeStartError names a problem."""
         values = SCHEMA.declare(self)  # each value checked against its type and range
         self._validate(values)
         self.failed = ""
@@ -235,26 +252,64 @@ class Recorder(Node):
         self._cpu_per_message_us = math.nan
         self._topics: dict[str, _Topic] = {}
         self._loop_owned = LoopOwnedGroup()
-        self.bag = LiveBag(self.output_dir, custom_data={**self.custom_data, DDS_LOST_KEY: "{}"})
-        self._open_bag()
+        self.bags_opened = 0
+        self._topics = {name: _Topic(name, KNOWN_TOPIC_TYPES.get(name), name in self.reliable_topics)
+                        for name in self.topic_names}
+        self._diagnostics = self.create_publisher(DiagnosticArray, TOPIC_DIAGNOSTICS, QOS_RELIABLE)
+        for topic in self._topics.values():
+            if topic.msgtype is not None:
+                self._subscribe(topic)
+        self._discover()
+        self.add_on_set_parameters_callback(refuse_use_sim_time_changes)  # the bag's time base
+        self.create_timer(self.flush_interval_s, self._flush)
+        self.create_timer(1.0, self._publish_diagnostics)
+        self.create_timer(1.0, self._discover)
+
+    def activate(self) -> None:
+        """Open the bag (the first at output_dir, later ones beside it) and record."""
+        self.bags_opened += 1
+        path = self.output_dir if self.bags_opened == 1 else self.output_dir.with_name(
+            f"{self.output_dir.name}_{self.bags_opened}")
+        if path.exists() or path.is_symlink():
+            self.bags_opened -= 1
+            raise NodeStartError(f"output_dir: {path} exists already; the recorder writes a new bag directory")
+        self.bag = LiveBag(path, custom_data={**self.custom_data, DDS_LOST_KEY: "{}"})
         try:
-            self._topics = {name: _Topic(name, KNOWN_TOPIC_TYPES.get(name), name in self.reliable_topics)
-                            for name in self.topic_names}
-            self._diagnostics = self.create_publisher(DiagnosticArray, TOPIC_DIAGNOSTICS, QOS_RELIABLE)
-            for topic in self._topics.values():
-                if topic.msgtype is not None:
-                    self._subscribe(topic)
-            self._discover()
-            self.add_on_set_parameters_callback(refuse_use_sim_time_changes)  # the bag's time base
-            self.create_timer(self.flush_interval_s, self._flush)
-            self.create_timer(1.0, self._publish_diagnostics)
-            self.create_timer(1.0, self._discover)
-            self._recording = True
-        except BaseException:
-            self.close()
+            self._open_bag()
+        except NodeStartError:
+            self.bag = None
+            self.bags_opened -= 1
             raise
+        for topic in self._topics.values():
+            topic.connection = None  # a new bag: each topic is added to it with its first message
+        self._last_flush = time.monotonic()
+        self._recording = True
         self.get_logger().info(f"recording {len(self._topics)} topics into {self.bag.path} "
                                f"(chunks completed every {self.flush_interval_s:g} s)")
+
+    def deactivate(self) -> None:
+        """Write every message received until now, then close the bag."""
+        if self._recording:
+            self._drain_until_idle(self.stop_drain_s)
+        self._close_bag()
+
+    def release(self) -> None:
+        """Close the bag if one is open (the base class destroys the subscriptions and timers)."""
+        self._close_bag()
+        self._topics = {}
+
+    def _drain_until_idle(self, limit_s: float) -> None:
+        """Take and write what waits until no message arrived for _DRAIN_IDLE_S, at most limit_s."""
+        deadline = time.monotonic() + limit_s
+        last_change = time.monotonic()
+        while self.context.ok():
+            now = time.monotonic()
+            if now >= deadline or now - last_change >= _DRAIN_IDLE_S:
+                return
+            if self.drain():
+                last_change = time.monotonic()
+            else:
+                time.sleep(_POLL_S)
 
     # -- start-up checks -------------------------------------------------------------------------
     def _validate(self, values: Mapping[str, Any]) -> None:
@@ -310,9 +365,9 @@ class Recorder(Node):
         except (OSError, WriterError) as exc:
             # a half-made directory would make the next start refuse "exists already"
             with contextlib.suppress(OSError):
-                if self.output_dir.is_dir():
-                    shutil.rmtree(self.output_dir)
-            raise NodeStartError(f"output_dir: cannot create bag {self.output_dir}: {exc}") from None
+                if self.bag.path.is_dir():
+                    shutil.rmtree(self.bag.path)
+            raise NodeStartError(f"output_dir: cannot create bag {self.bag.path}: {exc}") from None
 
     # -- subscriptions ---------------------------------------------------------------------------
     def _subscribe(self, topic: _Topic) -> None:
@@ -350,7 +405,6 @@ class Recorder(Node):
 
     def _callback(self, topic: _Topic) -> Callable[[bytes, int], None]:
         """What to do with one message of one topic: write it at log time t_ns, count it."""
-        bag = self.bag
 
         def on_message(raw: bytes, t_ns: int) -> None:
             if not self._recording:
@@ -360,7 +414,7 @@ class Recorder(Node):
             if connection is None:
                 connection = self._register(topic)
             try:
-                bag.write(connection, t_ns, raw)
+                self.bag.write(connection, t_ns, raw)
             except OSError as exc:
                 self.write_failures += 1
                 self._fail(f"writing {topic.name} failed: {exc}")
@@ -418,7 +472,7 @@ class Recorder(Node):
             return
         self.flushes += 1
         self._last_flush = time.monotonic()
-        free_mb = self._free_space_mb(self.output_dir)
+        free_mb = self._free_space_mb(self.bag.path)
         if free_mb < self.min_free_space_mb:
             self._fail(f"only {free_mb:.0f} MB free, fewer than min_free_space_mb={self.min_free_space_mb}; "
                        "the bag is closed")
@@ -441,13 +495,15 @@ class Recorder(Node):
         if messages > messages_then:
             self._cpu_per_message_us = (cpu_now - cpu_then) / (messages - messages_then) * 1e6
         self._cpu_mark = (cpu_now, messages)
+        path = str(self.bag.path) if self.bag is not None else ""
         values: dict[str, Any] = {
-            "path": str(self.bag.path), "messages": messages,
+            "lifecycle_state": self.lifecycle_state, "bags_opened": self.bags_opened,
+            "path": path, "messages": messages,
             "bytes": sum(t.bytes for t in self._topics.values()), "write_failures": self.write_failures,
             "dropped_while_stopped": self.dropped, "dds_lost": sum(t.lost for t in self._topics.values()),
             "process_cpu_per_message_us": self._cpu_per_message_us, "flushes": self.flushes,
             "last_flush_age_s": time.monotonic() - self._last_flush,
-            "free_space_mb": self._free_space_mb(self.output_dir) if self.output_dir.exists() else 0.0,
+            "free_space_mb": self._free_space_mb(self.output_dir.parent) if self.output_dir.parent.exists() else 0.0,
         }
         problems = []
         for topic in self._topics.values():
@@ -461,12 +517,14 @@ class Recorder(Node):
                 problems.append(topic.name)
         if self.failed:
             level, message = ERROR, f"stopped: {self.failed}"
+        elif not self._recording:
+            level, message = OK, f"not recording ({self.lifecycle_state}): {messages} messages recorded"
         elif problems:
             level, message = WARN, f"recording; problems on {', '.join(problems)}"
         else:
             level, message = OK, f"recording {messages} messages"
         self._diagnostics.publish(diagnostic_array(self, [status(f"{self.get_name()}: bag", level, message, values,
-                                                                 hardware_id=str(self.bag.path))]))
+                                                                 hardware_id=path)]))
 
     # -- stop ----------------------------------------------------------------------------------
     def drain(self) -> int:
@@ -493,10 +551,10 @@ class Recorder(Node):
         """Messages written so far."""
         return sum(t.messages for t in self._topics.values())
 
-    def close(self) -> None:
-        """Finish the bag (summary and metadata.yaml); called once spinning has ended."""
+    def _close_bag(self) -> None:
+        """Finish the bag (summary and metadata.yaml): at deactivate, cleanup, or once spinning has ended."""
         self._recording = False
-        if not self.bag.is_open:
+        if self.bag is None or not self.bag.is_open:
             return
         try:
             self._store_losses()
@@ -537,7 +595,7 @@ def spin_recorder(node: Recorder) -> None:
     gc.freeze()
     try:
         next_spin = 0.0
-        while node.context.ok() and not node.stop_requested and not node.failed:
+        while node.context.ok() and not node.stop_requested and not node.failed and not node.finalized:
             node.drain()
             now = time.monotonic()
             if now >= next_spin:

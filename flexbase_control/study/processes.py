@@ -3,10 +3,14 @@
 
 One implementation for every caller that runs the whole system (``flexbase-experiment
 --transport ros``, ``flexbase-bench`` and the tests): each node runs as ``python -m <module>``
-with the given parameter files, its output in a log file of its own. The sim bridge starts last,
-once the recorder, estimator and controller listen, so that no message of the run is lost; the
-nodes stop with SIGINT in the reverse order (the recorder last, so it closes its bag after the
-last message). ``launch/flexbase_sim.launch.py`` starts the same nodes on a full ROS 2 install.
+with the given parameter files and ``autostart:=false``, its output in a log file of its own. The
+nodes are managed (flexbase_control.ros.lifecycle) and brought up in order through their lifecycle
+services: all configured (parameters, models, subscriptions: discovery is done before anything
+moves), then the recorder, the sim bridge and the estimator activated, then the controller, so that
+no message of the run is lost. At the end they are taken down in the reverse order: each node still
+running is deactivated (the controller hands over, the recorder closes its bag through *deactivate*
+with every message it received), then all stop with SIGINT. ``launch/flexbase_sim.launch.py`` starts
+the same nodes on a full ROS 2 install.
 
 The environment sets ROS_AUTOMATIC_DISCOVERY_RANGE=LOCALHOST and a ROS_DOMAIN_ID of the run's
 own unless the user gave them, so a run never talks to another machine or another run.
@@ -24,9 +28,13 @@ from collections.abc import Mapping, Sequence
 from pathlib import Path
 from types import TracebackType
 
-#: the nodes of one run, in start order: (name, module run with python -m)
+#: the nodes of one run, in the order they are configured: (name, module run with python -m)
 NODES = (("recorder", "flexbase_control.ros.recorder"), ("estimator", "flexbase_control.ros.estimator"),
          ("controller", "flexbase_control.ros.controller"), ("sim_bridge", "sim_bridge.node"))
+#: the order of activation: what records and what feeds the controller first, the controller last
+ACTIVATION_ORDER = ("recorder", "sim_bridge", "estimator", "controller")
+#: a deactivation's longest wait (the recorder drains, the controller hands over, the bridge pauses), s
+TAKE_DOWN_TIMEOUT_S = 30.0
 #: how long the recorder, estimator and controller may take to come up, s
 STARTUP_TIMEOUT_S = 60.0
 
@@ -76,6 +84,9 @@ class NodeSystem:
         self.processes: dict[str, subprocess.Popen] = {}
         self.logs: dict[str, Path] = {}
         self._handles: list = []
+        self._ros: tuple | None = None  # (context, node, LifecycleClient) of the bring-up and the take-down
+        #: {node: problem} of the deactivations that failed at the end (empty: all went through)
+        self.take_down_problems: dict[str, str] = {}
 
     def __enter__(self) -> NodeSystem:
         try:
@@ -90,40 +101,71 @@ class NodeSystem:
         self.stop()
 
     def start(self) -> None:
-        """Start the nodes in order, the sim bridge once the others listen."""
+        """Start the node processes (unconfigured), then bring them up in order through their life cycle."""
         self.log_dir.mkdir(parents=True, exist_ok=True)
         params = [arg for path in self.param_files for arg in ("--params-file", path)]
         for name, module in NODES:
-            if name == "sim_bridge":
-                self.wait_for_listeners(self.startup_timeout_s)
             self.logs[name] = self.log_dir / f"{name}.log"
             handle = open(self.logs[name], "w")
             self._handles.append(handle)
             self.processes[name] = subprocess.Popen(
-                [sys.executable, "-m", module, "--ros-args", *params, "-r", f"__node:={name}"],
-                env=self.env, stdout=handle, stderr=subprocess.STDOUT, start_new_session=True)
+                [sys.executable, "-m", module, "--ros-args", *params, "-r", f"__node:={name}", "-p",
+                 "autostart:=false"], env=self.env, stdout=handle, stderr=subprocess.STDOUT, start_new_session=True)
+        self.bring_up(self.startup_timeout_s)
 
-    def wait_for_listeners(self, timeout_s: float) -> None:
-        """Block until the recorder, estimator and controller subscribe to /joint_states (or one dies)."""
-        import rclpy
+    def _client(self):
+        """The lifecycle client of this run (made on first use, in an rclpy context of its own)."""
+        if self._ros is None:
+            import rclpy
 
-        os.environ["ROS_AUTOMATIC_DISCOVERY_RANGE"] = self.env["ROS_AUTOMATIC_DISCOVERY_RANGE"]
-        context = rclpy.context.Context()
-        rclpy.init(context=context, domain_id=int(self.env["ROS_DOMAIN_ID"]),
-                   signal_handler_options=rclpy.signals.SignalHandlerOptions.NO)
-        node = rclpy.create_node("flexbase_experiment", context=context, enable_rosout=False)
-        try:
-            deadline = time.monotonic() + timeout_s
-            while time.monotonic() < deadline:
-                self.check_alive()
-                if node.count_subscribers("/joint_states") >= 3 and node.count_publishers(
-                        "/effort_controller/commands") >= 1:
-                    return
-                time.sleep(0.1)
-            raise NodeFailure(f"the nodes did not come up within {timeout_s:.0f} s (logs in {self.log_dir})")
-        finally:
-            node.destroy_node()
-            rclpy.try_shutdown(context=context)
+            from flexbase_control.ros.lifecycle import LifecycleClient
+
+            os.environ["ROS_AUTOMATIC_DISCOVERY_RANGE"] = self.env["ROS_AUTOMATIC_DISCOVERY_RANGE"]
+            context = rclpy.context.Context()
+            rclpy.init(context=context, domain_id=int(self.env["ROS_DOMAIN_ID"]),
+                       signal_handler_options=rclpy.signals.SignalHandlerOptions.NO)
+            node = rclpy.create_node("flexbase_experiment", context=context, enable_rosout=False,
+                                     start_parameter_services=False)
+            client = LifecycleClient(node, timeout_s=1.0, transition_timeout_s=self.startup_timeout_s)
+            self._ros = (context, node, client)
+        return self._ros[2]
+
+    def bring_up(self, timeout_s: float) -> None:
+        """Configure every node, then activate them in ACTIVATION_ORDER; NodeFailure names a node that refuses."""
+        from flexbase_control.ros.lifecycle import LifecycleError
+
+        client = self._client()
+        deadline = time.monotonic() + timeout_s
+        for name, _module in NODES:
+            while True:  # the process's imports and the discovery of its services take a while
+                self.check_alive([name])
+                try:
+                    client.wait_for(name, 0.5)
+                    break
+                except LifecycleError:
+                    if time.monotonic() > deadline:
+                        raise NodeFailure(f"node {name} did not come up within {timeout_s:.0f} s "
+                                          f"(log {self.logs[name]})") from None
+        for transition, names in (("configure", [n for n, _ in NODES]), ("activate", ACTIVATION_ORDER)):
+            for name in names:
+                self.check_alive([name])
+                try:
+                    result = client.change_state(name, transition)
+                except LifecycleError as exc:
+                    raise NodeFailure(f"node {name}: {transition}: {exc} (log {self.logs[name]})") from None
+                if not result.success:
+                    raise NodeFailure(f"node {name}: {transition} refused: {'; '.join(result.reasons)} "
+                                      f"(log {self.logs[name]})")
+
+    def take_down(self) -> dict[str, str]:
+        """Deactivate every node still running, the controller first and the recorder last; {node: problem}."""
+        running = [name for name in reversed(ACTIVATION_ORDER)
+                   if name in self.processes and self.processes[name].poll() is None]
+        if not running:
+            return {}
+        client = self._client()
+        client.transition_timeout_s = TAKE_DOWN_TIMEOUT_S
+        return client.take_down(running)
 
     def check_alive(self, names: Sequence[str] | None = None) -> None:
         """Raise NodeFailure, quoting the end of its log, if one of these nodes (default: all) has ended."""
@@ -152,13 +194,29 @@ class NodeSystem:
             self.check_alive(["sim_bridge"])
 
     def stop(self) -> None:
-        """Stop every node with SIGINT, the bridge first and the recorder last; close the logs."""
+        """Take the nodes down (deactivate, in reverse), then SIGINT each, the recorder last; close the logs."""
+        try:
+            self.take_down_problems = self.take_down()
+        except Exception as exc:  # stopping goes on: SIGINT still ends every node, and the recorder closes its bag
+            self.take_down_problems = {"take_down": f"{type(exc).__name__}: {exc}"}
+        finally:
+            self._close_client()
         for name in ("sim_bridge", "controller", "estimator", "recorder"):
             if name in self.processes:
                 stop_process(self.processes[name])
         for handle in self._handles:
             handle.close()
         self._handles.clear()
+
+    def _close_client(self) -> None:
+        if self._ros is not None:
+            import rclpy
+
+            context, node, client = self._ros
+            self._ros = None
+            client.close()
+            node.destroy_node()
+            rclpy.try_shutdown(context=context)
 
     def exit_code(self, name: str) -> int | None:
         """The exit code of a node that has ended (None while it runs or if it never started)."""

@@ -295,3 +295,8 @@ sim_bridge:
     read_only: true
     description: joint order of the commands and of /joint_states
     constraints: the model's arm joints, each once
+  autostart:
+    type: bool
+    default_value: true
+    read_only: true
+    description: "configure and activate at start (false: wait in unconfigured for the lifecycle transitions)"

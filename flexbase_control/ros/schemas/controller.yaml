@@ -64,6 +64,14 @@ controller:
       validation:
         not_empty<>: []
       constraints: one value per arm joint of the model, within the joint limits
+    desired_from:
+      type: string
+      default_value: parameter
+      read_only: true
+      description: "where x_d comes from: parameter (the pose at task.q_desired_rad) or current (the pose the arm
+        stands in when the controller is activated, taken from the newest joint state)"
+      validation:
+        one_of<>: [[parameter, current]]
     k_pos_n_per_m:
       type: double
       default_value: 600.0
@@ -318,3 +326,19 @@ controller:
     description: period of /diagnostics
     validation:
       gt<>: [0.0]
+  autostart:
+    type: bool
+    default_value: true
+    read_only: true
+    description: "configure and activate at start (false: wait in unconfigured for the lifecycle transitions)"
+  lifecycle:
+    handover_s:
+      type: double
+      default_value: 0.1
+      unit: s
+      read_only: true
+      description: "deactivate: how long the safe-mode torque (gravity compensation and joint damping) is
+        published, reached within the rate limit, before the commands stop"
+      validation:
+        gt<>: [0.0]
+        lt_eq<>: [10.0]

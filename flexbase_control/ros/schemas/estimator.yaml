@@ -268,3 +268,8 @@ estimator:
     description: period of /diagnostics
     validation:
       gt<>: [0.0]
+  autostart:
+    type: bool
+    default_value: true
+    read_only: true
+    description: "configure and activate at start (false: wait in unconfigured for the lifecycle transitions)"

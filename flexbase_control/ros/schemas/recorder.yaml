@@ -65,3 +65,8 @@ recorder:
     read_only: true
     description: key=value entries for metadata.yaml's custom_data
     constraints: each key=value with a key, no key twice, not the recorder's own dds_lost key
+  autostart:
+    type: bool
+    default_value: true
+    read_only: true
+    description: "configure and activate at start (false: wait in unconfigured for the lifecycle transitions)"
