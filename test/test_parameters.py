@@ -214,6 +214,8 @@ POSE = [0.0, 0.6, 0.0, 1.6, 0.0, 0.9, 0.0]
 #: what the model says of an arm pose (its length, the joint range); the empty list is the schema's
 ARM_POSE = [bad("too short", POSE[:6]), bad("too long", [*POSE, 0.0]),
             bad("outside the joint range", [*POSE[:6], 100.0])]
+#: autostart false: the node is built and waits, unconfigured, for its lifecycle transitions
+AUTOSTART = [ok("false: waits in unconfigured", False)]
 JOINTS = [bad("too few", ARM[:6]), bad("too many", [*ARM, "joint8"]), bad("unknown name", [*ARM[:6], "joint8"]),
           bad("a joint twice", [*ARM[:6], ARM[0]]), bad("an empty name", [*ARM[:6], ""]),
           ok("another order", ARM[::-1])]
@@ -233,6 +235,7 @@ CONTROLLER_MEANING: dict[str, list[Value]] = {
     "loop.mode": [ok("timer", "timer")],
     "loop.cpu": [ok("a CPU the machine lacks: warned, runs unpinned (docs/nodes.md)", 4096)],
     "base_frame_id": [ok("empty: the frame of the base estimate is not checked", "")],
+    "autostart": AUTOSTART,
 }
 
 # ---------------------------------------------------------------------------------------------------------------
@@ -253,6 +256,7 @@ ESTIMATOR_MEANING: dict[str, list[Value]] = {
     "jump_model": [ok("adaptive", "adaptive"), ok("none", "none")],
     "marker_frame_id": [ok("empty: markers in any frame (documented)", "")],
     "marker_origin_m": [ok("empty list: the model's origin", None), ok("three values", [0.0, 0.0, 0.6])],
+    "autostart": AUTOSTART,
 }
 
 # ---------------------------------------------------------------------------------------------------------------
@@ -285,6 +289,7 @@ SIM_BRIDGE_MEANING: dict[str, list[Value]] = {
     "start_on_command": [ok("false", False)],
     "lockstep.wait_for_estimator": [ok("false", False)],
     "joints": [*JOINTS, bad("empty list", None)],
+    "autostart": AUTOSTART,
 }
 SIM_BRIDGE_DECLARED = from_schema(sim_bridge_node.SCHEMA, {"joints": ARM})  # joints: the model's order
 
@@ -310,6 +315,7 @@ def recorder_meaning(tmp: Path) -> dict[str, list[Value]]:
         "custom_data": [bad("no '='", ["scenario=release", "no equals sign"]), bad("empty key", ["=x"]),
                         bad("a key twice", ["a=1", "a=2"]), bad("the recorder's own key", ["recorder.dds_lost={}"]),
                         ok("empty list: nothing", None), ok("an empty value", ["note="])],
+        "autostart": AUTOSTART,
     }
 
 

@@ -1,0 +1,241 @@
+# SPDX-License-Identifier: BSD-3-Clause
+"""The nodes as managed (lifecycle) nodes over DDS: transitions, refusals, the controller's handover, the bag.
+
+Each node runs as a process started with ``autostart:=false`` and is driven through its lifecycle
+services by flexbase_control.ros.lifecycle.LifecycleClient (what ``flexbase-lifecycle`` uses) or by the
+command line itself. Behaviour is judged by states, counters, stamps and the commands' values, never by
+how long something took.
+"""
+
+from __future__ import annotations
+
+import itertools
+import math
+import subprocess
+import sys
+import threading
+import time
+from pathlib import Path
+
+import numpy as np
+import pytest
+import rclpy
+from diagnostic_msgs.msg import DiagnosticArray, DiagnosticStatus, KeyValue
+from rosutil import fresh_domain_id, node_process, ros_env
+from rosutil import test_context as ros_context
+from test_controller_node import Q_HELD, Harness
+
+from flexbase_control.core.coordinates import Coordinates
+from flexbase_control.core.model import RobotModel
+from flexbase_control.core.stiffness import LinearStiffness
+from flexbase_control.paths import config_dir
+from flexbase_control.ros.common import QOS_RELIABLE
+from flexbase_control.ros.lifecycle import LifecycleClient
+
+pytestmark = pytest.mark.ros
+
+#: every node's console script and the parameters it needs to configure without a partner
+NODES = {
+    "controller": ("controller", ["-p", "model_file:=miro_linear_guide.xml", "-p", "use_sim_time:=false"]),
+    "estimator": ("estimator", ["-p", "model_file:=miro_linear_guide.xml"]),
+    "sim_bridge": ("sim_bridge", ["--params-file", str(config_dir() / "scenario_release.yaml"), "-p",
+                                  "pacing:=realtime", "-p", "sim_time:=false"]),
+    "recorder": ("recorder", []),
+}
+#: (transition, state it leads to) of a full cycle through the life cycle, and the transitions each state refuses
+CYCLE = [("configure", "inactive"), ("activate", "active"), ("deactivate", "inactive"), ("activate", "active"),
+         ("deactivate", "inactive"), ("cleanup", "unconfigured"), ("configure", "inactive")]
+REFUSED = {"unconfigured": ("activate", "deactivate", "cleanup"), "inactive": ("configure", "deactivate"),
+           "active": ("configure", "activate", "cleanup")}
+RATE_HZ = 3000.0
+MAX_RATE_NM_PER_S = 2000.0  # the schema's default of safety.max_effort_rate_nm_per_s
+
+
+@pytest.fixture()
+def client():
+    """A LifecycleClient on a domain of the test's own: (client, domain id)."""
+    domain = fresh_domain_id()
+    with ros_context(domain) as context:
+        node = rclpy.create_node("lifecycle_test", context=context, enable_rosout=False)
+        lifecycle = LifecycleClient(node, timeout_s=60.0)
+        try:
+            yield lifecycle, domain, context
+        finally:
+            lifecycle.close()
+            node.destroy_node()
+
+
+def _node_args(name: str, tmp_path: Path) -> list[str]:
+    args = ["--ros-args", *NODES[name][1], "-p", "autostart:=false"]
+    if name == "recorder":
+        args += ["-p", f"output_dir:={tmp_path / 'bag'}"]
+    return args
+
+
+@pytest.mark.parametrize("name", sorted(NODES))
+def test_every_transition_of_every_node_and_every_wrong_one_refused(client, tmp_path, name):
+    """unconfigured -> inactive -> active -> inactive -> active -> inactive -> unconfigured -> inactive -> finalized,
+    each wrong transition refused on the way (the state unchanged), and the process ends after shutdown."""
+    lifecycle, domain, _ = client
+    with node_process(NODES[name][0], _node_args(name, tmp_path), domain, tmp_path / f"{name}.log") as proc:
+        lifecycle.wait_for(name, 60.0)
+        assert lifecycle.get_state(name) == "unconfigured"
+        state = "unconfigured"
+        for transition, goal in CYCLE:
+            for wrong in REFUSED[state]:
+                result = lifecycle.change_state(name, wrong)
+                assert not result.success and result.state == state, (name, state, wrong, result)
+            offered = {label for label, _ in lifecycle.available_transitions(name)}
+            assert transition in offered and not offered & set(REFUSED[state]), (state, offered)
+            result = lifecycle.change_state(name, transition)
+            assert result.success and result.state == goal, (name, transition, result,
+                                                             (tmp_path / f"{name}.log").read_text())
+            state = goal
+        assert lifecycle.change_state(name, "shutdown").success
+        assert proc.wait(30) == 0, (tmp_path / f"{name}.log").read_text()
+    if name == "recorder":  # activated twice: two bags, each closed (metadata written) by its deactivate
+        assert (tmp_path / "bag" / "metadata.yaml").exists() and (tmp_path / "bag_2" / "metadata.yaml").exists()
+
+
+def test_a_configure_with_a_bad_parameter_fails_with_the_reason_and_stays_unconfigured(client, tmp_path):
+    """flexbase-lifecycle set controller configure: exit 1, the parameter named; the node stays unconfigured."""
+    lifecycle, domain, _ = client
+    args = ["--ros-args", "-p", "autostart:=false", "-p", "lifecycle.handover_s:=-1.0"]
+    with node_process("controller", args, domain, tmp_path / "controller.log") as proc:
+        lifecycle.wait_for("controller", 60.0)
+        cli = subprocess.run([sys.executable, "-m", "flexbase_control.cli.lifecycle", "set", "controller",
+                              "configure"], env=ros_env(domain), capture_output=True, text=True, timeout=120)
+        assert cli.returncode == 1, cli
+        assert "lifecycle.handover_s" in cli.stderr, cli.stderr
+        assert lifecycle.get_state("controller") == "unconfigured"
+        assert proc.poll() is None  # refused, not ended
+        get = subprocess.run([sys.executable, "-m", "flexbase_control.cli.lifecycle", "get", "controller"],
+                             env=ros_env(domain), capture_output=True, text=True, timeout=60)
+        assert get.returncode == 0 and get.stdout.strip() == "unconfigured", get
+    assert "configure refused: lifecycle.handover_s" in (tmp_path / "controller.log").read_text()
+
+
+def _gravity_torque(q: np.ndarray) -> np.ndarray:
+    """The torque the controller's first command holds the arm with: gravity where it stands (base at rest)."""
+    robot = RobotModel("miro_linear_guide.xml")
+    b_rest = LinearStiffness(2260.0, robot.nb).rest_point(robot.weight_on_base())
+    coords = Coordinates(robot)
+    coords.update(robot.full_q(b_rest, q), np.zeros(robot.nv), with_transform=False)
+    return coords.g[robot.nb:]
+
+
+def _within_rate_limit(commands: list[tuple[float, np.ndarray, float]]) -> float:
+    """The largest ratio of a step between two received commands to what the rate limit allows over the cycles
+    between their source stamps (> 1: a step beyond the limit)."""
+    worst = 0.0
+    for (_, a, ta), (_, b, tb) in itertools.pairwise(commands):
+        cycles = max(1, math.ceil((tb - ta) * RATE_HZ + 0.5))
+        worst = max(worst, float(np.abs(b - a).max()) / (cycles * MAX_RATE_NM_PER_S / RATE_HZ + 1e-9))
+    return worst
+
+
+def test_the_controller_publishes_nothing_inactive_and_hands_over_within_the_rate_limit(client, tmp_path):
+    """Inactive: no command. Activate: the first is the gravity torque where the arm stands, then the law (CI, run).
+    Deactivate: the safe-mode torque within the rate limit, then nothing. Activate again: the law resumes."""
+    lifecycle, domain, context = client
+    params = tmp_path / "controller.yaml"
+    params.write_text(f"""
+controller:
+  ros__parameters:
+    autostart: false
+    law: ci
+    model_file: miro_linear_guide.xml
+    diagnostics_period_s: 0.05
+    lifecycle:
+      handover_s: 0.2
+    safety:
+      joint_state_timeout_s: 0.05
+    task:
+      q_desired_rad: {(Q_HELD + 0.05).tolist()}
+""")
+    args = ["--ros-args", "--params-file", str(config_dir() / "gains_table2.yaml"), "--params-file", str(params)]
+    robot = RobotModel("miro_linear_guide.xml")
+    b_rest = float(LinearStiffness(2260.0, robot.nb).rest_point(robot.weight_on_base())[0])
+    h = Harness(context, robot, b_rest)
+    gravity = _gravity_torque(Q_HELD)
+
+    def transition(name: str) -> None:
+        # the robot keeps publishing while the controller changes state (the client spins its own node)
+        future = {}
+
+        def call() -> None:
+            future["result"] = lifecycle.change_state("controller", name)
+
+        thread = threading.Thread(target=call)
+        thread.start()
+        while thread.is_alive():
+            h.run(0.01)
+        assert future["result"].success, future["result"]
+
+    try:
+        with node_process("controller", args, domain, tmp_path / "controller.log"):
+            lifecycle.wait_for("controller", 60.0)
+            transition("configure")
+            h.run(0.3)
+            assert not h.commands, "a command while inactive"
+            assert h.run_until(lambda: h.diagnostics and h.latest_diagnostics().get("lifecycle_state") == "inactive",
+                               10.0)
+            for activation in range(2):
+                first = len(h.commands)
+                transition("activate")
+                assert h.run_until(lambda first=first: len(h.commands) > first + 600, 20.0)
+                np.testing.assert_allclose(h.commands[first][1], gravity, atol=1e-6)  # where the arm stands
+                assert h.run_until(lambda: h.latest_diagnostics().get("mode") == "run", 20.0), h.latest_diagnostics()
+                law_torque = h.commands[-1][1]
+                assert np.abs(law_torque - gravity).max() > 0.5  # CI pulls towards its task: not the hold torque
+                transition("deactivate")
+                handed_over = len(h.commands)
+                h.run(0.3)
+                assert len(h.commands) == handed_over, "commands after the handover"
+                span = h.commands[first:handed_over]
+                assert _within_rate_limit(span) <= 1.0 + 1e-6
+                # the handover reached the safe-mode torque (gravity compensation; the harness's arm is still)
+                np.testing.assert_allclose(span[-1][1], gravity, atol=1e-6)
+                assert h.run_until(lambda: h.latest_diagnostics().get("lifecycle_state") == "inactive", 10.0)
+                diagnostics = h.latest_diagnostics()
+                assert int(diagnostics["handovers"]) == activation + 1
+                assert int(diagnostics["cycles_in_handover"]) >= 0.2 * RATE_HZ * (activation + 1) - 1
+    finally:
+        h.node.destroy_node()
+
+
+def test_the_recorders_bag_after_a_deactivate_holds_every_message_received_before_it(client, tmp_path):
+    """Reliable messages published up to the moment of deactivate: all of them in the bag it closed."""
+    lifecycle, domain, context = client
+    bag = tmp_path / "bag"
+    args = ["--ros-args", "-p", "autostart:=false", "-p", f"output_dir:={bag}", "-p", "topics:=['/diagnostics']"]
+    node = rclpy.create_node("probe", context=context, enable_rosout=False)
+    pub = node.create_publisher(DiagnosticArray, "/diagnostics", QOS_RELIABLE)
+    count = 1500
+    try:
+        with node_process("recorder", args, domain, tmp_path / "recorder.log"):
+            lifecycle.wait_for("recorder", 60.0)
+            assert lifecycle.change_state("recorder", "configure").success
+            assert lifecycle.change_state("recorder", "activate").success
+            deadline = time.monotonic() + 30
+            while pub.get_subscription_count() < 1 and time.monotonic() < deadline:
+                time.sleep(0.05)
+            for i in range(count):
+                pub.publish(DiagnosticArray(status=[DiagnosticStatus(name="probe", values=[
+                    KeyValue(key="i", value=str(i))])]))
+            result = lifecycle.change_state("recorder", "deactivate")
+            assert result.success, result
+            assert lifecycle.get_state("recorder") == "inactive"
+            assert (bag / "metadata.yaml").exists()  # closed by deactivate, with the recorder still running
+            from rosbags.highlevel import AnyReader
+
+            from flexbase_control.bag import jazzy_typestore
+
+            seen = []
+            with AnyReader([bag], default_typestore=jazzy_typestore()) as reader:
+                for conn, _t, raw in reader.messages(connections=reader.connections):
+                    msg = reader.deserialize(raw, conn.msgtype)
+                    seen += [int(kv.value) for st in msg.status if st.name == "probe" for kv in st.values]
+            assert sorted(seen) == list(range(count))
+    finally:
+        node.destroy_node()
