@@ -6,6 +6,12 @@
 
 The parameter files are the package's presets (config/gains_*.yaml, config/scenario_*.yaml);
 ``record:=false`` leaves the recorder out, ``bag:=DIR`` chooses where it writes.
+
+The four nodes are managed (lifecycle) nodes: they are started as launch_ros's ``LifecycleNode``
+where the install has it (launch then sees their transitions), as a plain ``Node`` otherwise. With
+``autostart:=true`` (the default) each configures and activates itself; with ``autostart:=false`` they
+wait in *unconfigured* for ``ros2 lifecycle set`` (or ``flexbase-lifecycle set``): configure all, then
+activate the recorder, the sim bridge and the estimator, then the controller.
 """
 
 from launch import LaunchDescription
@@ -15,7 +21,19 @@ from launch.substitutions import LaunchConfiguration, PathJoinSubstitution
 from launch_ros.actions import Node
 from launch_ros.substitutions import FindPackageShare
 
+try:  # a full ROS 2 install; where launch_ros lacks it, the managed nodes start as plain nodes
+    from launch_ros.actions import LifecycleNode
+except ImportError:  # pragma: no cover - depends on the install
+    LifecycleNode = None
+
 PACKAGE = "flexbase_control"
+
+
+def managed_node(**kwargs):
+    """A node of this package as launch_ros's LifecycleNode where there is one (it needs a namespace), else Node."""
+    if LifecycleNode is not None:
+        return LifecycleNode(namespace="", **kwargs)
+    return Node(**kwargs)
 
 
 def generate_launch_description() -> LaunchDescription:
@@ -25,7 +43,8 @@ def generate_launch_description() -> LaunchDescription:
     config = PathJoinSubstitution([FindPackageShare(PACKAGE), "config"])
     params = [PathJoinSubstitution([config, gains]),
               PathJoinSubstitution([config, ["scenario_", scenario, ".yaml"]])]
-    follower = {"use_sim_time": True}
+    autostart = {"autostart": LaunchConfiguration("autostart")}
+    follower = {"use_sim_time": True, **autostart}
     return LaunchDescription([
         DeclareLaunchArgument("scenario", default_value="release", description="release | disturbance"),
         DeclareLaunchArgument("gains", default_value="gains_table2.yaml",
@@ -34,13 +53,15 @@ def generate_launch_description() -> LaunchDescription:
         DeclareLaunchArgument("pacing", default_value="realtime", description="realtime | lockstep"),
         DeclareLaunchArgument("record", default_value="true", description="start the recorder"),
         DeclareLaunchArgument("bag", default_value="flexbase_bag", description="bag directory (must not exist)"),
-        Node(package=PACKAGE, executable="sim_bridge", name="sim_bridge", output="screen",
-             parameters=[*params, {"pacing": LaunchConfiguration("pacing")}]),
-        Node(package=PACKAGE, executable="estimator", name="estimator", output="screen",
-             parameters=[*params, follower]),
-        Node(package=PACKAGE, executable="controller", name="controller", output="screen",
-             parameters=[*params, follower, {"law": LaunchConfiguration("law")}]),
-        Node(package=PACKAGE, executable="recorder", name="recorder", output="screen",
-             condition=IfCondition(LaunchConfiguration("record")),
-             parameters=[*params, follower, {"output_dir": LaunchConfiguration("bag")}]),
+        DeclareLaunchArgument("autostart", default_value="true",
+                              description="the nodes configure and activate themselves (false: they wait)"),
+        managed_node(package=PACKAGE, executable="sim_bridge", name="sim_bridge", output="screen",
+                     parameters=[*params, {"pacing": LaunchConfiguration("pacing"), **autostart}]),
+        managed_node(package=PACKAGE, executable="estimator", name="estimator", output="screen",
+                     parameters=[*params, follower]),
+        managed_node(package=PACKAGE, executable="controller", name="controller", output="screen",
+                     parameters=[*params, follower, {"law": LaunchConfiguration("law")}]),
+        managed_node(package=PACKAGE, executable="recorder", name="recorder", output="screen",
+                     condition=IfCondition(LaunchConfiguration("record")),
+                     parameters=[*params, follower, {"output_dir": LaunchConfiguration("bag")}]),
     ])

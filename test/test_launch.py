@@ -25,7 +25,7 @@ def launch_description(monkeypatch):
     names = {"launch": ["LaunchDescription"], "launch.actions": ["DeclareLaunchArgument"],
              "launch.conditions": ["IfCondition"],
              "launch.substitutions": ["LaunchConfiguration", "PathJoinSubstitution"],
-             "launch_ros.actions": ["Node"], "launch_ros.substitutions": ["FindPackageShare"]}
+             "launch_ros.actions": ["Node", "LifecycleNode"], "launch_ros.substitutions": ["FindPackageShare"]}
     for module, classes in names.items():
         stub = types.ModuleType(module)
         for cls in classes:
@@ -42,7 +42,9 @@ def test_launch_starts_the_four_nodes_of_this_package(launch_description):
     import importlib.metadata
 
     entities = launch_description.args[0]
-    nodes = [e for e in entities if type(e).__name__ == "Node"]
+    # managed nodes: launch_ros's LifecycleNode where the install has it (as the stub here does)
+    nodes = [e for e in entities if type(e).__name__ == "LifecycleNode"]
+    assert len(nodes) == 4
     executables = {n.kwargs["executable"] for n in nodes}
     assert executables == {"sim_bridge", "estimator", "controller", "recorder"}
     scripts = {ep.name for ep in importlib.metadata.distribution("flexbase_control").entry_points
@@ -53,10 +55,13 @@ def test_launch_starts_the_four_nodes_of_this_package(launch_description):
         assert node.kwargs["name"] == node.kwargs["executable"]
         params = node.kwargs["parameters"]
         assert len([p for p in params if type(p).__name__ == "PathJoinSubstitution"]) == 2  # gains + scenario
+    assert all(n.kwargs["namespace"] == "" for n in nodes)  # LifecycleNode needs one
     followers = [n for n in nodes if n.kwargs["executable"] != "sim_bridge"]
-    assert all({"use_sim_time": True} in n.kwargs["parameters"] for n in followers)
+    assert all(any(isinstance(p, dict) and p.get("use_sim_time") is True for p in n.kwargs["parameters"])
+               for n in followers)
+    assert all(any(isinstance(p, dict) and "autostart" in p for p in n.kwargs["parameters"]) for n in nodes)
 
 
 def test_launch_arguments_are_declared(launch_description):
     declared = {e.args[0] for e in launch_description.args[0] if type(e).__name__ == "DeclareLaunchArgument"}
-    assert {"scenario", "gains", "law", "pacing", "record", "bag"} <= declared
+    assert {"scenario", "gains", "law", "pacing", "record", "bag", "autostart"} <= declared

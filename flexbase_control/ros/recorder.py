@@ -235,6 +235,8 @@ class Recorder(ManagedNode):
         self.bag: LiveBag | None = None
         self._recording = False
         self._topics: dict[str, _Topic] = {}
+        #: bags opened so far, kept through cleanup: a node configured again writes its next bag beside the others
+        self.bags_opened = 0
         self.autostart()
 
     def configure(self) -> None:
@@ -252,7 +254,6 @@ class Recorder(ManagedNode):
         self._cpu_per_message_us = math.nan
         self._topics: dict[str, _Topic] = {}
         self._loop_owned = LoopOwnedGroup()
-        self.bags_opened = 0
         self._topics = {name: _Topic(name, KNOWN_TOPIC_TYPES.get(name), name in self.reliable_topics)
                         for name in self.topic_names}
         self._diagnostics = self.create_publisher(DiagnosticArray, TOPIC_DIAGNOSTICS, QOS_RELIABLE)
@@ -268,8 +269,7 @@ class Recorder(ManagedNode):
     def activate(self) -> None:
         """Open the bag (the first at output_dir, later ones beside it) and record."""
         self.bags_opened += 1
-        path = self.output_dir if self.bags_opened == 1 else self.output_dir.with_name(
-            f"{self.output_dir.name}_{self.bags_opened}")
+        path = self._bag_path(self.bags_opened)
         if path.exists() or path.is_symlink():
             self.bags_opened -= 1
             raise NodeStartError(f"output_dir: {path} exists already; the recorder writes a new bag directory")
@@ -335,8 +335,9 @@ class Recorder(ManagedNode):
         self.min_free_space_mb = int(values["min_free_space_mb"])
         output = Path(values["output_dir"]).expanduser() if values["output_dir"] else default_output_dir()
         self.output_dir = output.absolute()
-        if self.output_dir.exists() or self.output_dir.is_symlink():
-            raise NodeStartError(f"output_dir: {self.output_dir} exists already; the recorder writes a new bag "
+        next_bag = self._bag_path(self.bags_opened + 1)
+        if next_bag.exists() or next_bag.is_symlink():
+            raise NodeStartError(f"output_dir: {next_bag} exists already; the recorder writes a new bag "
                                  "directory")
         parent = self.output_dir.parent
         while not parent.exists():
@@ -354,6 +355,10 @@ class Recorder(ManagedNode):
         if free_mb < self.min_free_space_mb:
             raise NodeStartError(f"min_free_space_mb: only {free_mb:.0f} MB free on the file system of "
                                  f"{parent}, fewer than min_free_space_mb={self.min_free_space_mb}")
+
+    def _bag_path(self, index: int) -> Path:
+        """Where the index-th bag of this node goes: output_dir, then output_dir_2, output_dir_3, ..."""
+        return self.output_dir if index == 1 else self.output_dir.with_name(f"{self.output_dir.name}_{index}")
 
     @staticmethod
     def _free_space_mb(path: Path) -> float:
