@@ -134,6 +134,16 @@ def _within_rate_limit(commands: list[tuple[float, np.ndarray, float]]) -> float
     return worst
 
 
+def _until(h: Harness, condition, limit_s: float) -> bool:
+    """Run the harness (publishing and collecting) until condition() holds, commands or not; whether it held."""
+    deadline = time.monotonic() + limit_s
+    while time.monotonic() < deadline:
+        h.run(0.05)
+        if condition():
+            return True
+    return False
+
+
 def test_the_controller_publishes_nothing_inactive_and_hands_over_within_the_rate_limit(client, tmp_path):
     """Inactive: no command. Activate: the first is the gravity torque where the arm stands, then the law (CI, run).
     Deactivate: the safe-mode torque within the rate limit, then nothing. Activate again: the law resumes."""
@@ -178,13 +188,13 @@ controller:
             transition("configure")
             h.run(0.3)
             assert not h.commands, "a command while inactive"
-            assert h.run_until(lambda: h.diagnostics and h.latest_diagnostics().get("lifecycle_state") == "inactive",
-                               10.0)
+            assert _until(h, lambda: h.latest_diagnostics().get("lifecycle_state") == "inactive", 10.0)
             for activation in range(2):
                 first = len(h.commands)
                 transition("activate")
                 assert h.run_until(lambda first=first: len(h.commands) > first + 600, 20.0)
-                np.testing.assert_allclose(h.commands[first][1], gravity, atol=1e-6)  # where the arm stands
+                # from the gravity torque where the arm stands, one rate-limited step towards the law's
+                assert np.abs(h.commands[first][1] - gravity).max() <= MAX_RATE_NM_PER_S / RATE_HZ + 1e-9
                 assert h.run_until(lambda: h.latest_diagnostics().get("mode") == "run", 20.0), h.latest_diagnostics()
                 law_torque = h.commands[-1][1]
                 assert np.abs(law_torque - gravity).max() > 0.5  # CI pulls towards its task: not the hold torque
@@ -196,7 +206,7 @@ controller:
                 assert _within_rate_limit(span) <= 1.0 + 1e-6
                 # the handover reached the safe-mode torque (gravity compensation; the harness's arm is still)
                 np.testing.assert_allclose(span[-1][1], gravity, atol=1e-6)
-                assert h.run_until(lambda: h.latest_diagnostics().get("lifecycle_state") == "inactive", 10.0)
+                assert _until(h, lambda: h.latest_diagnostics().get("lifecycle_state") == "inactive", 10.0)
                 diagnostics = h.latest_diagnostics()
                 assert int(diagnostics["handovers"]) == activation + 1
                 assert int(diagnostics["cycles_in_handover"]) >= 0.2 * RATE_HZ * (activation + 1) - 1
@@ -239,3 +249,32 @@ def test_the_recorders_bag_after_a_deactivate_holds_every_message_received_befor
             assert sorted(seen) == list(range(count))
     finally:
         node.destroy_node()
+
+
+@pytest.mark.slow
+def test_task_desired_from_current_holds_the_arm_where_it_is_activated(tmp_path, monkeypatch):
+    """Lockstep, the base held: activated away from task.q_desired_rad, CI keeps the arm where it stood; with the
+    task from the parameter (the control run) it pulls the arm towards task.q_desired_rad."""
+    from flexbase_control.bag import read_bag
+    from flexbase_control.study.experiment import Scenario
+    from flexbase_control.study.ros_runs import run_ros
+    from flexbase_control.topics import TOPIC_JOINT_STATES
+
+    monkeypatch.setenv("ROS_DOMAIN_ID", str(fresh_domain_id()))
+    monkeypatch.setenv("ROS_AUTOMATIC_DISCOVERY_RANGE", "LOCALHOST")
+    q_task = np.array([0.0, 0.6, 0.0, 1.6, 0.0, 0.9, 0.0])
+    q_start = q_task + np.array([0.15, -0.1, 0.1, 0.15, 0.0, 0.0, 0.0])
+    motion = {}
+    for source in ("current", "parameter"):
+        parameters = {"sim_bridge": {"initial": {"q_m_rad": q_start.tolist()}, "release": {"time_s": 100.0}},
+                      "controller": {"task": {"desired_from": source}}}
+        result = run_ros(Scenario.load("release"), "ci", tmp_path / source, duration_s=0.5, pacing="lockstep",
+                         node_parameters=parameters)
+        joints = read_bag(result.bag, [TOPIC_JOINT_STATES])[TOPIC_JOINT_STATES]
+        q = joints["position"]
+        np.testing.assert_allclose(q[0], q_start, atol=1e-9)
+        motion[source] = float(np.abs(q - q_start).max())
+        log = (result.bag.parent / "logs" / "controller.log").read_text()
+        assert ("task.desired_from current: the task is the pose at q" in log) == (source == "current")
+    assert motion["current"] < 0.005, motion  # held where it stood (gravity compensated, the base held)
+    assert motion["parameter"] > 0.03, motion  # the task's pose pulls it across
