@@ -21,6 +21,7 @@ import numpy as np
 import pytest
 import rclpy
 from diagnostic_msgs.msg import DiagnosticArray, DiagnosticStatus, KeyValue
+from rclpy.qos import HistoryPolicy, QoSProfile, ReliabilityPolicy
 from rosutil import fresh_domain_id, node_process, ros_env
 from rosutil import test_context as ros_context
 from test_controller_node import Q_HELD, Harness
@@ -29,7 +30,6 @@ from flexbase_control.core.coordinates import Coordinates
 from flexbase_control.core.model import RobotModel
 from flexbase_control.core.stiffness import LinearStiffness
 from flexbase_control.paths import config_dir
-from flexbase_control.ros.common import QOS_RELIABLE
 from flexbase_control.ros.lifecycle import LifecycleClient
 
 pytestmark = pytest.mark.ros
@@ -220,8 +220,10 @@ def test_the_recorders_bag_after_a_deactivate_holds_every_message_received_befor
     bag = tmp_path / "bag"
     args = ["--ros-args", "-p", "autostart:=false", "-p", f"output_dir:={bag}", "-p", "topics:=['/diagnostics']"]
     node = rclpy.create_node("probe", context=context, enable_rosout=False)
-    pub = node.create_publisher(DiagnosticArray, "/diagnostics", QOS_RELIABLE)
     count = 1500
+    # reliable and deep enough to keep every message until the recorder has it
+    pub = node.create_publisher(DiagnosticArray, "/diagnostics", QoSProfile(
+        depth=count, history=HistoryPolicy.KEEP_LAST, reliability=ReliabilityPolicy.RELIABLE))
     try:
         with node_process("recorder", args, domain, tmp_path / "recorder.log"):
             lifecycle.wait_for("recorder", 60.0)
@@ -233,6 +235,9 @@ def test_the_recorders_bag_after_a_deactivate_holds_every_message_received_befor
             for i in range(count):
                 pub.publish(DiagnosticArray(status=[DiagnosticStatus(name="probe", values=[
                     KeyValue(key="i", value=str(i))])]))
+            # every message has reached the recorder's reader (acknowledged); deactivate right after, while the
+            # recorder may still be writing them
+            assert pub.wait_for_all_acked(rclpy.duration.Duration(seconds=30))
             result = lifecycle.change_state("recorder", "deactivate")
             assert result.success, result
             assert lifecycle.get_state("recorder") == "inactive"
