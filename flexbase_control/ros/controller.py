@@ -343,7 +343,8 @@ class ControllerNode(ManagedNode):
             # the executor that ran the timer is busy with this transition: the handover's cycles run here
             self.destroy_timer(self._loop_timer)
             self._loop_timer = None
-            run_at_rate(self.period_s, self._timer_cycle, watch.going, self.stats)
+            # _timer_cycle records each cycle in self.stats itself: the schedule's own record goes to a spare
+            run_at_rate(self.period_s, self._timer_cycle, watch.going, RateStats(self.period_s))
         else:
             while watch.going():
                 self._handover_done.wait(0.01)
