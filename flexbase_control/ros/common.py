@@ -9,11 +9,13 @@ from __future__ import annotations
 import math
 import sys
 import time
+from pathlib import Path
 from collections.abc import Callable, Iterable, Mapping, Sequence
 from dataclasses import dataclass
 from typing import Any
 
 import rclpy
+import yaml
 from builtin_interfaces.msg import Time as TimeMsg
 from diagnostic_msgs.msg import DiagnosticArray, DiagnosticStatus, KeyValue
 from rcl_interfaces.msg import ParameterDescriptor, SetParametersResult
@@ -77,8 +79,9 @@ def declare(node: Node, specs: Sequence[ParamSpec], also_known: Iterable[str] = 
             log_ignored: bool = True) -> dict[str, Any]:
     """Declare the parameters and return their values (from the parameter file where given).
 
-    Parameters the file sets for this node that neither a spec nor ``also_known`` (those the node
-    declares later) names are logged once as ignored, so a typo does not pass silently.
+    With ``log_ignored``, parameters the file sets for this node that neither a spec nor
+    ``also_known`` (those the node declares later) names are logged once as ignored; the nodes'
+    schemas refuse them instead (flexbase_control.ros.schema.check_unknown_parameters).
     """
     values = {}
     for spec in specs:
@@ -230,10 +233,71 @@ def drop_clock_subscription(node: Node) -> None:
             node.destroy_subscription(subscription)
 
 
+#: the parameter files of this process's command line and the sections of each (set by run_node)
+_launch_files: list[tuple[str, list[str]]] = []
+
+
+def params_file_arguments(args: Sequence[str]) -> list[str]:
+    """The ``--params-file`` paths of a command line's ``--ros-args`` blocks, in order."""
+    paths, in_ros_args, tokens = [], False, list(args)
+    for i, token in enumerate(tokens):
+        if token == "--ros-args":
+            in_ros_args = True
+        elif token == "--":
+            in_ros_args = False
+        elif in_ros_args and token == "--params-file" and i + 1 < len(tokens):
+            paths.append(tokens[i + 1])
+    return paths
+
+
+def read_params_files(args: Sequence[str]) -> list[tuple[str, list[str]]]:
+    """(path, section names) of each parameter file of a command line; NodeStartError for one rcl cannot read.
+
+    rcl's own refusal is an RCLError with a stack and a C source line; this one names the file and why.
+    """
+    files = []
+    for path in params_file_arguments(args):
+        where = f"--params-file {path}"
+        try:
+            text = Path(path).read_text(encoding="utf-8")
+        except FileNotFoundError:
+            raise NodeStartError(f"{where}: no such file") from None
+        except (OSError, UnicodeDecodeError) as exc:
+            raise NodeStartError(f"{where}: cannot read it ({getattr(exc, 'strerror', None) or exc})") from None
+        try:
+            tree = yaml.safe_load(text)
+        except yaml.YAMLError as exc:
+            mark = getattr(exc, "problem_mark", None)
+            line = f" at line {mark.line + 1}" if mark is not None else ""
+            raise NodeStartError(f"{where}: not valid YAML{line} ({getattr(exc, 'problem', None) or exc})") from None
+        if tree is None:
+            tree = {}
+        if not isinstance(tree, Mapping) or any(not isinstance(v, Mapping) or "ros__parameters" not in v
+                                                for v in tree.values()):
+            raise NodeStartError(f"{where}: expected node names, each with ros__parameters")
+        files.append((path, [str(name) for name in tree]))
+    return files
+
+
+def launch_params_files() -> list[tuple[str, list[str]]]:
+    """(path, section names) of the parameter files this process was started with (empty outside run_node)."""
+    return list(_launch_files)
+
+
 def run_node(factory: Callable[[], Node], args: Sequence[str] | None = None,
              spin: Callable[[Node], None] | None = None) -> int:
     """main() of a node: init, build, spin until SIGINT/SIGTERM, clean up; exit code 2 if it cannot start."""
-    rclpy.init(args=list(args) if args is not None else sys.argv)
+    argv = list(args) if args is not None else sys.argv
+    try:
+        _launch_files[:] = read_params_files(argv)
+        rclpy.init(args=argv)
+    except NodeStartError as exc:
+        print(f"[FATAL] cannot start: {exc}", file=sys.stderr, flush=True)
+        return 2
+    except (_rclpy.RCLError, _rclpy.RCLInvalidROSArgsError, _rclpy.UnknownROSArgsError) as exc:
+        # rcl's message carries its C source lines: the first clause says what is wrong
+        print(f"[FATAL] cannot start: {str(exc).split(', at ')[0]}", file=sys.stderr, flush=True)
+        return 2
     node: Node | None = None
     code = 0
     try:

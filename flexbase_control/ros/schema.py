@@ -35,6 +35,8 @@ invalid values of test/test_parameters.py.
 from __future__ import annotations
 
 import argparse
+import difflib
+import functools
 import importlib.resources
 import math
 import re
@@ -48,7 +50,7 @@ import yaml
 from rclpy.node import Node
 from rclpy.parameter import Parameter
 
-from flexbase_control.ros.common import NodeStartError, ParamSpec, declare
+from flexbase_control.ros.common import NodeStartError, ParamSpec, declare, launch_params_files
 
 T = Parameter.Type
 #: the schema's type names and the ROS parameter types they declare
@@ -72,6 +74,16 @@ NODE_SCHEMAS: dict[str, tuple[str, str]] = {
     "sim_bridge": ("sim_bridge", "schemas/sim_bridge.yaml"),
     "recorder": ("flexbase_control.ros", "schemas/recorder.yaml"),
 }
+
+
+#: what rclpy and rcl give every node beside its schema: the clock source and the type description service
+ROS_PARAMETERS = frozenset({"use_sim_time", "start_type_description_service"})
+#: rclpy's QoS overrides (``qos_overrides./topic.publisher.depth``) are read by rclpy itself
+ROS_PARAMETER_PREFIXES = ("qos_overrides.",)
+#: the parameter, in every node's schema, that turns the refusal of unknown parameters into a warning
+ALLOW_UNKNOWN = "allow_unknown_parameters"
+#: the name of the rcl node that reads, beside a node, the parameters a wildcard section (``/**``) gives
+_PROBE_NODE = "flexbase_parameter_probe"
 
 
 class SchemaError(ValueError):
@@ -355,9 +367,11 @@ class NodeSchema:
     def declare(self, node: Node) -> dict[str, Any]:
         """Declare the parameters, validate their values and return them; NodeStartError names a bad one.
 
-        Parameters the file sets that the schema does not know are logged once as ignored (a typo).
+        A parameter the files or overrides give the node that no schema knows is refused
+        (:func:`check_unknown_parameters`), a warning with ``allow_unknown_parameters: true``.
         """
-        values = declare(node, self.specs(), also_known=self.names())
+        values = declare(node, self.specs(), also_known=self.names(), log_ignored=False)
+        check_unknown_parameters(node, self, allow=bool(values.get(ALLOW_UNKNOWN, False)))
         self.validate(values)
         return values
 
@@ -398,6 +412,97 @@ class NodeSchema:
                      p.description]
             rows.append("| " + " | ".join(c.replace("\n", " ") for c in cells) + " |")
         return "\n".join(rows) + "\n"
+
+
+# ------------------------------------------------------------------------------------------------ unknown names
+
+def is_ros_parameter(name: str) -> bool:
+    """Whether rclpy or rcl handles ``name`` on every node (not a schema's business)."""
+    return name in ROS_PARAMETERS or name.startswith(ROS_PARAMETER_PREFIXES)
+
+
+def did_you_mean(name: str, known: Iterable[str], cutoff: float = 0.6) -> str:
+    """' (did you mean `x`?)' for the known name closest to ``name``, or '' when none is close."""
+    match = difflib.get_close_matches(name, list(known), n=1, cutoff=cutoff)
+    return f" (did you mean `{match[0]}`?)" if match else ""
+
+
+@functools.cache
+def known_to_any_node() -> frozenset[str]:
+    """Every parameter some node of the package declares: what a shared (``/**``) section may set."""
+    return frozenset(name for node_schema in all_schemas() for name in node_schema.names())
+
+
+def unknown_parameter_problems(schema: NodeSchema, own: Iterable[str], shared: Iterable[str] = ()) -> list[str]:
+    """Why each unknown name is refused: ``own`` must be the node's, ``shared`` (``/**``) some node's.
+
+    Each problem is one line that starts with the name and gives the closest known name.
+    """
+    problems = []
+    for name in sorted(set(own)):
+        if name not in schema and not is_ros_parameter(name):
+            problems.append(f"{name}: not a parameter of the {schema.node}{did_you_mean(name, schema.names())}")
+    everyone = known_to_any_node()
+    for name in sorted(set(shared)):
+        if name not in everyone and not is_ros_parameter(name):
+            problems.append(f"{name} (in /**): not a parameter of any flexbase_control node"
+                            f"{did_you_mean(name, everyone)}")
+    return problems
+
+
+def near_section_problems(node_name: str, section_names: Iterable[str], source: str) -> list[str]:
+    """A section of a parameter file whose name is close to ``node_name`` but is not it (``controler``)."""
+    problems = []
+    for section in section_names:
+        last = str(section).rstrip("/").split("/")[-1]
+        if last != node_name and "*" not in last and did_you_mean(last, [node_name], cutoff=0.85):
+            problems.append(f"{source}: section `{section}`: no node has this name (did you mean `{node_name}`?)")
+    return problems
+
+
+def _wildcard_names(node: Node) -> set[str]:
+    """The parameters that reach ``node`` through wildcard sections (``/**``) and ``-p`` of the command line.
+
+    rcl matches the sections of the parameter files to a node's name without saying which gave
+    what; a second rcl node of the same namespace, named as no section names it, gets exactly the
+    wildcard ones. It is destroyed at once and has no publisher of its own.
+    """
+    from rclpy.impl.implementation_singleton import rclpy_implementation as rcl
+
+    context = node.context
+    with context.handle:
+        probe = rcl.Node(_PROBE_NODE, node.get_namespace(), context.handle, None, True, False)
+    try:
+        with probe:
+            return set(probe.get_parameters(Parameter))
+    finally:
+        probe.destroy_when_not_in_use()
+
+
+def check_unknown_parameters(node: Node, schema: NodeSchema, allow: bool = False) -> list[str]:
+    """Refuse (NodeStartError) a parameter given to ``node`` that it does not declare; the problems found.
+
+    A parameter of the node's own section (or of its constructor's overrides) must be in its
+    schema; one of a wildcard section (``/**``) in some node's schema, since every node of the
+    package reads that section. A section of the command line's parameter files whose name is a
+    near miss of the node's (``controler``) is refused too. With ``allow`` (the node's
+    ``allow_unknown_parameters``) each problem is logged as a warning instead. Called by
+    :meth:`NodeSchema.declare`; a node that declares in stages calls it once all are declared.
+    """
+    overrides = set(getattr(node, "_parameter_overrides", {}))
+    unknown = {name for name in overrides if name not in schema and not is_ros_parameter(name)}
+    problems: list[str] = []
+    if unknown:
+        shared = _wildcard_names(node) & unknown
+        problems = unknown_parameter_problems(schema, unknown - shared, shared)
+    for path, sections in launch_params_files():
+        problems += near_section_problems(node.get_name(), sections, path)
+    if problems and not allow:
+        more = f" (and {len(problems) - 1} more)" if len(problems) > 1 else ""
+        raise NodeStartError(f"{problems[0]}{more}; {ALLOW_UNKNOWN}: true makes this a warning")
+    for problem in problems:
+        node.get_logger().warning(f"{problem} (ignored: {ALLOW_UNKNOWN} is true)")
+    return problems
 
 
 def _parameter(name: str, leaf: Mapping[str, Any], source: str) -> ParameterSchema:

@@ -295,3 +295,8 @@ sim_bridge:
     read_only: true
     description: joint order of the commands and of /joint_states
     constraints: the model's arm joints, each once
+  allow_unknown_parameters:
+    type: bool
+    default_value: false
+    read_only: true
+    description: "a parameter the files give this node that it does not declare (a typo), or one in /** that no node declares, is logged as a warning instead of refused"

@@ -318,3 +318,8 @@ controller:
     description: period of /diagnostics
     validation:
       gt<>: [0.0]
+  allow_unknown_parameters:
+    type: bool
+    default_value: false
+    read_only: true
+    description: "a parameter the files give this node that it does not declare (a typo), or one in /** that no node declares, is logged as a warning instead of refused"

@@ -65,3 +65,8 @@ recorder:
     read_only: true
     description: key=value entries for metadata.yaml's custom_data
     constraints: each key=value with a key, no key twice, not the recorder's own dds_lost key
+  allow_unknown_parameters:
+    type: bool
+    default_value: false
+    read_only: true
+    description: "a parameter the files give this node that it does not declare (a typo), or one in /** that no node declares, is logged as a warning instead of refused"
