@@ -4,11 +4,14 @@
 from __future__ import annotations
 
 import argparse
+import json
+import shutil
 import sys
 from collections.abc import Sequence
 from pathlib import Path
 
 from flexbase_control.cli.args import parse_laws, positive_float
+from flexbase_control.cli.errors import RunFailed, UserError, add_debug_flag, run_command
 from flexbase_control.core.laws.params import LAW_NAMES
 from flexbase_control.study.analysis import compute_metrics, write_metrics_json
 from flexbase_control.study.experiment import (
@@ -16,20 +19,28 @@ from flexbase_control.study.experiment import (
     ExperimentError,
     RunResult,
     Scenario,
+    closed_bags,
     run_offline,
     run_offline_task,
 )
+from flexbase_control.study.outputs import prepare_out
 from flexbase_control.study.progress import SimulatedTime
 from flexbase_control.study.report import write_report
-from flexbase_control.study.ros_runs import run_ros
+from flexbase_control.study.ros_runs import check_ros_options, run_ros
+from flexbase_control.study.wording import metrics_line
 from flexbase_control.study.workers import Workers
+
+PROG = "flexbase-experiment"
+#: what the command writes into --out (what --overwrite removes)
+OUTPUTS = (*LAW_NAMES, "metrics.json", "report")
 
 
 def build_parser() -> argparse.ArgumentParser:
     """The command line of flexbase-experiment."""
     parser = argparse.ArgumentParser(
         prog="flexbase-experiment",
-        description="Run a scenario of the paper for several control laws; write DIR/<law>/bag and DIR/metrics.json.")
+        description="Run a scenario of the paper for several control laws; write DIR/<law>/bag and DIR/metrics.json. "
+                    "Every file and option is checked before the first step.")
     parser.add_argument("--scenario", choices=SCENARIOS, required=True)
     parser.add_argument("--laws", type=parse_laws, default=list(LAW_NAMES), help="comma-separated, e.g. pa,lvd,ivd,ci")
     parser.add_argument("--transport", choices=("offline", "ros"), default="offline")
@@ -46,6 +57,12 @@ def build_parser() -> argparse.ArgumentParser:
     parser.add_argument("--jobs", type=int, default=1, metavar="N",
                         help="offline transport: run N laws at a time in worker processes (default 1)")
     parser.add_argument("--no-report", action="store_true", help="skip the figures in DIR/report")
+    existing = parser.add_mutually_exclusive_group()
+    existing.add_argument("--overwrite", action="store_true",
+                          help="replace the run in an --out that holds one (its laws, metrics and figures)")
+    existing.add_argument("--resume", action="store_true",
+                          help="keep the laws an --out already holds, run the others and merge metrics.json")
+    add_debug_flag(parser)
     return parser
 
 
@@ -58,67 +75,87 @@ def _report_run(result: RunResult) -> None:
 
 
 def main(argv: Sequence[str] | None = None) -> int:
-    """Entry point of ``flexbase-experiment``."""
+    """Entry point of ``flexbase-experiment``: 0, 2 for a mistake found before running, 1 when a run fails."""
+    return run_command(PROG, _main, argv)
+
+
+def _main(argv: list[str]) -> int:
     parser = build_parser()
     args = parser.parse_args(argv)
-    try:
-        scenario = Scenario.load(args.scenario, args.config)
-        duration = scenario.duration_s(args.duration)
-    except ExperimentError as exc:
-        parser.error(str(exc))
-    out: Path = args.out
-    try:
-        out.mkdir(parents=True, exist_ok=True)
-    except OSError as exc:
-        parser.error(f"--out: cannot create {out}: {exc.strerror}")
-    results: list[RunResult] = []
+    # everything that can be known before the first step: the files, the duration, the options, --out
+    scenario = Scenario.load(args.scenario, args.config)
+    duration = scenario.duration_s(args.duration)
+    for warning in scenario.warnings:
+        print(f"{PROG}: warning: {warning}", file=sys.stderr, flush=True)
     if args.jobs < 1:
-        parser.error(f"--jobs: expected a positive number of worker processes, got {args.jobs}")
-    if args.transport == "offline" and args.jobs > 1 and len(args.laws) > 1:
-        print(f"{len(args.laws)} laws, {args.scenario} scenario, {duration:.1f} s each, offline transport, "
-              f"{args.state} state, {args.jobs} at a time ...", flush=True)
-        try:
-            with Workers(args.jobs) as workers, SimulatedTime(duration * len(args.laws), "all laws") as meter:
-                tasks = [(args.scenario, tuple(args.config), law, out, duration, args.state) for law in args.laws]
-
-                def finished(result: RunResult) -> None:
-                    _report_run(result)
-                    meter.advance(result.simulated_s)
-
-                results = workers.map(run_offline_task, tasks, progress=finished)
-        except ExperimentError as exc:
-            print(f"flexbase-experiment: error: {exc}", file=sys.stderr)
-            return 1
-    else:
-        for law in args.laws:
-            print(f"[{law}] {args.scenario} scenario, {duration:.1f} s, {args.transport} transport, "
-                  f"{args.state} state ...", flush=True)
-            try:
-                with SimulatedTime(duration, f"[{law}]") as meter:
-                    if args.transport == "offline":
-                        result = run_offline(scenario, law, out, duration_s=duration, state_source=args.state,
-                                             progress=meter.set)
-                    else:
-                        result = run_ros(scenario, law, out, duration_s=duration, state_source=args.state,
-                                         pacing=args.pacing, progress=meter.set)
-                    meter.set(result.simulated_s)
-            except ExperimentError as exc:
-                print(f"flexbase-experiment: error: {exc}", file=sys.stderr)
-                return 1
-            results.append(result)
-            _report_run(result)
-    metrics = {result.law: compute_metrics(result.bag) for result in results}
+        raise UserError(f"--jobs: expected a positive number of worker processes, got {args.jobs}")
+    if args.transport == "ros":
+        check_ros_options(args.state, args.pacing)
+    out: Path = args.out
+    done = closed_bags(out, args.scenario) if args.resume else {}
+    prepare_out(out, overwrite=args.overwrite, resume=args.resume, outputs=OUTPUTS,
+                hint=", --resume to keep its laws and add others")
+    laws = [law for law in args.laws if law not in done]
+    for law in laws:  # a law begun but not finished (its bag not closed) is run again
+        if (out / law).exists():
+            print(f"[{law}] {out / law} holds no closed bag: running it again", flush=True)
+            shutil.rmtree(out / law)
+    for law in done:
+        print(f"[{law}] kept from the earlier run: {done[law]}", flush=True)
+    results: list[RunResult] = []
+    try:
+        results = _run(args, scenario, laws, duration)
+    except ExperimentError as exc:
+        raise RunFailed() from exc
+    metrics = _merged_metrics(out, done)
+    metrics.update({result.law: compute_metrics(result.bag) for result in results})
     write_metrics_json(metrics, out / "metrics.json")
     print(f"metrics: {out / 'metrics.json'}")
     for law, m in metrics.items():
-        settle = m.get("base_settling_time_s")
-        print(f"  {law:4s} settling {settle if settle is None else round(settle, 3)} s, peak deflection "
-              f"{m.get('base_peak_deflection_m', float('nan')):.4f} m, max effort ratio "
-              f"{m.get('max_effort_ratio', float('nan')):.2f}")
+        print(f"  {law:4s} {metrics_line(m)}")
     if not args.no_report:
-        for path in write_report(out, [r.bag for r in results], scenario=args.scenario):
+        bags = [done[law] for law in done] + [r.bag for r in results]
+        for path in write_report(out, bags, scenario=args.scenario):
             print(f"figure: {path}")
     return 0
+
+
+def _merged_metrics(out: Path, done: dict[str, Path]) -> dict:
+    """The metrics of the laws kept by --resume: from the earlier metrics.json, else from their bags."""
+    path = out / "metrics.json"
+    earlier = json.loads(path.read_text()) if done and path.is_file() else {}
+    return {law: earlier.get(law) or compute_metrics(bag) for law, bag in done.items()}
+
+
+def _run(args: argparse.Namespace, scenario: Scenario, laws: list[str], duration: float) -> list[RunResult]:
+    """Run the laws, one after the other or (offline, --jobs) in worker processes."""
+    out: Path = args.out
+    if args.transport == "offline" and args.jobs > 1 and len(laws) > 1:
+        print(f"{len(laws)} laws, {args.scenario} scenario, {duration:.1f} s each, offline transport, "
+              f"{args.state} state, {args.jobs} at a time ...", flush=True)
+        with Workers(args.jobs) as workers, SimulatedTime(duration * len(laws), "all laws") as meter:
+            tasks = [(args.scenario, tuple(args.config), law, out, duration, args.state) for law in laws]
+
+            def finished(result: RunResult) -> None:
+                _report_run(result)
+                meter.advance(result.simulated_s)
+
+            return workers.map(run_offline_task, tasks, progress=finished)
+    results = []
+    for law in laws:
+        print(f"[{law}] {args.scenario} scenario, {duration:.1f} s, {args.transport} transport, "
+              f"{args.state} state ...", flush=True)
+        with SimulatedTime(duration, f"[{law}]") as meter:
+            if args.transport == "offline":
+                result = run_offline(scenario, law, out, duration_s=duration, state_source=args.state,
+                                     progress=meter.set)
+            else:
+                result = run_ros(scenario, law, out, duration_s=duration, state_source=args.state,
+                                 pacing=args.pacing, progress=meter.set)
+            meter.set(result.simulated_s)
+        results.append(result)
+        _report_run(result)
+    return results
 
 
 if __name__ == "__main__":

@@ -172,6 +172,29 @@ class ParameterSchema:
             text += " (run-time)"
         return ParamSpec(self.name, value, text, read_only=self.read_only, dynamic_typing=self.dynamic_typing)
 
+    def type_problem(self, value: Any) -> str:
+        """'' when a parameter file's ``value`` has a type the node's declaration takes, else why not.
+
+        What rclpy refuses at start, said without ROS (for the offline checks of the same files):
+        a double takes no integer (write 3.0) unless dynamically typed, an array no other element type.
+        """
+        if value is None or self.dynamic_typing:  # unset; a dynamic one is checked by problem()
+            return ""
+        element = self.type.removesuffix("_array")
+        checks = {"bool": lambda v: isinstance(v, bool), "int": lambda v: isinstance(v, int) and not isinstance(v, bool),
+                  "double": lambda v: isinstance(v, float), "string": lambda v: isinstance(v, str)}
+        words = {"bool": "true or false", "int": "an integer", "double": "a number with a decimal point (3.0, not 3)",
+                 "string": "a string"}
+        if self.is_array:
+            if not isinstance(value, list):
+                return f"{self.name}: expected a list of {element}s, got {value!r}"
+            if value and not all(checks[element](v) for v in value):
+                return f"{self.name}: expected a list of {element}s, each {words[element]}, got {value!r}"
+            return ""
+        if not checks[element](value):
+            return f"{self.name}: expected {words[element]}, got {value!r}"
+        return ""
+
     def problem(self, value: Any) -> str:
         """'' when ``value`` is valid by the schema, else why not (the message starts with the name)."""
         name, unit = self.name, f" {self.unit}" if self.unit else ""

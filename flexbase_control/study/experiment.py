@@ -31,8 +31,8 @@ from flexbase_control.core.coordinates import ArmCom
 from flexbase_control.core.estimation import BaseEstimator, EstimatorConfig
 from flexbase_control.core.model import RobotModel
 from flexbase_control.core.stiffness import stiffness_from_config
-from flexbase_control.paths import resolve_config
-from flexbase_control.study.config import ConfigError, node_parameters, section
+from flexbase_control.paths import resolve_config, resolve_model
+from flexbase_control.study.config import ConfigError, check_files, node_parameters, section
 from flexbase_control.topics import TOPIC_BASE_STATE, TOPIC_BASE_TRUTH, TOPIC_MOMENTUM
 from sim_bridge.scenario import ScenarioError, scenario_camera, scenario_plant
 
@@ -57,19 +57,30 @@ class Scenario:
     estimator: dict[str, Any]
     controller: dict[str, Any]
     experiment: dict[str, Any]
+    #: what the files' check let pass with allow_unknown_parameters (flexbase_control.study.config.check_files)
+    warnings: list[str] = field(default_factory=list)
 
     @classmethod
     def load(cls, name: str, extra_files: Sequence[str | Path] = ()) -> Scenario:
-        """The preset ``config/scenario_<name>.yaml``, its gains file, then ``extra_files`` (later wins)."""
+        """The preset ``config/scenario_<name>.yaml``, its gains file, then ``extra_files`` (later wins).
+
+        Every file is checked as the nodes would check it (unknown sections and names, types,
+        rules) and the robot model must exist, before anything runs, on either transport.
+        """
         if name not in SCENARIOS:
             raise ExperimentError(f"--scenario: unknown scenario {name!r} (known: {', '.join(SCENARIOS)})")
         try:
             preset = resolve_config(f"scenario_{name}.yaml")
-            experiment = node_parameters([preset, *extra_files], "experiment")
+            extra = [resolve_config(f) for f in extra_files]
+            experiment = node_parameters([preset, *extra], "experiment")
             gains = resolve_config(experiment.get("gains", "gains_table1.yaml"))
-            files = [gains, preset, *(resolve_config(f) for f in extra_files)]
-            return cls(name, files, node_parameters(files, "sim_bridge"), node_parameters(files, "estimator"),
-                       node_parameters(files, "controller"), node_parameters(files, "experiment"))
+            files = [gains, preset, *extra]
+            warnings = check_files(files)
+            scenario = cls(name, files, node_parameters(files, "sim_bridge"), node_parameters(files, "estimator"),
+                           node_parameters(files, "controller"), node_parameters(files, "experiment"), warnings)
+            for model in {scenario.model_file, scenario.bridge.get("model_file", scenario.model_file)}:
+                resolve_model(model)
+            return scenario
         except (ConfigError, FileNotFoundError) as exc:
             raise ExperimentError(str(exc)) from None
 
@@ -89,11 +100,23 @@ class Scenario:
         key = "release.time_s" if self.name == "release" else "disturbance.start_s"
         return float(self.bridge.get(key, 0.0))
 
+    @property
+    def start_event(self) -> str:
+        """The scenario's excitation in words, for messages."""
+        return "the release" if self.name == "release" else "the disturbance"
+
     def duration_s(self, override: float | None) -> float:
-        """The run length: the command line's, else the preset's."""
+        """The run length: the command line's, else the preset's; it must reach past the excitation's start.
+
+        The metrics are taken after the start (release or disturbance onset): a run that ends
+        before it could only fail once simulated.
+        """
         value = override if override is not None else self.experiment.get("duration_s", 10.0)
         if not (isinstance(value, int | float) and math.isfinite(value) and value > 0):
             raise ExperimentError(f"--duration: expected a positive number of seconds, got {value!r}")
+        if value <= self.start_s:
+            raise ExperimentError(f"--duration: {value:g} s ends before {self.start_event} starts at "
+                                  f"{self.start_s:g} s; give more than {self.start_s:g} s")
         return float(value)
 
 
@@ -332,6 +355,27 @@ def _pose_cov(S: np.ndarray, cov: np.ndarray) -> np.ndarray:
     out = np.zeros((6, 6))
     out[:3, :3] = S @ cov @ S.T
     return out
+
+
+def closed_bags(out: Path, scenario: str) -> dict[str, Path]:
+    """{law: bag} of the laws an earlier run left in ``out`` with a closed bag (metadata.yaml written).
+
+    ExperimentError if one of them records another scenario: its metrics would be merged with
+    the wrong ones.
+    """
+    from flexbase_control.bag import bag_custom_data
+    from flexbase_control.core.laws.params import LAW_NAMES
+
+    found = {}
+    for law in LAW_NAMES:
+        bag = Path(out) / law / "bag"
+        if (bag / "metadata.yaml").is_file():
+            recorded = bag_custom_data(bag).get("scenario")
+            if recorded not in (None, scenario):
+                raise ExperimentError(f"--resume: {bag} is a run of the {recorded} scenario, not of {scenario}: "
+                                      "choose a new --out")
+            found[law] = bag
+    return found
 
 
 def run_offline_task(task: tuple) -> RunResult:

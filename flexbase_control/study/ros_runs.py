@@ -32,6 +32,15 @@ from flexbase_control.study.processes import (
 PACINGS = ("lockstep", "realtime")
 
 
+def check_ros_options(state_source: str, pacing: str) -> None:
+    """Refuse (ExperimentError) what a run over ROS cannot do, before anything starts."""
+    if state_source != "estimated":
+        raise ExperimentError("--state truth works with --transport offline only: over ROS the controller "
+                              "gets its base state from the estimator, as on the robot")
+    if pacing not in PACINGS:
+        raise ExperimentError(f"--pacing: expected one of {PACINGS}, got {pacing!r}")
+
+
 def run_parameters(law: str, bag: Path, duration_s: float, pacing: str) -> dict:
     """The per-run parameter file: what differs between the runs of one experiment."""
     sim = {"use_sim_time": True}
@@ -58,11 +67,7 @@ def run_ros(scenario: Scenario, law: str, out_dir: Path, *, duration_s: float, s
     from flexbase_control.core.model import RobotModel
     from flexbase_control.core.stiffness import stiffness_from_config
 
-    if state_source != "estimated":
-        raise ExperimentError("--state truth works with --transport offline only: over ROS the controller "
-                              "gets its base state from the estimator, as on the robot")
-    if pacing not in PACINGS:
-        raise ExperimentError(f"--pacing: expected one of {PACINGS}, got {pacing!r}")
+    check_ros_options(state_source, pacing)
     run_dir = out_dir / law
     bag = run_dir / "bag"
     if bag.exists():
