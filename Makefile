@@ -32,9 +32,9 @@ experiment: setup
 bench: setup
 	$(BIN)/flexbase-bench
 
-# The paper's comparison, claims and gain sweeps, offline; regenerates docs/results.md.
+# The paper's comparison, claims and gain sweeps, offline, into $(OUT)/reproduce; then docs/results.md and the README's results block (--write-docs).
 reproduce: setup
-	$(BIN)/flexbase-reproduce --out $(OUT)/reproduce --jobs 2
+	$(BIN)/flexbase-reproduce --out $(OUT)/reproduce --jobs 2 --write-docs .
 
 clean:
 	rm -rf $(VENV) build install log *.egg-info .pytest_cache .ruff_cache

@@ -57,8 +57,10 @@ setup(
     name=PACKAGE,
     version="0.1.0",
     packages=find_packages(include=[PACKAGE, f"{PACKAGE}.*", "sim_bridge", "sim_bridge.*"]),
-    # the nodes' parameter schemas are read at start (flexbase_control/ros/schema.py)
-    package_data={PACKAGE: ["models/*.xml", "ros/schemas/*.yaml", "study/schemas/*.yaml"], "sim_bridge": ["schemas/*.yaml"]},
+    # the nodes' parameter schemas are read at start (flexbase_control/ros/schema.py), the experiment
+    # section's by the offline checks of the parameter files (flexbase_control/study/config.py)
+    package_data={PACKAGE: ["models/*.xml", "ros/schemas/*.yaml", "study/schemas/*.yaml"],
+                  "sim_bridge": ["schemas/*.yaml"]},
     data_files=[
         ("share/ament_index/resource_index/packages", [f"resource/{PACKAGE}"]),
         (f"share/{PACKAGE}", ["package.xml"]),

@@ -266,8 +266,7 @@ def read_bag(path: str | Path, topics: Iterable[str] | None = None) -> dict[str,
     give only their times. A topic recorded with more than one type is refused.
     """
     path = Path(path)
-    if not path.exists():
-        raise BagError(f"path: bag {path} does not exist")
+    check_bag_path(path)
     try:
         with AnyReader([path], default_typestore=jazzy_typestore()) as reader:
             wanted = None if topics is None else set(topics)
@@ -296,8 +295,24 @@ def read_bag(path: str | Path, topics: Iterable[str] | None = None) -> dict[str,
                     else:
                         extractor.add(log_ns, deserialize(raw, conn.msgtype))
     except AnyReaderError as exc:
-        raise BagError(f"cannot read bag {path}: {exc}") from None
+        hint = (f"; if its recorder was killed, `flexbase-recover-bag {path}` makes it readable"
+                if path.is_dir() and any(path.glob("*.mcap")) else "")
+        raise BagError(f"cannot read bag {path}: {exc}{hint}") from None
     return {topic: ex.result(topic, msgtypes[topic]) for topic, ex in extractors.items()}
+
+
+def check_bag_path(path: str | Path) -> None:
+    """Refuse, with what to do, a path that is no bag: missing, a folder without a bag, a killed recorder's."""
+    path = Path(path)
+    if not path.exists():
+        raise BagError(f"path: bag {path} does not exist")
+    if path.is_dir() and not (path / "metadata.yaml").is_file():
+        if any(path.glob("*.mcap")) or any(path.glob("*.db3")):
+            raise BagError(f"{path}: no metadata.yaml: the recorder did not close the bag (killed?); "
+                           f"run `flexbase-recover-bag {path}` first")
+        raise BagError(f"{path}: not a rosbag2 bag (no metadata.yaml, no .mcap or .db3 file)")
+    if path.is_file() and path.suffix not in (".mcap", ".db3"):
+        raise BagError(f"{path}: not a rosbag2 bag (expected a bag directory, or a .mcap or .db3 file)")
 
 
 def bag_custom_data(path: str | Path) -> dict[str, str]:

@@ -9,11 +9,12 @@ from collections.abc import Sequence
 from pathlib import Path
 from typing import Any
 
+from flexbase_control.bag.reader import check_bag_path
+from flexbase_control.cli.errors import add_debug_flag, run_command
 from flexbase_control.study.analysis import (
     FACT_KEYS,
     OPTION_KEYS,
     SCENARIOS,
-    AnalysisError,
     bag_name,
     load_run,
     metrics_from_run,
@@ -21,6 +22,12 @@ from flexbase_control.study.analysis import (
 )
 from flexbase_control.study.estimator_errors import format_table, run_estimator_errors
 from flexbase_control.study.figures import save_run_figures
+from flexbase_control.study.outputs import prepare_out
+from flexbase_control.study.wording import millimetres, settling
+
+PROG = "flexbase-analyze"
+#: what the command writes into --out (what --overwrite removes): the metrics and the figures
+OUTPUTS = ("metrics.json", "*.png")
 
 # ---------------------------------------------------------------------------------------------
 # command line
@@ -54,39 +61,45 @@ def _parser() -> argparse.ArgumentParser:
     parser.add_argument("--noise-floor", dest="noise_floor_m", type=float, metavar="M",
                         help="noise floor for the log-decrement peaks, m (default: estimated)")
     parser.add_argument("--no-figures", action="store_true", help="write metrics.json only")
+    parser.add_argument("--overwrite", action="store_true",
+                        help="replace the metrics and figures of an --out that holds an earlier analysis")
+    add_debug_flag(parser)
     return parser
 
 
 def main(argv: Sequence[str] | None = None) -> int:
     """``flexbase-analyze BAG... --out DIR``: write DIR/metrics.json and per-bag PNG figures."""
+    return run_command(PROG, _main, argv)
+
+
+def _main(argv: list[str]) -> int:
     args = _parser().parse_args(argv)
     option_keys = FACT_KEYS + OPTION_KEYS
     overrides = {k: v for k, v in vars(args).items() if k in option_keys and v is not None}
     out_dir = Path(args.out)
+    # before any metric is computed: every bag is a bag, and --out can take the results
+    for bag in args.bags:
+        check_bag_path(bag)
+    prepare_out(out_dir, overwrite=args.overwrite, outputs=OUTPUTS)
     results: dict[str, dict[str, Any]] = {}
-    try:
-        for bag in args.bags:
-            run = load_run(bag, overrides)
-            metrics = metrics_from_run(run)
-            key = run.name
-            if key in results:
-                key = f"{run.name} ({bag_name(run.bag_path)})"
-                metrics["warnings"].append(f"law {run.name!r} appears in several bags; keyed as {key!r}")
-            results[key] = metrics
-            # the estimate against the truth, per phase, where the bag has both (study/estimator_errors.py)
-            metrics["estimator_errors"] = run_estimator_errors(run, metrics)
-            if metrics["estimator_errors"] is not None:
-                print(f"{key}: estimator errors (RMS)\n{format_table(metrics['estimator_errors'])}")
-            if not args.no_figures:
-                metrics["figures"] = [p.name for p in save_run_figures(run, metrics, out_dir, key)]
-            for warning in metrics["warnings"]:
-                print(f"{bag}: warning: {warning}", file=sys.stderr)
-            settle = metrics["base_settling_time_s"]
-            print(f"{key}: settling {'not settled' if settle is None else f'{settle:.3f} s'}, peak "
-                  f"{metrics['base_peak_deflection_m'] * 1e3:.2f} mm, source {metrics['source_topic']}")
-    except AnalysisError as exc:
-        print(f"flexbase-analyze: error: {exc}", file=sys.stderr)
-        return 2
+    for bag in args.bags:
+        run = load_run(bag, overrides)
+        metrics = metrics_from_run(run)
+        key = run.name
+        if key in results:
+            key = f"{run.name} ({bag_name(run.bag_path)})"
+            metrics["warnings"].append(f"law {run.name!r} appears in several bags; keyed as {key!r}")
+        results[key] = metrics
+        # the estimate against the truth, per phase, where the bag has both (study/estimator_errors.py)
+        metrics["estimator_errors"] = run_estimator_errors(run, metrics)
+        if metrics["estimator_errors"] is not None:
+            print(f"{key}: estimator errors (RMS)\n{format_table(metrics['estimator_errors'])}")
+        if not args.no_figures:
+            metrics["figures"] = [p.name for p in save_run_figures(run, metrics, out_dir, key)]
+        for warning in metrics["warnings"]:
+            print(f"{bag}: warning: {warning}", file=sys.stderr)
+        print(f"{key}: settling {settling(metrics['base_settling_time_s'])}, peak deflection "
+              f"{millimetres(metrics['base_peak_deflection_m'])}, source {metrics['source_topic']}")
     target = write_metrics_json(results, out_dir / "metrics.json")
     print(f"wrote {target}")
     return 0

@@ -5,6 +5,7 @@ from __future__ import annotations
 
 import argparse
 import math
+from collections.abc import Sequence
 
 from flexbase_control.core.laws.params import LAW_NAMES
 
@@ -29,3 +30,22 @@ def positive_float(text: str) -> float:
     if not (math.isfinite(value) and value > 0):
         raise argparse.ArgumentTypeError(f"must be a positive number, got {text}")
     return value
+
+
+def attach_values(argv: Sequence[str], options: Sequence[str]) -> list[str]:
+    """``--values -1,0.1`` as ``--values=-1,0.1``: argparse takes a value that starts with '-' for an option.
+
+    Only for ``options`` whose values are lists of numbers, so that the number's own check says
+    what is wrong with it (a negative gain) instead of argparse's "expected one argument".
+    """
+    out, tokens = [], list(argv)
+    i = 0
+    while i < len(tokens):
+        token = tokens[i]
+        if token in options and i + 1 < len(tokens) and tokens[i + 1][:1] == "-" and tokens[i + 1][1:2].isdigit():
+            out.append(f"{token}={tokens[i + 1]}")
+            i += 2
+            continue
+        out.append(token)
+        i += 1
+    return out

@@ -12,6 +12,7 @@ from collections.abc import Callable, Sequence
 from pathlib import Path
 
 from flexbase_control.cli.args import parse_laws, positive_float
+from flexbase_control.cli.errors import RunFailed, UserError, add_debug_flag, run_command
 from flexbase_control.core.laws.params import LAW_NAMES
 from flexbase_control.paths import resolve_config
 from flexbase_control.study.experiment import ExperimentError, Scenario
@@ -27,9 +28,19 @@ from flexbase_control.study.friction import (
     identify_friction,
     write_friction_to_config,
 )
-from flexbase_control.study.reproduce import DURATIONS_S, QUICK_DURATIONS_S, reproduce, write_json
+from flexbase_control.study.outputs import check_writable
+from flexbase_control.study.reproduce import (
+    DURATIONS_S,
+    QUICK_DURATIONS_S,
+    check_reproduction,
+    reproduce,
+    write_json,
+)
 from flexbase_control.study.results_doc import README_BEGIN, render_results, update_readme, verdict
+from flexbase_control.study.wording import settling
 from flexbase_control.study.workers import Workers, check_jobs
+
+PROG = "flexbase-reproduce"
 
 # ---------------------------------------------------------------------------------------------
 # command line
@@ -62,16 +73,18 @@ def build_parser() -> argparse.ArgumentParser:
     """The command line of flexbase-reproduce (subcommands run and identify-friction)."""
     parser = argparse.ArgumentParser(
         prog="flexbase-reproduce",
-        description="Reproduce the paper's comparison offline and regenerate docs/results.md "
-                    "('run', the default), or identify the guide friction ('identify-friction').")
+        description="Reproduce the paper's comparison offline into DIR ('run', the default; --write-docs REPO_DIR "
+                    "regenerates the repository's docs/results.md and README results block from it), or identify "
+                    "the guide friction ('identify-friction').")
     commands = parser.add_subparsers(dest="command")
     run = commands.add_parser("run", help="run both scenarios, the claims and the sweeps; write the results")
     run.add_argument("--out", type=Path, default=Path("out/reproduce"), metavar="DIR")
     run.add_argument("--quick", action="store_true",
                      help=f"short runs ({QUICK_DURATIONS_S['release']:g} s / {QUICK_DURATIONS_S['disturbance']:g} s), "
-                          "no sweeps; the results go to DIR/results.md unless --results is given")
-    run.add_argument("--results", type=Path, default=None, metavar="PATH",
-                     help="the Markdown to write (default: docs/results.md; DIR/results.md with --quick)")
+                          "no sweeps")
+    run.add_argument("--write-docs", type=Path, default=None, metavar="REPO_DIR",
+                     help="also write REPO_DIR/docs/results.md and the results block of REPO_DIR/README.md (the only "
+                          "files written outside DIR); not with --quick")
     run.add_argument("--laws", type=_parse_laws, default=list(LAW_NAMES), help="comma-separated (default: all four)")
     run.add_argument("--release-duration", type=positive_float, default=None, metavar="S")
     run.add_argument("--disturbance-duration", type=positive_float, default=None, metavar="S")
@@ -84,6 +97,7 @@ def build_parser() -> argparse.ArgumentParser:
     run.add_argument("--overwrite", action="store_true", help="replace the bags of an earlier run in DIR")
     run.add_argument("--render-only", type=Path, default=None, metavar="JSON",
                      help="rewrite the Markdown from a saved DIR/reproduction.json without running anything")
+    add_debug_flag(run)
     ident = commands.add_parser("identify-friction", help="identify the guide friction from CI's settling time")
     ident.add_argument("--out", type=Path, default=Path("out/reproduce"), metavar="DIR")
     ident.add_argument("--stiction", type=float, default=FRICTION_STICTION_N, metavar="N",
@@ -105,6 +119,7 @@ def build_parser() -> argparse.ArgumentParser:
                        help="take an earlier DIR/friction.json instead of searching (with --write-config)")
     ident.add_argument("--config-file", type=Path, default=None, metavar="YAML",
                        help="the scenario file --write-config rewrites (default: the package's scenario_release.yaml)")
+    add_debug_flag(ident)
     return parser
 
 
@@ -113,8 +128,11 @@ def _command_line(argv: Sequence[str]) -> str:
 
 
 def main(argv: Sequence[str] | None = None) -> int:
-    """Entry point of ``flexbase-reproduce``; exit code 2 for bad options, 1 when a step fails."""
-    argv = list(sys.argv[1:] if argv is None else argv)
+    """Entry point of ``flexbase-reproduce``; exit code 2 for a mistake found before running, 1 when a step fails."""
+    return run_command(PROG, _main, argv)
+
+
+def _main(argv: list[str]) -> int:
     if not argv or argv[0] not in ("run", "identify-friction", "-h", "--help"):
         argv = ["run", *argv]
     parser = build_parser()
@@ -135,10 +153,9 @@ def _main_identify(parser: argparse.ArgumentParser, args: argparse.Namespace, ar
         parser.error(f"--grid-points: expected at least 2, got {args.grid_points}")
     if not (math.isfinite(args.stiction) and args.stiction >= 0):
         parser.error(f"--stiction: expected a finite number >= 0, got {args.stiction}")
-    try:
-        scenario = Scenario.load("release", args.config)
-    except ExperimentError as exc:
-        parser.error(str(exc))
+    scenario = Scenario.load("release", args.config)
+    scenario.duration_s(args.duration)
+    check_writable(args.out)
     if args.from_record is not None:
         if not args.from_record.is_file():
             parser.error(f"--from-record: {args.from_record} not found")
@@ -155,10 +172,9 @@ def _main_identify(parser: argparse.ArgumentParser, args: argparse.Namespace, ar
         record["command"] = _command_line(argv)
         say(f"wrote {write_json(record, args.out / 'friction.json')}")
     if "error" in record:
-        print(f"flexbase-reproduce: error: {record['error']}", file=sys.stderr)
-        return 1
+        raise UserError(f"identify-friction: {record['error']}", code=1)
     say(f"identified: viscous {record['viscous_ns_per_m']:.2f} N s/m at stiction {record['stiction_n']:g} N "
-        f"(CI settles in {record['ci_settling_s']} s)")
+        f"(CI settling {settling(record['ci_settling_s'])})")
     if args.write_config:
         path = args.config_file or resolve_config("scenario_release.yaml")
         write_friction_to_config(path, record["viscous_ns_per_m"], record["stiction_n"], friction_comment(record))
@@ -168,10 +184,16 @@ def _main_identify(parser: argparse.ArgumentParser, args: argparse.Namespace, ar
 
 def _main_run(parser: argparse.ArgumentParser, args: argparse.Namespace, argv: Sequence[str],
               say: Callable[[str], None]) -> int:
-    results = args.results or ((args.out / "results.md") if args.quick else Path("docs/results.md"))
+    results = args.out / "results.md"
     friction_path = args.friction_record or (args.out / "friction.json")
+    # everything that can be known before the first run
     if args.friction_record is not None and not args.friction_record.is_file():
         parser.error(f"--friction-record: {args.friction_record} not found")
+    if args.write_docs is not None:
+        if args.quick:
+            parser.error("--write-docs: the repository's results come from a full run, not --quick")
+        _check_repository(args.write_docs)
+    check_writable(args.out)
     friction_record = json.loads(friction_path.read_text()) if friction_path.is_file() else None
     if args.render_only is not None:
         if not args.render_only.is_file():
@@ -183,26 +205,39 @@ def _main_run(parser: argparse.ArgumentParser, args: argparse.Namespace, argv: S
             durations["release"] = args.release_duration
         if args.disturbance_duration is not None:
             durations["disturbance"] = args.disturbance_duration
+        for scenario in check_reproduction(args.out, laws=args.laws, durations=durations, extra_config=args.config,
+                                           overwrite=args.overwrite):
+            for warning in scenario.warnings:
+                print(f"{PROG}: warning: {warning}", file=sys.stderr, flush=True)
         try:
             reproduction = reproduce(args.out, laws=args.laws, durations=durations,
                                      sweeps=not (args.quick or args.no_sweeps), jobs=args.jobs,
                                      extra_config=args.config, overwrite=args.overwrite, progress=say)
         except (ExperimentError, ReproduceError) as exc:
-            print(f"flexbase-reproduce: error: {exc}", file=sys.stderr)
-            return 1
+            raise RunFailed() from exc
         reproduction["command"] = _command_line(argv)
         say(f"wrote {write_json(reproduction, args.out / 'reproduction.json')}")
     for claim in reproduction["claims"]:
         say(f"claim ({claim['claim']}): {verdict(claim['held']).strip('*')}: {claim['explanation']}")
-    results.parent.mkdir(parents=True, exist_ok=True)
+    args.out.mkdir(parents=True, exist_ok=True)
     rendered = render_results(reproduction, friction_record)
     results.write_text(rendered, encoding="utf-8")
     say(f"wrote {results}")
-    readme = results.resolve().parent.parent / "README.md"
-    if not args.quick and results.name == "results.md" and readme.is_file() and README_BEGIN in readme.read_text():
-        update_readme(readme, rendered)
-        say(f"updated the results section of {readme}")
+    if args.write_docs is not None:
+        target = args.write_docs / "docs" / "results.md"
+        target.write_text(rendered, encoding="utf-8")
+        say(f"wrote {target}")
+        update_readme(args.write_docs / "README.md", rendered)
+        say(f"updated the results section of {args.write_docs / 'README.md'}")
     return 0
+
+
+def _check_repository(repo: Path) -> None:
+    """Refuse a --write-docs directory that is not a flexbase_control checkout (docs/, README.md's results block)."""
+    readme = repo / "README.md"
+    if not (repo / "docs").is_dir() or not readme.is_file() or README_BEGIN not in readme.read_text(encoding="utf-8"):
+        raise UserError(f"--write-docs: {repo} is not a flexbase_control repository (expected docs/ and a README.md "
+                        f"with the {README_BEGIN} block)")
 
 
 if __name__ == "__main__":

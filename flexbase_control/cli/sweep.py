@@ -11,11 +11,19 @@ import sys
 from collections.abc import Sequence
 from pathlib import Path
 
+from flexbase_control.cli.args import attach_values
+from flexbase_control.cli.errors import UserError, add_debug_flag, run_command
 from flexbase_control.core.laws.params import LAW_NAMES
 from flexbase_control.study.analysis import jsonable
-from flexbase_control.study.experiment import SCENARIOS, ExperimentError, Scenario
+from flexbase_control.study.experiment import SCENARIOS, Scenario
+from flexbase_control.study.outputs import prepare_out
 from flexbase_control.study.sweep import check_sweep_param, check_values, figure_sweep, run_sweep
+from flexbase_control.study.wording import millimetres, ratio, settling
 from flexbase_control.study.workers import check_jobs
+
+PROG = "flexbase-sweep"
+#: what the command writes into --out (what --overwrite removes)
+OUTPUTS = ("sweep.json", "sweep.png", "bags")
 
 
 def parse_values(text: str) -> list[float]:
@@ -63,32 +71,38 @@ def build_parser() -> argparse.ArgumentParser:
                         help="extra ROS parameter files, applied after the preset (repeatable)")
     parser.add_argument("--no-linear", action="store_true", help="skip the linearised base-mode eigenvalues")
     parser.add_argument("--keep-bags", action="store_true", help="write a bag per value under DIR/bags")
+    parser.add_argument("--overwrite", action="store_true", help="replace the sweep in an --out that holds one")
+    add_debug_flag(parser)
     return parser
 
 
 def main(argv: Sequence[str] | None = None) -> int:
-    """Entry point of ``flexbase-sweep``; exit code 2 for bad options, 1 when nothing could run."""
+    """Entry point of ``flexbase-sweep``; exit code 2 for a mistake found before running, 1 when nothing could run."""
+    return run_command(PROG, _main, argv)
+
+
+def _main(argv: list[str]) -> int:
     parser = build_parser()
-    args = parser.parse_args(argv)
+    args = parser.parse_args(attach_values(argv, ("--values",)))
     try:
         check_sweep_param(args.law, args.param)
         values = check_values(args.param, args.values)
         check_jobs(args.jobs)
-        scenario = Scenario.load(args.scenario, args.config)
-        duration = scenario.duration_s(args.duration)
-    except (ValueError, ExperimentError) as exc:
+    except ValueError as exc:
         parser.error(str(exc))
+    # everything that can be known before the first run: the files, the duration, --out
+    scenario = Scenario.load(args.scenario, args.config)
+    duration = scenario.duration_s(args.duration)
+    for warning in scenario.warnings:
+        print(f"{PROG}: warning: {warning}", file=sys.stderr, flush=True)
     out: Path = args.out or Path("out") / f"sweep-{args.law}-{args.param.replace('.', '-')}"
-    try:
-        out.mkdir(parents=True, exist_ok=True)
-    except OSError as exc:
-        parser.error(f"--out: cannot create {out}: {exc.strerror}")
+    prepare_out(out, overwrite=args.overwrite, outputs=OUTPUTS)
     print(f"[{args.law}] sweeping {args.param} over {values} in the {args.scenario} scenario, {duration:g} s each, "
           f"{args.state} state, {min(args.jobs, len(values))} process(es)", flush=True)
     result = run_sweep(scenario, args.law, args.param, values, duration_s=duration, state_source=args.state,
                        jobs=args.jobs, linear=not args.no_linear, bag_dir=out / "bags" if args.keep_bags else None,
                        progress=lambda line: print(line, flush=True), meter=f"[{args.law}] {args.param}")
-    result["command"] = "flexbase-sweep " + " ".join(sys.argv[1:] if argv is None else argv)
+    result["command"] = "flexbase-sweep " + " ".join(argv)
     target = out / "sweep.json"
     target.write_text(json.dumps(jsonable(result), indent=2, allow_nan=False) + "\n", encoding="utf-8")
     figure = out / "sweep.png"
@@ -97,11 +111,14 @@ def main(argv: Sequence[str] | None = None) -> int:
     if best is None:
         print("no value was usable (every run diverged, reached a torque limit or did not settle)")
     else:
-        print(f"best {args.param} = {best['value']:g}: settling {best.get('base_settling_time_s')}, RMS deflection "
-              f"{best.get('base_rms_deflection_m')}, peak effort ratio {best.get('max_effort_ratio')}")
+        print(f"best {args.param} = {best['value']:g}: settling {settling(best.get('base_settling_time_s'))}, "
+              f"RMS deflection {millimetres(best.get('base_rms_deflection_m'))}, "
+              f"peak effort ratio {ratio(best.get('max_effort_ratio'))}")
     print(f"wrote {target} and {figure}")
     errors = [p for p in result["points"] if p.get("error")]
-    return 1 if len(errors) == len(result["points"]) else 0
+    if len(errors) == len(result["points"]):
+        raise UserError(f"no value could run: {errors[0]['error']}", code=1)
+    return 0
 
 
 if __name__ == "__main__":

@@ -9,9 +9,9 @@ from __future__ import annotations
 import math
 import sys
 import time
-from pathlib import Path
 from collections.abc import Callable, Iterable, Mapping, Sequence
 from dataclasses import dataclass
+from pathlib import Path
 from typing import Any
 
 import rclpy

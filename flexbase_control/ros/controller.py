@@ -223,6 +223,7 @@ class ControllerNode(Node):
         self.estimate_wait_timeouts = 0
         self.clock_s: float | None = None
         self.last_mode = None
+        self._said_waiting = ""  # the input whose absence was last logged (once per input)
         self.internal_errors = 0
         self._last_error_log = -math.inf
         self._last_mode_log = -math.inf
@@ -398,6 +399,7 @@ class ControllerNode(Node):
                 self.clock_s = stamp
         now = self._now_s()
         if now is None:
+            self._say_waiting()
             return  # simulation time has not started
         tag = None
         if msg is not None:
@@ -422,6 +424,7 @@ class ControllerNode(Node):
         if base_age < -self.base_stamps.max_future_s:
             base_age = math.inf
         if self.joint_stamp_s == -math.inf:
+            self._say_waiting()
             return  # nothing to act on yet: publish nothing rather than a guess
         tau = self.core.step(now, self.q_m, self.dq_m, self.base if self.have_base else None, joint_age, base_age)
         self.pub_command.publish(self.command.write(tau[self._command_order]))
@@ -429,6 +432,21 @@ class ControllerNode(Node):
         if mode != self.last_mode:
             self._log_mode(mode)
             self.last_mode = mode
+
+    def waiting_for(self) -> str:
+        """The input the controller waits for before its first torque ('' once it runs): /clock, /joint_states."""
+        if self.joint_stamp_s != -math.inf:
+            return ""
+        if self.use_sim_time and not self._time_from_joint_states and self.clock_s is None:
+            return TOPIC_CLOCK
+        return TOPIC_JOINT_STATES
+
+    def _say_waiting(self) -> None:
+        """Log once per input that the controller waits for it (a controller started alone would look hung)."""
+        waiting = self.waiting_for()
+        if waiting and waiting != self._said_waiting:
+            self._said_waiting = waiting
+            self.get_logger().info(f"waiting for the first message on {waiting}: no torques until it comes")
 
     def _read_joint_state(self, raw: bytes, now: float) -> bool:
         """Take the joint state in (True), or count its fault (False)."""
@@ -573,6 +591,10 @@ class ControllerNode(Node):
                   "torques_rejected": core.guard.rejected, "faults_total": self.faults.total(),
                   **{f"cycles_in_{m}": c for m, c in core.mode_counts.items()}, **self.faults.as_values()}
         message = f"{core.law_name} {mode} at {summary['rate_hz']:.0f} Hz"
+        values["waiting_for"] = waiting = self.waiting_for()
+        if waiting:
+            self._say_waiting()  # a triggered loop runs no cycle before its first joint state
+            message = f"waiting for {waiting}: no torques published yet"
         stamp = self.clock_s if self.use_sim_time else None
         self.pub_diagnostics.publish(diagnostic_array(self, [status(f"{self.get_name()}: control loop", level,
                                                                       message, values)], stamp))

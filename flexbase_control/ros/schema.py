@@ -181,7 +181,8 @@ class ParameterSchema:
         if value is None or self.dynamic_typing:  # unset; a dynamic one is checked by problem()
             return ""
         element = self.type.removesuffix("_array")
-        checks = {"bool": lambda v: isinstance(v, bool), "int": lambda v: isinstance(v, int) and not isinstance(v, bool),
+        checks = {"bool": lambda v: isinstance(v, bool),
+                  "int": lambda v: isinstance(v, int) and not isinstance(v, bool),
                   "double": lambda v: isinstance(v, float), "string": lambda v: isinstance(v, str)}
         words = {"bool": "true or false", "int": "an integer", "double": "a number with a decimal point (3.0, not 3)",
                  "string": "a string"}

@@ -51,7 +51,7 @@ def read_params_file(path: str | Path) -> dict[str, dict[str, Any]]:
     except FileNotFoundError as exc:
         raise ConfigError(str(exc)) from None
     try:
-        tree = yaml.load(resolved.read_text(), Loader=_Loader)  # noqa: S506 (a safe loader)
+        tree = yaml.load(resolved.read_text(), Loader=_Loader)
     except yaml.YAMLError as exc:
         raise ConfigError(f"{resolved}: not valid YAML ({exc})") from None
     if tree is None:

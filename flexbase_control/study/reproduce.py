@@ -45,6 +45,7 @@ from flexbase_control.study.friction import ReproduceError
 from flexbase_control.study.linear import linearize
 from flexbase_control.study.progress import SimulatedTime
 from flexbase_control.study.sweep import simulate, summary
+from flexbase_control.study.wording import metrics_line
 from flexbase_control.study.workers import Workers
 
 #: the paper's release settling times (Section VI-C) as printed
@@ -194,17 +195,31 @@ def _remove_old_bags(out: Path, scenario: str, laws: Sequence[str]) -> None:
             shutil.rmtree(bag)
 
 
+def check_reproduction(out: Path, *, laws: Sequence[str], durations: Mapping[str, float],
+                       extra_config: Sequence[str | Path] = (), overwrite: bool = False) -> tuple[Scenario, Scenario]:
+    """Everything a reproduction can be refused for before it runs; its two scenarios (release, disturbance).
+
+    The parameter files (ExperimentError), each duration against its scenario's start, and an
+    ``out`` that holds bags of these laws (ReproduceError, unless ``overwrite``).
+    """
+    scenarios = (Scenario.load("release", extra_config), Scenario.load("disturbance", extra_config))
+    for scenario in scenarios:
+        scenario.duration_s(durations[scenario.name])
+        existing = [law for law in laws if (out / scenario.name / law / "bag").exists()]
+        if existing and not overwrite:
+            raise ReproduceError(f"--out: {out / scenario.name} already holds bags of {', '.join(existing)}: "
+                                 "nothing was run; give --overwrite to replace them, or a new --out")
+    return scenarios
+
+
 def reproduce(out: Path, *, laws: Sequence[str] = LAW_NAMES, durations: Mapping[str, float] = DURATIONS_S,
               sweeps: bool = True, jobs: int = 1, extra_config: Sequence[str | Path] = (), overwrite: bool = False,
               progress: Callable[[str], None] | None = None) -> dict[str, Any]:
     """Run everything the results need into ``out``; the JSON-ready reproduction (claims included)."""
     say = progress or (lambda line: None)
-    release = Scenario.load("release", extra_config)
-    disturbance = Scenario.load("disturbance", extra_config)
+    release, disturbance = check_reproduction(out, laws=laws, durations=durations, extra_config=extra_config,
+                                              overwrite=overwrite)
     for name in ("release", "disturbance"):
-        existing = [law for law in laws if (out / name / law / "bag").exists()]
-        if existing and not overwrite:
-            raise ReproduceError(f"{out / name} already holds bags of {existing}: use --overwrite or a new --out")
         _remove_old_bags(out, name, laws)
     started = datetime.datetime.now(datetime.UTC)
     reproduction: dict[str, Any] = {
@@ -225,8 +240,7 @@ def reproduce(out: Path, *, laws: Sequence[str] = LAW_NAMES, durations: Mapping[
             tasks = [BagTask(scenario, law, str(out / name), durations[name], state) for law in laws]
             with SimulatedTime(durations[name] * len(laws), f"  {name}") as meter:
                 def finished(r: dict[str, Any], meter: SimulatedTime = meter) -> None:
-                    say(f"  {r['law']}: settling {r['metrics']['base_settling_time_s']}, peak "
-                        f"{r['metrics']['base_peak_deflection_m']:.4f} m ({r['wall_s']:.0f} s wall)")
+                    say(f"  {r['law']}: {metrics_line(r['metrics'])} ({r['wall_s']:.0f} s wall)")
                     meter.advance(r["simulated_s"])
 
                 results = workers.map(run_bag_task, tasks, finished)

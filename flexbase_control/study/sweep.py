@@ -35,6 +35,7 @@ from flexbase_control.study.analysis import FACT_KEYS, RunData, ScenarioFacts, m
 from flexbase_control.study.experiment import ExperimentError, OfflineLoop, Scenario, StepRecord, drive
 from flexbase_control.study.linear import linearize
 from flexbase_control.study.progress import SimulatedTime
+from flexbase_control.study.wording import millimetres, ratio, settling
 from flexbase_control.study.workers import Workers, check_jobs
 from flexbase_control.topics import TOPIC_BASE_TRUTH, TOPIC_EFFORT_COMMANDS
 
@@ -244,12 +245,10 @@ def run_sweep(scenario: Scenario, law: str, param: str, values: Sequence[float],
 def _progress_line(law: str, param: str, point: Mapping[str, Any]) -> str:
     if point.get("error"):
         return f"[{law}] {param} = {point['value']:g}: error {point['error']}"
-    settle = point.get("base_settling_time_s")
     status = "DIVERGED" if point.get("diverged") else "ok"
-    return (f"[{law}] {param} = {point['value']:g}: {status}, settling "
-            f"{'-' if settle is None else f'{settle:.3f} s'}, RMS deflection "
-            f"{1e3 * (point.get('base_rms_deflection_m') or math.nan):.2f} mm, peak effort ratio "
-            f"{point.get('max_effort_ratio') or math.nan:.2f}")
+    return (f"[{law}] {param} = {point['value']:g}: {status}, settling {settling(point.get('base_settling_time_s'))}, "
+            f"RMS deflection {millimetres(point.get('base_rms_deflection_m'))}, "
+            f"peak effort ratio {ratio(point.get('max_effort_ratio'))}")
 
 
 # ---------------------------------------------------------------------------------------------
