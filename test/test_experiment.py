@@ -85,9 +85,11 @@ def test_bad_arguments_are_refused(tmp_path, capsys):
                  ["--scenario", "release", "--laws", "pa,mpc", "--out", str(tmp_path)],
                  ["--scenario", "release", "--duration", "-1", "--out", str(tmp_path)],
                  ["--scenario", "release", "--config", str(tmp_path / "missing.yaml"), "--out", str(tmp_path)]):
-        with pytest.raises(SystemExit) as exc:
-            main(argv)
-        assert exc.value.code == 2
+        try:
+            code = main(argv)  # a file's problem: one line and exit code 2
+        except SystemExit as exc:  # an option's: argparse's usage and exit code 2
+            code = exc.code
+        assert code == 2, argv
 
 
 def test_laws_in_parallel_give_the_same_bags_as_one_after_the_other(tmp_path, monkeypatch):

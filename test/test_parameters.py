@@ -194,6 +194,9 @@ def build_table(declared: Sequence[Declared], meaning: Mapping[str, Sequence[Val
     return cases
 
 
+#: on: an unknown parameter is a warning (test/test_user_errors.py runs the unknown names themselves)
+ALLOW_UNKNOWN = [ok("on: unknown names are warned of", True)]
+
 #: what loading a model refuses (a missing file ...); the empty name is the schema's (not_empty)
 MODEL_FILE = [bad("missing file", "no_such_robot.xml"), bad("missing path", "/nonexistent/robot.xml"),
               bad("a directory", str(ROOT)), bad("not an MJCF file", str(ROOT / "package.xml")),
@@ -222,6 +225,7 @@ JOINTS = [bad("too few", ARM[:6]), bad("too many", [*ARM, "joint8"]), bad("unkno
 # controller (the gains' bounds are the schema's, which test_schemas.py holds to the core's gain table)
 
 CONTROLLER_MEANING: dict[str, list[Value]] = {
+    "allow_unknown_parameters": ALLOW_UNKNOWN,
     "law": [ok("another law", "lvd")],
     "model_file": MODEL_FILE,
     **spring(),
@@ -239,6 +243,7 @@ CONTROLLER_MEANING: dict[str, list[Value]] = {
 # estimator (the filter's bounds are the schema's, which test_schemas.py holds to EstimatorConfig's)
 
 ESTIMATOR_MEANING: dict[str, list[Value]] = {
+    "allow_unknown_parameters": ALLOW_UNKNOWN,
     "model_file": MODEL_FILE,
     # the filter needs no rest point and checks none (the controller and the sim bridge refuse such a spring)
     **spring(carries_the_robot=False),
@@ -259,6 +264,7 @@ ESTIMATOR_MEANING: dict[str, list[Value]] = {
 # sim bridge
 
 SIM_BRIDGE_MEANING: dict[str, list[Value]] = {
+    "allow_unknown_parameters": ALLOW_UNKNOWN,
     "scenario": [ok("release", "release")],
     "model_file": MODEL_FILE,
     **spring(),
@@ -298,6 +304,7 @@ def recorder_meaning(tmp: Path) -> dict[str, list[Value]]:
     (tmp / "a_file").write_text("x")
     unwritable = "/proc/flexbase_parameters_test/bag"  # not even root creates directories in /proc
     return {
+        "allow_unknown_parameters": ALLOW_UNKNOWN,
         # empty: ./flexbase_<UTC time> (documented; not started here, it would write into the working directory)
         "output_dir": [bad("exists already", str(tmp / "exists")), bad("parent is a file", str(tmp / "a_file" / "b")),
                        bad("parent not writable", unwritable)],

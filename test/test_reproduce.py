@@ -23,7 +23,7 @@ from flexbase_control.study.friction import (
     write_friction_to_config,
 )
 from flexbase_control.study.reproduce import evaluate_claims
-from flexbase_control.study.results_doc import render_results
+from flexbase_control.study.results_doc import README_BEGIN, README_END, render_results
 
 # ---- the search, on a settling time with the shape the real one has: falling, in steps
 
@@ -189,10 +189,12 @@ def test_a_short_run_end_to_end_and_its_rerendering(tmp_path):
     """Two laws, 1 s per scenario (the disturbance moved to 0.3 s by an extra parameter file)."""
     early = tmp_path / "early_disturbance.yaml"
     early.write_text("sim_bridge:\n  ros__parameters:\n    disturbance:\n      start_s: 0.3\n")
-    out, results = tmp_path / "run", tmp_path / "results.md"
+    out = tmp_path / "run"
+    results = out / "results.md"  # a run writes nothing outside --out
     argv = ["--quick", "--out", str(out), "--laws", "ci,pa", "--release-duration", "1.0", "--disturbance-duration",
-            "1.0", "--config", str(early), "--jobs", "1", "--results", str(results)]
+            "1.0", "--config", str(early), "--jobs", "1"]
     assert main(argv) == 0
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["early_disturbance.yaml", "run"]
     reproduction = json.loads((out / "reproduction.json").read_text())
     assert set(reproduction["release"]["laws"]) == {"ci", "pa"}
     # the release starts from -7.5 cm; the disturbance run deflects the base, mostly along z
@@ -207,7 +209,13 @@ def test_a_short_run_end_to_end_and_its_rerendering(tmp_path):
     text = results.read_text()
     assert "## The base estimate in the release runs" in text and "| PA |" in text.split("release runs")[1]
     assert "| CI | 2.5 s |" in text and "| PA | less than 1.5 s |" in text
-    assert main(argv) == 1  # the bags exist: refused without --overwrite
-    rerendered = tmp_path / "again.md"
-    assert main(["--render-only", str(out / "reproduction.json"), "--out", str(out), "--results", str(rerendered)]) == 0
-    assert rerendered.read_text() == text
+    assert main(argv) == 2  # the bags exist: refused before anything runs, without --overwrite
+    # --write-docs: the repository's docs/results.md and README block, from the saved reproduction
+    repo = tmp_path / "repo"
+    (repo / "docs").mkdir(parents=True)
+    (repo / "README.md").write_text(f"# x\n\n{README_BEGIN}\nstale block\n{README_END}\n\nafter\n")
+    again = tmp_path / "again"
+    assert main(["--render-only", str(out / "reproduction.json"), "--out", str(again), "--write-docs", str(repo)]) == 0
+    assert (again / "results.md").read_text() == text == (repo / "docs" / "results.md").read_text()
+    readme = (repo / "README.md").read_text()
+    assert "stale block" not in readme and "| CI | 2.5 s |" in readme and readme.endswith("after\n")

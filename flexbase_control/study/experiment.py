@@ -71,7 +71,10 @@ class Scenario:
             raise ExperimentError(f"--scenario: unknown scenario {name!r} (known: {', '.join(SCENARIOS)})")
         try:
             preset = resolve_config(f"scenario_{name}.yaml")
-            extra = [resolve_config(f) for f in extra_files]
+            try:
+                extra = [resolve_config(f) for f in extra_files]
+            except FileNotFoundError as exc:
+                raise ConfigError(f"--config: {exc}") from None
             experiment = node_parameters([preset, *extra], "experiment")
             gains = resolve_config(experiment.get("gains", "gains_table1.yaml"))
             files = [gains, preset, *extra]
