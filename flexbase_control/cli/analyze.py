@@ -80,7 +80,8 @@ def _main(argv: list[str]) -> int:
     # before any metric is computed: every bag is a bag, and --out can take the results
     for bag in args.bags:
         check_bag_path(bag)
-    prepare_out(out_dir, overwrite=args.overwrite, outputs=OUTPUTS)
+    # created with the first result: a bag that turns out unreadable leaves nothing behind
+    prepare_out(out_dir, overwrite=args.overwrite, outputs=OUTPUTS, create=False)
     results: dict[str, dict[str, Any]] = {}
     for bag in args.bags:
         run = load_run(bag, overrides)

@@ -100,6 +100,16 @@ def unflatten(params: Mapping[str, Any]) -> dict[str, Any]:
     return tree
 
 
+def declared_parameters(files: Iterable[str | Path], node: str) -> dict[str, Any]:
+    """The parameters ``node`` takes from these files: what its schema declares, as the node reads them.
+
+    An unknown name that :func:`check_files` let pass (``allow_unknown_parameters``) is dropped
+    here, as the node ignores it.
+    """
+    node_schema = _schemas()[node]
+    return {name: value for name, value in node_parameters(files, node).items() if name in node_schema}
+
+
 def _schemas() -> dict[str, schema.NodeSchema]:
     """The schema of every section a file may hold but ``/**``: the nodes' and the experiment's."""
     return {**{node_schema.node: node_schema for node_schema in schema.all_schemas()},

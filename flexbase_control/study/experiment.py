@@ -32,7 +32,7 @@ from flexbase_control.core.estimation import BaseEstimator, EstimatorConfig
 from flexbase_control.core.model import RobotModel
 from flexbase_control.core.stiffness import stiffness_from_config
 from flexbase_control.paths import resolve_config, resolve_model
-from flexbase_control.study.config import ConfigError, check_files, node_parameters, section
+from flexbase_control.study.config import ConfigError, check_files, declared_parameters, node_parameters, section
 from flexbase_control.topics import TOPIC_BASE_STATE, TOPIC_BASE_TRUTH, TOPIC_MOMENTUM
 from sim_bridge.scenario import ScenarioError, scenario_camera, scenario_plant
 
@@ -79,8 +79,9 @@ class Scenario:
             gains = resolve_config(experiment.get("gains", "gains_table1.yaml"))
             files = [gains, preset, *extra]
             warnings = check_files(files)
-            scenario = cls(name, files, node_parameters(files, "sim_bridge"), node_parameters(files, "estimator"),
-                           node_parameters(files, "controller"), node_parameters(files, "experiment"), warnings)
+            scenario = cls(name, files, *(declared_parameters(files, node)
+                                          for node in ("sim_bridge", "estimator", "controller", "experiment")),
+                           warnings)
             for model in {scenario.model_file, scenario.bridge.get("model_file", scenario.model_file)}:
                 resolve_model(model)
             return scenario

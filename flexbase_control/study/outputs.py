@@ -41,8 +41,8 @@ def holds_files(out: Path) -> bool:
 
 
 def prepare_out(out: Path, *, overwrite: bool, outputs: Iterable[str], resume: bool = False,
-                option: str = "--out", hint: str = "") -> None:
-    """Check ``out`` before anything runs, then create it.
+                option: str = "--out", hint: str = "", create: bool = True) -> None:
+    """Check ``out`` before anything runs, then create it (unless not ``create``: its writer will).
 
     An ``out`` that holds files is refused unless ``overwrite`` (then the entries matching
     ``outputs``, glob patterns of what the command writes, are removed first) or ``resume``
@@ -60,6 +60,8 @@ def prepare_out(out: Path, *, overwrite: bool, outputs: Iterable[str], resume: b
                     shutil.rmtree(entry)
                 else:
                     entry.unlink()
+    if not create:
+        return
     try:
         out.mkdir(parents=True, exist_ok=True)
     except OSError as exc:
