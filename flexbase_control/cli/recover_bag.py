@@ -15,7 +15,8 @@ from flexbase_control.bag.recovery import recover_bag
 
 def main(argv: Sequence[str] | None = None) -> int:
     """Command line of :func:`recover_bag`: ``flexbase-recover-bag BAG_DIR [BAG_DIR ...]``."""
-    parser = argparse.ArgumentParser(description="Make rosbag2 MCAP bags of a killed recorder readable again.")
+    parser = argparse.ArgumentParser(prog="flexbase-recover-bag",
+                                     description="Make rosbag2 MCAP bags of a killed recorder readable again.")
     parser.add_argument("bags", nargs="+", type=Path, help="bag directories")
     options = parser.parse_args(argv)
     logging.basicConfig(level=logging.INFO, format="%(message)s")
@@ -24,7 +25,7 @@ def main(argv: Sequence[str] | None = None) -> int:
         try:
             print(recover_bag(bag))
         except (BagError, OSError) as exc:
-            print(f"error: {exc}", file=sys.stderr)
+            print(f"flexbase-recover-bag: error: {exc}", file=sys.stderr)
             code = 1
     return code
 
