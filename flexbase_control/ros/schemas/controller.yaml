@@ -342,3 +342,8 @@ controller:
       validation:
         gt<>: [0.0]
         lt_eq<>: [10.0]
+  allow_unknown_parameters:
+    type: bool
+    default_value: false
+    read_only: true
+    description: "a parameter the files give this node that it does not declare (a typo), or one in /** that no node declares, is logged as a warning instead of refused"

@@ -273,3 +273,8 @@ estimator:
     default_value: true
     read_only: true
     description: "configure and activate at start (false: wait in unconfigured for the lifecycle transitions)"
+  allow_unknown_parameters:
+    type: bool
+    default_value: false
+    read_only: true
+    description: "a parameter the files give this node that it does not declare (a typo), or one in /** that no node declares, is logged as a warning instead of refused"
