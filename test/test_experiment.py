@@ -13,7 +13,7 @@ import pytest
 
 from flexbase_control.bag import bag_custom_data, read_bag
 from flexbase_control.cli.experiment import main
-from flexbase_control.study import workers
+from flexbase_control.study import executor
 from flexbase_control.study.analysis import compute_metrics
 from flexbase_control.study.experiment import (
     DIVERGED_BASE_M,
@@ -95,7 +95,7 @@ def test_laws_in_parallel_give_the_same_bags_as_one_after_the_other(tmp_path, mo
     may change."""
     runs = {}
     for jobs, start_method in ((1, None), (2, "fork"), (2, "spawn")):
-        monkeypatch.setattr(workers, "worker_start_method", lambda method=start_method: method)
+        monkeypatch.setattr(executor, "worker_start_method", lambda method=start_method: method)
         out = tmp_path / f"jobs{jobs}{start_method}"
         assert main(["--scenario", "release", "--laws", "ci,pa", "--duration", "0.8", "--out", str(out),
                      "--jobs", str(jobs), "--no-report"]) == 0
@@ -107,9 +107,9 @@ def test_laws_in_parallel_give_the_same_bags_as_one_after_the_other(tmp_path, mo
 
 def test_workers_fork_only_without_ros_middleware_in_the_process(monkeypatch):
     monkeypatch.setitem(sys.modules, "rclpy", object())
-    assert workers.worker_start_method() == "spawn"
+    assert executor.worker_start_method() == "spawn"
     monkeypatch.delitem(sys.modules, "rclpy")
-    assert workers.worker_start_method() == ("fork" if sys.platform.startswith("linux") else "spawn")
+    assert executor.worker_start_method() == ("fork" if sys.platform.startswith("linux") else "spawn")
 
 
 @pytest.mark.parametrize("joint_speed, base_offset, reason", [

@@ -29,3 +29,11 @@ def positive_float(text: str) -> float:
     if not (math.isfinite(value) and value > 0):
         raise argparse.ArgumentTypeError(f"must be a positive number, got {text}")
     return value
+
+
+def add_scheduler_argument(parser: argparse.ArgumentParser) -> None:
+    """``--scheduler ADDRESS``: run the command's parallel work on a Dask distributed cluster (study.executor)."""
+    parser.add_argument("--scheduler", default=None, metavar="ADDRESS",
+                        help="run the parallel work on the Dask distributed cluster of this scheduler "
+                             "(e.g. tcp://host:8786; --jobs is then the cluster's worker threads); "
+                             "default: --jobs local processes")

@@ -11,6 +11,7 @@ from pathlib import Path
 from flexbase_control.cli.args import parse_laws, positive_float
 from flexbase_control.core.laws.params import LAW_NAMES
 from flexbase_control.study.analysis import compute_metrics, write_metrics_json
+from flexbase_control.study.executor import open_executor
 from flexbase_control.study.experiment import (
     SCENARIOS,
     ExperimentError,
@@ -22,7 +23,6 @@ from flexbase_control.study.experiment import (
 from flexbase_control.study.progress import SimulatedTime
 from flexbase_control.study.report import write_report
 from flexbase_control.study.ros_runs import run_ros
-from flexbase_control.study.workers import Workers
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -78,7 +78,7 @@ def main(argv: Sequence[str] | None = None) -> int:
         print(f"{len(args.laws)} laws, {args.scenario} scenario, {duration:.1f} s each, offline transport, "
               f"{args.state} state, {args.jobs} at a time ...", flush=True)
         try:
-            with Workers(args.jobs) as workers, SimulatedTime(duration * len(args.laws), "all laws") as meter:
+            with open_executor(args.jobs) as workers, SimulatedTime(duration * len(args.laws), "all laws") as meter:
                 tasks = [(args.scenario, tuple(args.config), law, out, duration, args.state) for law in args.laws]
 
                 def finished(result: RunResult) -> None:

@@ -11,9 +11,10 @@ import sys
 from collections.abc import Callable, Sequence
 from pathlib import Path
 
-from flexbase_control.cli.args import parse_laws, positive_float
+from flexbase_control.cli.args import add_scheduler_argument, parse_laws, positive_float
 from flexbase_control.core.laws.params import LAW_NAMES
 from flexbase_control.paths import resolve_config
+from flexbase_control.study.executor import ExecutorError, check_jobs, open_executor
 from flexbase_control.study.experiment import ExperimentError, Scenario
 from flexbase_control.study.friction import (
     FRICTION_DURATION_S,
@@ -29,7 +30,6 @@ from flexbase_control.study.friction import (
 )
 from flexbase_control.study.reproduce import DURATIONS_S, QUICK_DURATIONS_S, reproduce, write_json
 from flexbase_control.study.results_doc import README_BEGIN, render_results, update_readme, verdict
-from flexbase_control.study.workers import Workers, check_jobs
 
 # ---------------------------------------------------------------------------------------------
 # command line
@@ -84,6 +84,7 @@ def build_parser() -> argparse.ArgumentParser:
     run.add_argument("--overwrite", action="store_true", help="replace the bags of an earlier run in DIR")
     run.add_argument("--render-only", type=Path, default=None, metavar="JSON",
                      help="rewrite the Markdown from a saved DIR/reproduction.json without running anything")
+    add_scheduler_argument(run)
     ident = commands.add_parser("identify-friction", help="identify the guide friction from CI's settling time")
     ident.add_argument("--out", type=Path, default=Path("out/reproduce"), metavar="DIR")
     ident.add_argument("--stiction", type=float, default=FRICTION_STICTION_N, metavar="N",
@@ -105,6 +106,7 @@ def build_parser() -> argparse.ArgumentParser:
                        help="take an earlier DIR/friction.json instead of searching (with --write-config)")
     ident.add_argument("--config-file", type=Path, default=None, metavar="YAML",
                        help="the scenario file --write-config rewrites (default: the package's scenario_release.yaml)")
+    add_scheduler_argument(ident)
     return parser
 
 
@@ -146,7 +148,11 @@ def _main_identify(parser: argparse.ArgumentParser, args: argparse.Namespace, ar
     else:
         say(f"identifying the guide friction: stiction {args.stiction:g} N fixed, viscous in "
             f"{list(args.viscous_range)} N s/m, CI's settling target {args.target:g} s")
-        with Workers(args.jobs) as workers:
+        try:
+            workers = open_executor(args.jobs, args.scheduler)
+        except ExecutorError as exc:
+            parser.error(str(exc))
+        with workers:
             record = identify_friction(scenario, stiction_n=args.stiction, target_s=args.target,
                                        viscous_range=args.viscous_range, grid_points=args.grid_points,
                                        tolerance=args.tolerance, duration_s=args.duration,
@@ -186,8 +192,9 @@ def _main_run(parser: argparse.ArgumentParser, args: argparse.Namespace, argv: S
         try:
             reproduction = reproduce(args.out, laws=args.laws, durations=durations,
                                      sweeps=not (args.quick or args.no_sweeps), jobs=args.jobs,
-                                     extra_config=args.config, overwrite=args.overwrite, progress=say)
-        except (ExperimentError, ReproduceError) as exc:
+                                     extra_config=args.config, overwrite=args.overwrite, progress=say,
+                                     scheduler=args.scheduler)
+        except (ExperimentError, ReproduceError, ExecutorError) as exc:
             print(f"flexbase-reproduce: error: {exc}", file=sys.stderr)
             return 1
         reproduction["command"] = _command_line(argv)

@@ -11,11 +11,12 @@ import sys
 from collections.abc import Sequence
 from pathlib import Path
 
+from flexbase_control.cli.args import add_scheduler_argument
 from flexbase_control.core.laws.params import LAW_NAMES
 from flexbase_control.study.analysis import jsonable
+from flexbase_control.study.executor import ExecutorError, check_jobs
 from flexbase_control.study.experiment import SCENARIOS, ExperimentError, Scenario
 from flexbase_control.study.sweep import check_sweep_param, check_values, figure_sweep, run_sweep
-from flexbase_control.study.workers import check_jobs
 
 
 def parse_values(text: str) -> list[float]:
@@ -63,6 +64,7 @@ def build_parser() -> argparse.ArgumentParser:
                         help="extra ROS parameter files, applied after the preset (repeatable)")
     parser.add_argument("--no-linear", action="store_true", help="skip the linearised base-mode eigenvalues")
     parser.add_argument("--keep-bags", action="store_true", help="write a bag per value under DIR/bags")
+    add_scheduler_argument(parser)
     return parser
 
 
@@ -85,9 +87,13 @@ def main(argv: Sequence[str] | None = None) -> int:
         parser.error(f"--out: cannot create {out}: {exc.strerror}")
     print(f"[{args.law}] sweeping {args.param} over {values} in the {args.scenario} scenario, {duration:g} s each, "
           f"{args.state} state, {min(args.jobs, len(values))} process(es)", flush=True)
-    result = run_sweep(scenario, args.law, args.param, values, duration_s=duration, state_source=args.state,
-                       jobs=args.jobs, linear=not args.no_linear, bag_dir=out / "bags" if args.keep_bags else None,
-                       progress=lambda line: print(line, flush=True), meter=f"[{args.law}] {args.param}")
+    try:
+        result = run_sweep(scenario, args.law, args.param, values, duration_s=duration, state_source=args.state,
+                           jobs=args.jobs, linear=not args.no_linear, bag_dir=out / "bags" if args.keep_bags else None,
+                           progress=lambda line: print(line, flush=True), meter=f"[{args.law}] {args.param}",
+                           scheduler=args.scheduler)
+    except ExecutorError as exc:
+        parser.error(str(exc))
     result["command"] = "flexbase-sweep " + " ".join(sys.argv[1:] if argv is None else argv)
     target = out / "sweep.json"
     target.write_text(json.dumps(jsonable(result), indent=2, allow_nan=False) + "\n", encoding="utf-8")

@@ -151,13 +151,13 @@ def offline_rtf(duration_s: float) -> float:
     """Simulated seconds per wall second of flexbase-experiment --transport offline (bags written), all laws,
     one worker process per core (``--jobs`` = the number of cores)."""
     from flexbase_control.core.controller import compile_kernels
+    from flexbase_control.study.executor import open_executor
     from flexbase_control.study.experiment import run_offline_task
-    from flexbase_control.study.workers import Workers
 
-    compile_kernels()  # loading the compiled kernels is start-up, as Workers does it before its workers start
+    compile_kernels()  # loading the compiled kernels is start-up, as the local executor does before forking
     with tempfile.TemporaryDirectory() as tmp:
         wall0 = time.perf_counter()
-        with Workers(os.cpu_count() or 1) as workers:
+        with open_executor(os.cpu_count() or 1) as workers:
             results = workers.map(run_offline_task, [("release", (), law, Path(tmp), duration_s, "estimated")
                                                   for law in LAW_NAMES])
         return sum(r.simulated_s for r in results) / (time.perf_counter() - wall0)

@@ -21,9 +21,9 @@ import yaml
 
 from flexbase_control.core.laws.params import LAW_NAMES
 from flexbase_control.study.analysis import SETTLING_FRACTION
+from flexbase_control.study.executor import Executor, open_executor
 from flexbase_control.study.experiment import OfflineLoop, Scenario
 from flexbase_control.study.sweep import simulate, summary
-from flexbase_control.study.workers import Workers
 
 #: friction identification defaults (see identify_friction)
 FRICTION_TARGET_S = 2.5
@@ -166,7 +166,7 @@ def identify_friction(scenario: Scenario, *, stiction_n: float = FRICTION_STICTI
                       viscous_range: tuple[float, float] = FRICTION_VISCOUS_RANGE,
                       grid_points: int = FRICTION_GRID_POINTS, tolerance: float = FRICTION_TOLERANCE_NS_PER_M,
                       duration_s: float = FRICTION_DURATION_S, alternatives: Sequence[float] = (),
-                      predict: bool = True, sensitivity: bool = True, workers: Workers | None = None,
+                      predict: bool = True, sensitivity: bool = True, workers: Executor | None = None,
                       progress: Callable[[str], None] | None = None) -> dict[str, Any]:
     """Identify the guide friction from CI's release settling time; a JSON-ready record.
 
@@ -181,11 +181,9 @@ def identify_friction(scenario: Scenario, *, stiction_n: float = FRICTION_STICTI
     (how much the predictions depend on the choice that identifiability forced).
     """
     own = workers is None
-    workers = workers if workers is not None else Workers(1)
+    workers = workers if workers is not None else open_executor(1)
     say = progress or (lambda line: None)
     try:
-        if own:
-            workers.__enter__()
         primary = _identify_one(scenario, stiction_n, target_s, viscous_range, grid_points, tolerance, duration_s,
                                 workers, say)
         offset = np.asarray(scenario.bridge.get("initial.base_offset_m", [0.0]), dtype=float)
@@ -211,7 +209,7 @@ def identify_friction(scenario: Scenario, *, stiction_n: float = FRICTION_STICTI
             record["alternatives"].append(alternative)
     finally:
         if own:
-            workers.__exit__(None, None, None)
+            workers.close()
     return record
 
 
@@ -231,7 +229,7 @@ def stick_zone_mm(record: Mapping[str, Any]) -> float:
 
 
 def _identify_one(scenario: Scenario, stiction_n: float, target_s: float, viscous_range: tuple[float, float],
-                  grid_points: int, tolerance: float, duration_s: float, workers: Workers,
+                  grid_points: int, tolerance: float, duration_s: float, workers: Executor,
                   say: Callable[[str], None]) -> dict[str, Any]:
     def settling_of(values: list[float]) -> list[float | None]:
         tasks = [FrictionTask(scenario, "ci", v, stiction_n, duration_s) for v in values]
@@ -252,7 +250,7 @@ def _identify_one(scenario: Scenario, stiction_n: float, target_s: float, viscou
             "evaluations": [{"viscous_ns_per_m": v, "ci_settling_s": s} for v, s in search.evaluations.items()]}
 
 
-def _predictions(scenario: Scenario, viscous: float, stiction: float, duration_s: float, workers: Workers,
+def _predictions(scenario: Scenario, viscous: float, stiction: float, duration_s: float, workers: Executor,
                  say: Callable[[str], None]) -> dict[str, Any]:
     tasks = [FrictionTask(scenario, law, viscous, stiction, duration_s) for law in LAW_NAMES]
     results = workers.map(run_friction_task, tasks)
@@ -261,7 +259,7 @@ def _predictions(scenario: Scenario, viscous: float, stiction: float, duration_s
     return {r["law"]: r for r in results}
 
 
-def _sensitivity(scenario: Scenario, viscous: float, stiction: float, duration_s: float, workers: Workers,
+def _sensitivity(scenario: Scenario, viscous: float, stiction: float, duration_s: float, workers: Executor,
                  say: Callable[[str], None]) -> list[dict[str, Any]]:
     cases = [("viscous -20 %", viscous * (1 - VISCOUS_SENSITIVITY), stiction, None),
              ("viscous +20 %", viscous * (1 + VISCOUS_SENSITIVITY), stiction, None),

@@ -40,12 +40,12 @@ from flexbase_control.study.claims import (
     claim_e_ivd_tuning,
 )
 from flexbase_control.study.estimator_errors import run_estimator_errors
+from flexbase_control.study.executor import Executor, open_executor
 from flexbase_control.study.experiment import Scenario
 from flexbase_control.study.friction import ReproduceError
 from flexbase_control.study.linear import linearize
 from flexbase_control.study.progress import SimulatedTime
 from flexbase_control.study.sweep import simulate, summary
-from flexbase_control.study.workers import Workers
 
 #: the paper's release settling times (Section VI-C) as printed
 PAPER_RELEASE_TEXT = {"ci": "2.5 s", "ivd": "about 1.8 s", "lvd": "about 1.8 s", "pa": "less than 1.5 s"}
@@ -196,8 +196,11 @@ def _remove_old_bags(out: Path, scenario: str, laws: Sequence[str]) -> None:
 
 def reproduce(out: Path, *, laws: Sequence[str] = LAW_NAMES, durations: Mapping[str, float] = DURATIONS_S,
               sweeps: bool = True, jobs: int = 1, extra_config: Sequence[str | Path] = (), overwrite: bool = False,
-              progress: Callable[[str], None] | None = None) -> dict[str, Any]:
-    """Run everything the results need into ``out``; the JSON-ready reproduction (claims included)."""
+              progress: Callable[[str], None] | None = None, scheduler: str | None = None) -> dict[str, Any]:
+    """Run everything the results need into ``out``; the JSON-ready reproduction (claims included).
+
+    The runs go to ``jobs`` local processes, or to the Dask cluster at ``scheduler`` (study.executor).
+    """
     say = progress or (lambda line: None)
     release = Scenario.load("release", extra_config)
     disturbance = Scenario.load("disturbance", extra_config)
@@ -218,7 +221,7 @@ def reproduce(out: Path, *, laws: Sequence[str] = LAW_NAMES, durations: Mapping[
                                   "enable_threshold_m": release.controller.get("enable.threshold_m")},
                       "disturbance": {"start_s": disturbance.start_s}},
     }
-    with Workers(min(jobs, max(1, len(laws)))) as workers:
+    with open_executor(min(jobs, max(1, len(laws))), scheduler) as workers:
         for name, scenario, state in (("release", release, RELEASE_STATE),
                                       ("disturbance", disturbance, DISTURBANCE_STATE)):
             say(f"{name}: {', '.join(laws)}, {durations[name]:g} s, {state} state")
@@ -239,7 +242,7 @@ def reproduce(out: Path, *, laws: Sequence[str] = LAW_NAMES, durations: Mapping[
         reproduction["linear"] = linear_study(release, disturbance, laws)
         if sweeps:
             reproduction["sweeps"] = _run_sweeps(out, {"release": release, "disturbance": disturbance}, laws,
-                                                 workers.jobs, say)
+                                                 workers, say)
     from flexbase_control.study.report import write_report
 
     figures = []
@@ -251,7 +254,7 @@ def reproduce(out: Path, *, laws: Sequence[str] = LAW_NAMES, durations: Mapping[
     return reproduction
 
 
-def _run_sweeps(out: Path, scenarios: Mapping[str, Scenario], laws: Sequence[str], jobs: int,
+def _run_sweeps(out: Path, scenarios: Mapping[str, Scenario], laws: Sequence[str], workers: Executor,
                 say: Callable[[str], None]) -> dict[str, Any]:
     """The SWEEPS (true state), each written to DIR/sweeps/<scenario>-<law>-<gain>/sweep.json and .png."""
     from flexbase_control.study.sweep import figure_sweep, run_sweep
@@ -262,10 +265,11 @@ def _run_sweeps(out: Path, scenarios: Mapping[str, Scenario], laws: Sequence[str
             continue
         say(f"sweep {law} in the {scenario_name} scenario: {param} over {list(values)}")
         result = run_sweep(scenarios[scenario_name], law, param, values, duration_s=duration, state_source="truth",
-                           jobs=jobs, progress=lambda line: say(f"  {line}"), meter=f"  sweep {law} {param}")
+                           jobs=workers.jobs, progress=lambda line: say(f"  {line}"), meter=f"  sweep {law} {param}",
+                           executor=workers)
         listed = ",".join(f"{v:g}" for v in values)
         result["command"] = (f"flexbase-sweep --law {law} --param {param} --values {listed} "
-                             f"--scenario {scenario_name} --duration {duration:g} --jobs {jobs}")
+                             f"--scenario {scenario_name} --duration {duration:g} --jobs {workers.jobs}")
         target = out / "sweeps" / f"{scenario_name}-{law}-{param.replace('.', '-')}"
         target.mkdir(parents=True, exist_ok=True)
         write_json(result, target / "sweep.json")

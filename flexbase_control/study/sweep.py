@@ -32,10 +32,10 @@ from matplotlib.figure import Figure
 
 from flexbase_control.core.laws.params import GAIN_SPECS, LAW_NAMES, LawParameterError, check_gain
 from flexbase_control.study.analysis import FACT_KEYS, RunData, ScenarioFacts, metrics_from_run, task_errors
+from flexbase_control.study.executor import Executor, check_jobs, open_executor
 from flexbase_control.study.experiment import ExperimentError, OfflineLoop, Scenario, StepRecord, drive
 from flexbase_control.study.linear import linearize
 from flexbase_control.study.progress import SimulatedTime
-from flexbase_control.study.workers import Workers, check_jobs
 from flexbase_control.topics import TOPIC_BASE_TRUTH, TOPIC_EFFORT_COMMANDS
 
 #: the base truth is sampled at this rate, as run_offline records it (so the metrics agree)
@@ -212,11 +212,13 @@ def best_point(points: Sequence[Mapping[str, Any]], scenario: str) -> Mapping[st
 
 def run_sweep(scenario: Scenario, law: str, param: str, values: Sequence[float], *, duration_s: float,
               state_source: str = "truth", jobs: int = 1, linear: bool = True, bag_dir: Path | None = None,
-              progress: Callable[[str], None] | None = None, meter: str | None = None) -> dict[str, Any]:
-    """Run the sweep (``jobs`` worker processes; 1 = in this process); the JSON-ready result.
+              progress: Callable[[str], None] | None = None, meter: str | None = None,
+              scheduler: str | None = None, executor: Executor | None = None) -> dict[str, Any]:
+    """Run the sweep (``jobs`` worker processes, 1 = in this process; or the Dask cluster at ``scheduler``).
 
+    ``executor`` runs it on an executor the caller already has open instead (study.executor).
     ``progress`` gets a line per value as it finishes; ``meter`` names a bar (or, in a log, lines)
-    of the sweep's simulated time (flexbase_control.study.progress).
+    of the sweep's simulated time (flexbase_control.study.progress). Returns the JSON-ready result.
     """
     check_sweep_param(law, param)
     values = check_values(param, values)
@@ -224,21 +226,30 @@ def run_sweep(scenario: Scenario, law: str, param: str, values: Sequence[float],
     tasks = [SweepTask(scenario, law, param, value, duration_s, state_source, linear,
                        None if bag_dir is None else str(bag_dir)) for value in values]
     wall0 = time.perf_counter()
-    with Workers(min(jobs, len(tasks))) as workers, SimulatedTime(
-            duration_s * len(tasks), meter or "", enabled=meter is not None) as simulated:
+    own = executor is None
+    runner = open_executor(min(jobs, len(tasks)), scheduler) if own else executor
+    try:
+        simulated = SimulatedTime(duration_s * len(tasks), meter or "", enabled=meter is not None)
+
         def report(point: dict[str, Any]) -> None:
             if progress is not None:
                 progress(_progress_line(law, param, point))
             simulated.advance(point.get("simulated_s", duration_s))
 
-        points = workers.map(run_point, tasks, report)
+        with simulated:
+            points = runner.map(run_point, tasks, report)
+        where = runner.description
+    finally:
+        if own:
+            runner.close()
     best = best_point(points, scenario.name)
     spec = GAIN_SPECS[param]
     return {"law": law, "param": param, "param_description": spec.description, "scenario": scenario.name,
             "state_source": state_source, "duration_s": duration_s, "scenario_value": scenario.controller.get(param),
             "objective": "base_settling_time_s" if scenario.name == "release" else "base_rms_deflection_m",
             "effort_limit_ratio": EFFORT_LIMIT_RATIO, "points": points,
-            "best": None if best is None else dict(best), "wall_s": time.perf_counter() - wall0, "jobs": jobs}
+            "best": None if best is None else dict(best), "wall_s": time.perf_counter() - wall0, "jobs": jobs,
+            "executor": where}
 
 
 def _progress_line(law: str, param: str, point: Mapping[str, Any]) -> str:
