@@ -189,13 +189,16 @@ class Plant:
 
     def __init__(self, model_file: str | Path, stiffness: Stiffness | Mapping[str, Any], *,
                  control_dt_s: float = 1.0 / 3000.0, substeps: int = 1,
-                 guide_viscous_ns_per_m: float | None = None, guide_stiction_n: float | None = None):
+                 guide_viscous_ns_per_m: float | None = None, guide_stiction_n: float | None = None,
+                 base_mass_scale: float = 1.0, arm_mass_scale: float = 1.0):
         """Load ``model_file`` (a path or a shipped model name) and attach the spring ``stiffness``.
 
         ``stiffness`` is a Stiffness or its YAML mapping (flexbase_control.core.stiffness). The physics
         timestep is ``control_dt_s / substeps`` and must be 1/3000 s or finer. The two guide
         parameters, when given, replace the MJCF ``damping`` (viscous, N s/m) and ``frictionloss``
-        (stiction / Coulomb, N) of every base joint.
+        (stiction / Coulomb, N) of every base joint. ``base_mass_scale`` and ``arm_mass_scale``
+        multiply the mass and the inertia of the base body and of every body it carries (the arm):
+        a model error that the controller, which reads the model file, does not know.
         """
         try:
             self.model_file = resolve_model(model_file)
@@ -208,6 +211,7 @@ class Plant:
         self._read_layout()
         self._set_timing(control_dt_s, substeps)
         self._set_guide(guide_viscous_ns_per_m, guide_stiction_n)
+        self._scale_masses(base_mass_scale, arm_mass_scale)
 
         if isinstance(stiffness, Mapping):
             stiffness = stiffness_from_config(stiffness, self.nb)
@@ -320,6 +324,24 @@ class Plant:
             if number < 0:
                 raise PlantError(f"{name}: must be >= 0, got {number}")
             target[self._base_dof] = number
+
+    def _scale_masses(self, base_scale: float, arm_scale: float) -> None:
+        model = self.model
+        for value, name in ((base_scale, "base_mass_scale"), (arm_scale, "arm_mass_scale")):
+            if _finite_float(value, name) <= 0:
+                raise PlantError(f"{name}: must be > 0, got {value}")
+        if base_scale == 1.0 and arm_scale == 1.0:
+            return
+        for body in range(1, model.nbody):
+            ancestor = body
+            while ancestor not in (0, self._base_body):
+                ancestor = int(model.body_parentid[ancestor])
+            if ancestor == 0:
+                continue  # fixed to the world (a rail, a stand): its mass moves nothing
+            scale = float(base_scale if body == self._base_body else arm_scale)
+            model.body_mass[body] *= scale
+            model.body_inertia[body] *= scale
+        mujoco.mj_setConst(model, self.data)  # the subtree masses and the other derived constants
 
     # ----- scenario and commands ------------------------------------------------------------
 

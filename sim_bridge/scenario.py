@@ -3,7 +3,7 @@
 
 The parameters are the flat, dotted names of the ``sim_bridge:`` section of a scenario file
 (config/scenario_release.yaml, config/scenario_disturbance.yaml, after the ``/**`` section):
-``scenario``, ``model_file``, ``stiffness.*``, ``guide_*``, ``initial.*``, ``release.*``,
+``scenario``, ``model_file``, ``stiffness.*``, ``guide_*``, ``mass_scale.*``, ``initial.*``, ``release.*``,
 ``disturbance.*`` and ``camera.*``. The ROS node (sim_bridge.node) and the offline experiment
 build the same plant from the same names through :func:`scenario_plant`, so a scenario means
 the same thing in both transports. Missing names take the defaults of :data:`DEFAULTS`; names
@@ -42,6 +42,8 @@ DEFAULTS: dict[str, Any] = {
     "stiffness.c_per_m2": None,
     "guide_viscous_ns_per_m": None,
     "guide_stiction_n": None,
+    "mass_scale.base": 1.0,
+    "mass_scale.arm": 1.0,
     "rate_hz": 3000.0,
     "substeps": 1,
     "initial.q_m_rad": list(DEFAULT_Q_M_RAD),
@@ -106,10 +108,13 @@ def _load_plant(params: Mapping[str, Any]) -> Plant:
     try:
         return Plant(_get(params, "model_file"), spring, control_dt_s=1.0 / rate_hz,
                      substeps=_get(params, "substeps"), guide_viscous_ns_per_m=params.get("guide_viscous_ns_per_m"),
-                     guide_stiction_n=params.get("guide_stiction_n"))
+                     guide_stiction_n=params.get("guide_stiction_n"),
+                     base_mass_scale=_number(params, "mass_scale.base"), arm_mass_scale=_number(params, "mass_scale.arm"))
     except (PlantError, StiffnessError) as exc:
         message = str(exc)
-        if message.startswith(("control_dt_s", "substeps")):
+        if message.startswith(("base_mass_scale", "arm_mass_scale")):
+            message = f"mass_scale.{message.replace('_mass_scale', '', 1)}"
+        elif message.startswith(("control_dt_s", "substeps")):
             message = f"rate_hz / substeps: {message}"
         elif message.startswith(("k_n_per_m", "c_per_m2", "the spring")):
             message = f"stiffness.{message}" if message[0] in "kc" else f"stiffness: {message}"

@@ -80,8 +80,16 @@ class Scenario:
 
     @property
     def stiffness_config(self) -> dict[str, Any]:
-        """The spring, as its YAML mapping."""
+        """The plant's spring (the sim bridge's parameters), as its YAML mapping."""
         return section(self.bridge, "stiffness")
+
+    @property
+    def model_stiffness_config(self) -> dict[str, Any]:
+        """The spring the controller and the estimator assume (theirs, else the plant's), as its YAML mapping.
+
+        The same unless a study gives the plant another spring than the model's (a plant variant).
+        """
+        return section(self.controller, "stiffness") or self.stiffness_config
 
     @property
     def start_s(self) -> float:
@@ -188,7 +196,8 @@ class OfflineLoop:
         self.law = law
         self.state_source = state_source
         self.robot = robot = RobotModel(scenario.model_file)
-        self.stiffness = stiffness_from_config(scenario.stiffness_config, robot.nb)
+        # the controller's and the estimator's spring: a plant variant changes only the sim bridge's
+        self.stiffness = stiffness_from_config(scenario.model_stiffness_config, robot.nb)
         self.plant = build_plant(scenario)
         self.rate_hz = float(scenario.controller.get("rate_hz", 3000.0))
         params = {**scenario.controller, **(controller_params or {}), "law": law}

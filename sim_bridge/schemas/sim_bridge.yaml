@@ -62,6 +62,23 @@ sim_bridge:
     description: "stiction (Coulomb) friction of each base joint (unset: the model file's frictionloss)"
     validation:
       gt_eq<>: [0.0]
+  mass_scale:
+    base:
+      type: double
+      default_value: 1.0
+      read_only: true
+      description: "factor on the base body's mass and inertia of the model file (a model error the controller does
+        not know; 1: none)"
+      validation:
+        gt<>: [0.0]
+    arm:
+      type: double
+      default_value: 1.0
+      read_only: true
+      description: "factor on the mass and inertia of every body the base carries (the arm; a model error the
+        controller does not know; 1: none)"
+      validation:
+        gt<>: [0.0]
   initial:
     q_m_rad:
       type: double_array
