@@ -109,7 +109,8 @@ def _load_plant(params: Mapping[str, Any]) -> Plant:
         return Plant(_get(params, "model_file"), spring, control_dt_s=1.0 / rate_hz,
                      substeps=_get(params, "substeps"), guide_viscous_ns_per_m=params.get("guide_viscous_ns_per_m"),
                      guide_stiction_n=params.get("guide_stiction_n"),
-                     base_mass_scale=_number(params, "mass_scale.base"), arm_mass_scale=_number(params, "mass_scale.arm"))
+                     base_mass_scale=_number(params, "mass_scale.base"),
+                     arm_mass_scale=_number(params, "mass_scale.arm"))
     except (PlantError, StiffnessError) as exc:
         message = str(exc)
         if message.startswith(("base_mass_scale", "arm_mass_scale")):
