@@ -84,3 +84,35 @@ def test_a_sweep_on_a_dask_cluster_gives_the_same_results_as_local_runs(cluster)
         for key, value in a.items():
             if key != "wall_s":  # the only figure that depends on where a run executes
                 assert value == b[key] == c[key], key
+
+
+def test_a_tune_on_a_dask_cluster_gives_each_trial_the_figures_of_a_local_run(cluster, tmp_path):
+    """Two trials of a robust PA tune on the cluster: each trial's objectives and constraints are those of the
+    same trial run in this process."""
+    from flexbase_control.study.tune import (
+        CONSTRAINT_NAMES,
+        Goals,
+        ParamRange,
+        TrialTask,
+        TuneSpec,
+        run_trial,
+        run_tune,
+        sample_variants,
+        trial_figures,
+    )
+
+    scenario = Scenario.load("release")
+    spec = TuneSpec(scenario, "pa", [ParamRange("pa.kp_s_per_kg", 2e-4, 4e-3, True)], 2, tmp_path, 0.6,
+                    variants=1, goals=Goals())
+    with open_executor(scheduler=cluster.scheduler_address) as executor:
+        report = run_tune(spec, executor)
+    assert report["trials_completed"] == 2 and "Dask" in report["executor"]
+    import optuna
+
+    study = optuna.load_study(study_name=spec.name, storage=spec.storage_url)
+    for trial in study.trials:
+        task = TrialTask(scenario, "pa", trial.params, 0.6, "truth",
+                         tuple(sample_variants(1, [spec.seed, trial.number])), True, trial.number)
+        here = trial_figures(run_trial(task), spec.goals)
+        assert list(trial.values) == here["values"]
+        assert [trial.constraints[name] for name in CONSTRAINT_NAMES] == here["constraints"]
