@@ -243,6 +243,7 @@ def reproduce(out: Path, *, laws: Sequence[str] = LAW_NAMES, durations: Mapping[
         if sweeps:
             reproduction["sweeps"] = _run_sweeps(out, {"release": release, "disturbance": disturbance}, laws,
                                                  workers, say)
+            reproduction["tuned"] = tuned_comparison(laws, durations["release"], extra_config, workers, say)
     from flexbase_control.study.report import write_report
 
     figures = []
@@ -277,6 +278,54 @@ def _run_sweeps(out: Path, scenarios: Mapping[str, Scenario], laws: Sequence[str
         result["figure"] = str(target / "sweep.png")
         results[f"{scenario_name}-{law}"] = result
     return results
+
+
+def tuned_comparison(laws: Sequence[str], duration_s: float, extra_config: Sequence[str | Path], workers: Executor,
+                     say: Callable[[str], None]) -> list[dict[str, Any]]:
+    """The paper's release gains (Table II) against the shipped tuned ones, for PA and LVD (true state).
+
+    Each gain set runs on the nominal plant and on the comparison variants of study.tune (the target's
+    masses +15 % and spring +10 %, then sampled ones, the same for every set); a row per law and set
+    with the command that produced the gains (the ``tune`` section of the file).
+    """
+    from flexbase_control.study.tune import (
+        TUNED_GAIN_FILES,
+        TUNED_LAWS,
+        TrialTask,
+        comparison_summary,
+        comparison_variants,
+        run_trial,
+        tune_provenance,
+    )
+
+    sets: list[tuple[str, Path | None]] = [("paper (Table II)", None)]
+    for label, name in TUNED_GAIN_FILES:
+        try:
+            sets.append((label, resolve_config(name)))
+        except FileNotFoundError:
+            say(f"tuned gains: {name} not found, left out")
+    variants = tuple(comparison_variants())
+    tasks, rows = [], []
+    for law in (law for law in TUNED_LAWS if law in laws):
+        for label, path in sets:
+            scenario = Scenario.load("release", [*extra_config, *([path] if path else [])])
+            tasks.append(TrialTask(scenario, law, {}, duration_s, "truth", variants, True))
+            provenance = tune_provenance(path) if path else {}
+            gains = {name: scenario.controller.get(name) for name in scenario.controller
+                     if name.startswith(f"{law}.")}
+            rows.append({"law": law, "label": label, "file": None if path is None else path.name, "gains": gains,
+                         "command": provenance.get(f"{law}.command"),
+                         "tune": {key.split(".", 1)[1]: value for key, value in provenance.items()
+                                  if key.startswith(f"{law}.")}})
+    if not tasks:
+        return []
+    say(f"tuned gains against the paper's: {len(tasks)} gain sets, each on the nominal plant and "
+        f"{len(variants)} variants, {duration_s:g} s")
+    for row, result in zip(rows, workers.map(run_trial, tasks), strict=True):
+        row.update(comparison_summary(result))
+        say(f"  {row['law']} {row['label']}: settling {row['nominal'].get('base_settling_time_s')}, worst variant "
+            f"{(row['worst_variant'] or {}).get('base_settling_time_s')}")
+    return rows
 
 
 def _git_commit() -> str | None:

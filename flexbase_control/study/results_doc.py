@@ -131,6 +131,7 @@ def render_results(reproduction: Mapping[str, Any], friction_record: Mapping[str
     lines += _render_claims(reproduction.get("claims", []))
     lines += _render_friction(friction, friction_record)
     lines += _render_sweeps(reproduction.get("sweeps"))
+    lines += render_tuned(reproduction.get("tuned"))
     lines += [
         "## Notes on the method", "",
         "- The settling time moves in steps of about half an oscillation period (0.28 s here): the last exit "
@@ -358,6 +359,86 @@ def _render_sweeps(sweeps: Mapping[str, Any] | None) -> list[str]:
                          + (f"; at the paper's {paper_value:g}: {_mm(paper_point.get('base_rms_deflection_m'), 2)}"
                             if paper_point else "") + ".")
         lines.append("")
+    return lines
+
+
+def _run_cells(run: Mapping[str, Any] | None) -> str:
+    """settling | peak effort ratio | max task error of one run."""
+    if run is None:
+        return "- | - | -"
+    if run.get("error") or run.get("diverged"):
+        return "diverged | - | -"
+    return (f"{seconds_text(run.get('base_settling_time_s'))} | {_num(run.get('max_effort_ratio'))} "
+            f"| {_mm(run.get('task_position_error_max_m'), 0)}")
+
+
+def _met(value: float | None, bound: float) -> str:
+    return "not measured" if value is None else ("**met**" if value <= bound else "**not met**")
+
+
+def render_tuned(rows: Sequence[Mapping[str, Any]] | None) -> list[str]:
+    """The tuned gains (flexbase-tune) against the paper's, nominal and worst variant, and the targets."""
+    from flexbase_control.study.tune import (
+        COMPARISON_VARIANTS,
+        MAX_EFFORT_RATIO,
+        MAX_TASK_ERROR_M,
+        TARGET_SETTLING_S,
+        TARGET_TUNE_WALL_S,
+        TARGET_VARIANT_SETTLING_S,
+    )
+
+    if not rows:
+        return []
+    lines = ["## Tuned gains (flexbase-tune)", "",
+             "Release, true state, identified friction: the paper's Table II gains against those of "
+             "`config/gains_tuned_release_nominal.yaml` (tuned on the nominal plant) and "
+             "`config/gains_tuned_release.yaml` (tuned robustly: each trial's objective the worst over the nominal "
+             "plant and sampled variants). Every set runs on the nominal plant and on the same "
+             f"{COMPARISON_VARIANTS + 1} variants, unknown to the controller: the target's (masses +15 %, spring "
+             "+10 %), then "
+             f"{COMPARISON_VARIANTS} sampled ones (masses +-15 %, spring +-10 %, guide friction +-50 %; the camera "
+             "latency of a variant acts only through the estimator, so not here). Worst variant: the slowest "
+             "to settle. Each row's command made its gains; the gain values are in the files.", "",
+             "| law | gains | nominal: settling | peak effort ratio | max task error | masses +15 %, spring +10 %: "
+             "settling | worst variant: settling | peak effort ratio | max task error | command |",
+             "|---|---|---|---|---|---|---|---|---|---|"]
+    for row in rows:
+        target = row.get("target_variant") or {}
+        command = f"`{row['command']}`" if row.get("command") else (
+            "config/gains_table2.yaml" if row.get("file") is None else f"`{row['file']}`")
+        lines.append(f"| {row['law'].upper()} | {row['label']} | {_run_cells(row.get('nominal'))} "
+                     f"| {seconds_text(target.get('base_settling_time_s'))} "
+                     f"| {_run_cells(row.get('worst_variant'))} | {command} |")
+    lines.append("")
+    worst = [row for row in rows if row.get("worst_variant_text")]
+    if worst:
+        lines += ["Worst variants: " + "; ".join(f"{row['law'].upper()} {row['label']}: {row['worst_variant_text']}"
+                                                 for row in worst) + ".", ""]
+    shipped = next((row for row in rows if row["law"] == "pa" and row.get("file") == "gains_tuned_release.yaml"),
+                   None)
+    if shipped is not None:
+        nominal = shipped.get("nominal") or {}
+        target = shipped.get("target_variant") or {}
+        tune = shipped.get("tune") or {}
+        settle, effort = nominal.get("base_settling_time_s"), nominal.get("max_effort_ratio")
+        task, settle_variant = nominal.get("task_position_error_max_m"), target.get("base_settling_time_s")
+        wall = tune.get("wall_s")
+        lines += ["Targets of the shipped gains (`config/gains_tuned_release.yaml`, PA):", "",
+                  f"- release settling at most {TARGET_SETTLING_S:g} s (2 % band, true state): "
+                  f"{seconds_text(settle, 3)}, {_met(settle, TARGET_SETTLING_S)}; with peak effort ratio at most "
+                  f"{MAX_EFFORT_RATIO:g}: {_num(effort, 3)}, {_met(effort, MAX_EFFORT_RATIO)}; and max task error at "
+                  f"most {1e3 * MAX_TASK_ERROR_M:g} mm: {_mm(task, 1)}, {_met(task, MAX_TASK_ERROR_M)} (the paper "
+                  "reports less than 1.5 s);",
+                  f"- the same gains with the plant's masses +15 % and spring +10 %: at most "
+                  f"{TARGET_VARIANT_SETTLING_S:g} s: {seconds_text(settle_variant, 3)}, "
+                  f"{_met(settle_variant, TARGET_VARIANT_SETTLING_S)};",
+                  f"- a tune of 100 trials of 6 s with 2 workers in {TARGET_TUNE_WALL_S / 60:g} min or less: "
+                  + (f"the tune of these gains ({tune.get('trials')} trials of {tune.get('duration_s')} s, "
+                     f"{tune.get('variants')} variants each, so {1 + int(tune.get('variants') or 0)} runs per trial) "
+                     f"took {wall / 60:.1f} min on {tune.get('executor')}, {tune.get('cpu')}, "
+                     f"{_met(wall, TARGET_TUNE_WALL_S)}" if wall else "not recorded") + ";",
+                  "- a study killed with SIGKILL and started again loses no completed trial: tested "
+                  "(test/test_tune.py).", ""]
     return lines
 
 

@@ -612,11 +612,19 @@ def build_report(study, spec: TuneSpec) -> dict[str, Any]:
         "duration_s": spec.duration_s, "state_source": spec.state_source, "variants": spec.variants,
         "seed": spec.seed, "goals": spec.goals.to_json(), "ranges": [r.to_json() for r in spec.ranges],
         "trials_completed": len(trials), "trials_feasible": sum(1 for t in trials if _feasible(t)),
+        "elapsed_s": _elapsed_s(trials),
         "pareto_front": [trial_json(t) for t in pareto_front(trials)],
         "importance": importances(study, spec.goals.objectives),
         "best": None if best is None else trial_json(best),
         "gains": None if best is None else tuned_gains(spec.scenario, spec.law, best.params),
     }
+
+
+def _elapsed_s(trials: Sequence[Any]) -> float | None:
+    """From the first trial's start to the last one's end (s): the study's wall time, pauses included."""
+    starts = [t.datetime_start for t in trials if t.datetime_start is not None]
+    ends = [t.datetime_complete for t in trials if t.datetime_complete is not None]
+    return (max(ends) - min(starts)).total_seconds() if starts and ends else None
 
 
 def tuned_gains(scenario: Scenario, law: str, params: Mapping[str, float]) -> dict[str, Any]:
@@ -677,7 +685,8 @@ def report_markdown(report: Mapping[str, Any]) -> str:
              + f". Constraints: peak effort ratio <= {goals['max_effort_ratio']:g}, no divergence, a stable "
              f"linearised loop, max task error <= {1e3 * goals['max_task_error_m']:g} mm.", ""]
     if report.get("wall_s_this_run") is not None:
-        lines += [f"Wall time of this run: {report['wall_s_this_run']:.0f} s on {report.get('executor', '?')}.", ""]
+        lines += [f"Wall time of this run: {report['wall_s_this_run']:.0f} s on {report.get('executor', '?')}; from "
+                  f"the first trial's start to the last one's end: {report.get('elapsed_s') or 0:.0f} s.", ""]
     best = report.get("best")
     lines += ["## Best trial", ""]
     if best is None:
@@ -732,9 +741,69 @@ def write_outputs(report: Mapping[str, Any], spec: TuneSpec, command: str) -> li
                            f"{spec.law}.variants": spec.variants, f"{spec.law}.duration_s": spec.duration_s,
                            f"{spec.law}.state_source": spec.state_source,
                            f"{spec.law}.nominal_settling_s": -1.0 if settle is None else round(settle, 4),
-                           f"{spec.law}.wall_s": round(float(report.get("wall_s_this_run") or 0.0), 1),
-                           f"{spec.law}.executor": str(report.get("executor", ""))})
+                           f"{spec.law}.wall_s": round(float(report.get("elapsed_s") or 0.0), 1),
+                           f"{spec.law}.executor": str(report.get("executor", "")), f"{spec.law}.cpu": cpu_model()})
         gains_file = out / "gains.yaml"
         gains_file.write_text(gains_yaml(report["gains"], header, provenance), encoding="utf-8")
         written.append(gains_file)
     return written
+
+
+# ---------------------------------------------------------------------------------------------
+# the tuned gains against the paper's (flexbase-reproduce)
+
+#: the plant of the tuned gains' robustness target: masses +15 %, spring +10 %, nothing else changed
+TARGET_VARIANT = {"base_mass": 1.15, "arm_mass": 1.15, "spring": 1.10}
+#: the comparison's sampled plant variants, the same for every gain set (after the target's)
+COMPARISON_VARIANTS = 8
+COMPARISON_SEED = 2026
+#: the shipped tuned gain files (config/), with how results.md labels them
+TUNED_GAIN_FILES = (("tuned on the nominal plant", "gains_tuned_release_nominal.yaml"),
+                    ("tuned robustly", "gains_tuned_release.yaml"))
+#: the laws the shipped files were tuned for
+TUNED_LAWS = ("pa", "lvd")
+#: the targets of the shipped gains (PA, release, true state)
+TARGET_SETTLING_S = 1.0
+TARGET_VARIANT_SETTLING_S = 1.3
+TARGET_TUNE_WALL_S = 30 * 60.0
+
+
+def comparison_variants() -> list[dict[str, float]]:
+    """The plant variants every gain set is compared on: the target's, then the sampled ones."""
+    return [dict(TARGET_VARIANT), *sample_variants(COMPARISON_VARIANTS, COMPARISON_SEED)]
+
+
+def tune_provenance(path: str | Path) -> dict[str, Any]:
+    """The ``tune`` section of a gains file (how each law's gains were found), flat; {} without one."""
+    from flexbase_control.study.config import read_params_file
+
+    return dict(read_params_file(path).get("tune", {}))
+
+
+def comparison_summary(result: Mapping[str, Any]) -> dict[str, Any]:
+    """A compared gain set's runs: the nominal plant's, the target variant's and the worst variant's figures."""
+    runs = result["runs"]
+
+    def key(run: Mapping[str, Any]) -> tuple[float, float]:
+        settle = run.get("base_settling_time_s")
+        bad = run.get("error") or run.get("diverged") or settle is None
+        return (math.inf if bad else float(settle), float(run.get("max_effort_ratio") or math.inf))
+
+    variants = runs[1:]
+    worst = max(variants, key=key) if variants else None
+    return {"nominal": runs[0], "target_variant": variants[0] if variants else None, "worst_variant": worst,
+            "worst_variant_text": None if worst is None else variant_text(worst["variant"]),
+            "variants": len(variants), "linear": result.get("linear")}
+
+
+def cpu_model() -> str:
+    """The processor's model name (Linux), or the platform's."""
+    import platform
+
+    try:
+        for line in Path("/proc/cpuinfo").read_text().splitlines():
+            if line.startswith("model name"):
+                return line.split(":", 1)[1].strip()
+    except OSError:
+        pass
+    return platform.processor() or platform.machine()
