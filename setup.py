@@ -26,6 +26,8 @@ RUNTIME_REQUIRES = [
     "PyYAML>=6.0",
     "numba>=0.68",
     "tqdm>=4.66",
+    "optuna>=5.1",
+    "dask[distributed]>=2026.11.0",
 ]
 
 TEST_REQUIRES = [
@@ -44,6 +46,7 @@ CONSOLE_SCRIPTS = [
     "flexbase-analyze = flexbase_control.cli.analyze:main",
     "flexbase-experiment = flexbase_control.cli.experiment:main",
     "flexbase-sweep = flexbase_control.cli.sweep:main",
+    "flexbase-tune = flexbase_control.cli.tune:main",
     "flexbase-reproduce = flexbase_control.cli.reproduce:main",
     "flexbase-bench = flexbase_control.cli.bench:main",
     "flexbase-recover-bag = flexbase_control.cli.recover_bag:main",
