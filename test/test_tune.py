@@ -184,3 +184,22 @@ def test_a_study_killed_with_sigkill_resumes_without_losing_a_completed_trial(tm
         assert after[number] == record, number
     report = json.loads((out / "report.json").read_text())
     assert report["trials_completed"] == target
+
+
+def test_the_results_list_the_tuned_gains_and_their_targets():
+    from flexbase_control.study.results_doc import render_tuned
+
+    def run(settle, effort=0.5, task=0.08):
+        return {"base_settling_time_s": settle, "max_effort_ratio": effort, "task_position_error_max_m": task}
+
+    rows = [{"law": "pa", "label": "paper (Table II)", "file": None, "command": None, "nominal": run(1.88),
+             "target_variant": run(1.91), "worst_variant": run(1.95), "worst_variant_text": "spring +10.0 %"},
+            {"law": "pa", "label": "tuned robustly", "file": "gains_tuned_release.yaml",
+             "command": "flexbase-tune --law pa --trials 100", "nominal": run(0.95),
+             "target_variant": run(1.4), "worst_variant": run(1.4), "worst_variant_text": "base mass +15.0 %",
+             "tune": {"wall_s": 600.0, "trials": 100, "duration_s": 6.0, "variants": 2, "executor": "2 local",
+                      "cpu": "a CPU"}}]
+    text = "\n".join(render_tuned(rows))
+    assert "`flexbase-tune --law pa --trials 100`" in text and "config/gains_tuned_release.yaml" in text
+    assert "0.950 s, **met**" in text and "1.400 s, **not met**" in text and "took 10.0 min" in text
+    assert render_tuned(None) == []

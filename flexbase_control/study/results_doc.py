@@ -467,4 +467,7 @@ def update_readme(readme: Path, rendered: str) -> None:
         body += ["#" + section, ""]
     if best is not None:
         body += ["### Best gains found by the sweeps", "", best.group(0).strip(), ""]
+    if "## Tuned gains (flexbase-tune)" in rendered:
+        body += ["Gains tuned by `flexbase-tune` (several at once, nominal and robust over plant variants) against "
+                 "the paper's, with their targets: [docs/results.md](docs/results.md#tuned-gains-flexbase-tune).", ""]
     readme.write_text(text[:start] + "\n".join(body) + "\n" + text[end:], encoding="utf-8")
