@@ -162,15 +162,14 @@ def check_ranges(law: str, ranges: Sequence[ParamRange]) -> list[ParamRange]:
 # ---------------------------------------------------------------------------------------------
 # plant variants
 
-def sample_variants(count: int, seed: Sequence[int] | int, *, state_source: str = "truth") -> list[dict[str, float]]:
+def sample_variants(count: int, seed: Sequence[int] | int) -> list[dict[str, float]]:
     """``count`` plant variants, each as relative factors and a latency; the same seed, the same variants.
 
     A variant: ``base_mass`` and ``arm_mass`` in 1 +- 15 %, ``spring`` in 1 +- 10 %, ``viscous`` and
     ``stiction`` (the guide's friction) in 1 +- 50 %, each uniform and independent, and
-    ``camera_latency_s`` uniform in 0-3 ms (drawn also for the true state, where it changes nothing,
-    so that both state sources see the same masses, springs and frictions).
+    ``camera_latency_s`` uniform in 0-3 ms (drawn also for a study on the true state, where it changes
+    nothing, so that both state sources see the same masses, springs and frictions).
     """
-    del state_source  # the draw does not depend on it (see the docstring)
     rng = np.random.default_rng(seed)
     variants = []
     for _ in range(count):
@@ -481,8 +480,7 @@ def run_tune(spec: TuneSpec, executor: Executor, *, progress: Callable[[str], No
                         warnings.simplefilter("ignore", UserWarning)
                         trial = study.ask()
                     params = {r.name: trial.suggest_float(r.name, r.low, r.high, log=r.log) for r in spec.ranges}
-                    variants = tuple(sample_variants(spec.variants, [spec.seed, trial.number],
-                                                     state_source=spec.state_source))
+                    variants = tuple(sample_variants(spec.variants, [spec.seed, trial.number]))
                     if variants:
                         trial.set_user_attr("variants", list(variants))
                     task = TrialTask(spec.scenario, spec.law, params, spec.duration_s, spec.state_source, variants,
