@@ -5,6 +5,7 @@ from __future__ import annotations
 
 import argparse
 import math
+import os
 import sys
 from collections.abc import Sequence
 from pathlib import Path
@@ -71,8 +72,9 @@ def build_parser() -> argparse.ArgumentParser:
                              "default: the SQLite file DIR/study.db")
     parser.add_argument("--study", default=None, metavar="NAME", help="the study's name in the storage "
                         "(default: <law>-<scenario>[-robust<N>])")
-    parser.add_argument("--jobs", type=lambda t: _count(t, 1), default=1, metavar="N",
-                        help="trials in parallel in local worker processes (default 1: in this process)")
+    parser.add_argument("--jobs", type=lambda t: _count(t, 1), default=os.cpu_count() or 1, metavar="N",
+                        help="trials in parallel in local worker processes (default: the number of cores; "
+                             "1: in this process)")
     add_scheduler_argument(parser)
     parser.add_argument("--out", type=Path, required=True, metavar="DIR")
     parser.add_argument("--duration", type=positive_float, default=None, metavar="S",

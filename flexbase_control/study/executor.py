@@ -23,6 +23,7 @@ from __future__ import annotations
 
 import concurrent.futures
 import multiprocessing
+import signal
 import sys
 from collections.abc import Callable, Sequence
 from typing import Any
@@ -114,7 +115,8 @@ class LocalProcessExecutor(Executor):
 
             compile_kernels()
         self._pool = concurrent.futures.ProcessPoolExecutor(max_workers=self.jobs,
-                                                            mp_context=multiprocessing.get_context(method))
+                                                            mp_context=multiprocessing.get_context(method),
+                                                            initializer=_ignore_interrupts)
         self.description = f"{self.jobs} local processes ({method})"
 
     def submit(self, function: Callable[[Any], Any], item: Any) -> concurrent.futures.Future:
@@ -124,6 +126,11 @@ class LocalProcessExecutor(Executor):
     def close(self) -> None:
         """Shut the pool down (waits for the tasks already running; queued ones are cancelled)."""
         self._pool.shutdown(wait=True, cancel_futures=True)
+
+
+def _ignore_interrupts() -> None:
+    """A worker leaves Ctrl-C to the process that started it, which stops the study and shuts the pool down."""
+    signal.signal(signal.SIGINT, signal.SIG_IGN)
 
 
 class DaskExecutor(Executor):

@@ -729,7 +729,7 @@ def write_outputs(report: Mapping[str, Any], spec: TuneSpec, command: str) -> li
         header = [f"{spec.law.upper()} gains tuned for the {spec.scenario.name} scenario by flexbase-tune "
                   f"(trial {best['number']} of {report['trials_completed']}{robust}):",
                   f"  {command}",
-                  "The other laws' gains are the scenario's. Load it as it is:",
+                  "The other gains are those of the scenario and its --config files. Load it as it is:",
                   "  controller --ros-args --params-file gains.yaml ..."]
         provenance: dict[str, Any] = {}
         for path in spec.scenario.files:  # the tune sections of the files in use (earlier tunes), not '/**'
