@@ -154,7 +154,7 @@ def test_a_study_killed_with_sigkill_resumes_without_losing_a_completed_trial(tm
     """Kill the tune (SIGKILL) once a trial is complete, then start it again: every completed trial is still
     there, the one it was running is failed and its gains run again, and the study reaches its count."""
     out = tmp_path / "tune"
-    command = [sys.executable, "-m", "flexbase_control.cli.tune", "--law", "pa", "--duration", "0.6",
+    command = [sys.executable, "-m", "flexbase_control.cli.tune", "--law", "pa", "--duration", "0.6", "--jobs", "1",
                "--out", str(out), "--param", "pa.kp_s_per_kg=2e-4:4e-3:log"]
     env = {**os.environ, "PYTHONPATH": str(ROOT) + os.pathsep + os.environ.get("PYTHONPATH", "")}
     # far more trials than it can run before it is killed: the kill comes while trials remain

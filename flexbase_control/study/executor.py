@@ -22,11 +22,16 @@ change its result (tested).
 from __future__ import annotations
 
 import concurrent.futures
+import ctypes
 import multiprocessing
+import os
 import signal
 import sys
 from collections.abc import Callable, Sequence
 from typing import Any
+
+#: prctl's option that asks for a signal when the parent process dies (linux/prctl.h)
+PR_SET_PDEATHSIG = 1
 
 # ---------------------------------------------------------------------------------------------
 # the interface
@@ -116,7 +121,7 @@ class LocalProcessExecutor(Executor):
             compile_kernels()
         self._pool = concurrent.futures.ProcessPoolExecutor(max_workers=self.jobs,
                                                             mp_context=multiprocessing.get_context(method),
-                                                            initializer=_ignore_interrupts)
+                                                            initializer=_worker_start, initargs=(os.getpid(),))
         self.description = f"{self.jobs} local processes ({method})"
 
     def submit(self, function: Callable[[Any], Any], item: Any) -> concurrent.futures.Future:
@@ -128,9 +133,21 @@ class LocalProcessExecutor(Executor):
         self._pool.shutdown(wait=True, cancel_futures=True)
 
 
-def _ignore_interrupts() -> None:
-    """A worker leaves Ctrl-C to the process that started it, which stops the study and shuts the pool down."""
+def _worker_start(parent: int) -> None:
+    """Set a worker up: it leaves Ctrl-C to the process that started it, and ends when that process dies.
+
+    Ctrl-C reaches the whole process group; the parent stops the study and shuts the pool down. A
+    parent killed outright (SIGKILL) cannot shut the pool down: on Linux the kernel then sends the
+    worker SIGTERM (PR_SET_PDEATHSIG), so no idle worker outlives it.
+    """
     signal.signal(signal.SIGINT, signal.SIG_IGN)
+    if sys.platform.startswith("linux"):
+        try:
+            ctypes.CDLL(None, use_errno=True).prctl(PR_SET_PDEATHSIG, signal.SIGTERM)
+        except (OSError, AttributeError):
+            return
+        if os.getppid() != parent:  # the parent died before the request was in place
+            os._exit(1)
 
 
 class DaskExecutor(Executor):
