@@ -376,6 +376,14 @@ def _met(value: float | None, bound: float) -> str:
     return "not measured" if value is None else ("**met**" if value <= bound else "**not met**")
 
 
+def _tune_time(row: Mapping[str, Any]) -> str:
+    """'PA tuned robustly: 100 trials of 6 s, 5 runs each, 9.1 min'."""
+    tune = row["tune"]
+    runs = 1 + int(tune.get("variants") or 0)
+    return (f"{row['law'].upper()} {row['label']}: {tune.get('trials')} trials of {tune.get('duration_s'):g} s, "
+            f"{runs} run{'s' if runs > 1 else ''} each, {tune['wall_s'] / 60:.1f} min")
+
+
 def render_tuned(rows: Sequence[Mapping[str, Any]] | None) -> list[str]:
     """The tuned gains (flexbase-tune) against the paper's, nominal and worst variant, and the targets."""
     from flexbase_control.study.tune import (
@@ -391,9 +399,9 @@ def render_tuned(rows: Sequence[Mapping[str, Any]] | None) -> list[str]:
         return []
     lines = ["## Tuned gains (flexbase-tune)", "",
              "Release, true state, identified friction: the paper's Table II gains against those of "
-             "`config/gains_tuned_release_nominal.yaml` (tuned on the nominal plant) and "
-             "`config/gains_tuned_release.yaml` (tuned robustly: each trial's objective the worst over the nominal "
-             "plant and sampled variants). Every set runs on the nominal plant and on the same "
+             "`config/gains_tuned_release.yaml` (tuned on the nominal plant) and "
+             "`config/gains_tuned_release_robust.yaml` (tuned robustly: each trial's objective the worst over the "
+             "nominal plant and sampled variants). Every set runs on the nominal plant and on the same "
              f"{COMPARISON_VARIANTS + 1} variants, unknown to the controller: the target's (masses +15 %, spring "
              "+10 %), then "
              f"{COMPARISON_VARIANTS} sampled ones (masses +-15 %, spring +-10 %, guide friction +-50 %; the camera "
@@ -433,10 +441,9 @@ def render_tuned(rows: Sequence[Mapping[str, Any]] | None) -> list[str]:
                   f"{TARGET_VARIANT_SETTLING_S:g} s: {seconds_text(settle_variant, 3)}, "
                   f"{_met(settle_variant, TARGET_VARIANT_SETTLING_S)};",
                   f"- a tune of 100 trials of 6 s with 2 workers in {TARGET_TUNE_WALL_S / 60:g} min or less: "
-                  + (f"the tune of these gains ({tune.get('trials')} trials of {tune.get('duration_s')} s, "
-                     f"{tune.get('variants')} variants each, so {1 + int(tune.get('variants') or 0)} runs per trial) "
-                     f"took {wall / 60:.1f} min on {tune.get('executor')}, {tune.get('cpu')}, "
-                     f"{_met(wall, TARGET_TUNE_WALL_S)}" if wall else "not recorded") + ";",
+                  + (f"the tune of these gains took {wall / 60:.1f} min on {tune.get('executor')}, {tune.get('cpu')}, "
+                     f"{_met(wall, TARGET_TUNE_WALL_S)}" if wall else "not recorded") + "; the tunes of the table: "
+                  + ", ".join(_tune_time(row) for row in rows if row.get("tune", {}).get("wall_s")) + ";",
                   "- a study killed with SIGKILL and started again loses no completed trial: tested "
                   "(test/test_tune.py).", ""]
     return lines

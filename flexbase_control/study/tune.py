@@ -756,8 +756,8 @@ TARGET_VARIANT = {"base_mass": 1.15, "arm_mass": 1.15, "spring": 1.10}
 COMPARISON_VARIANTS = 8
 COMPARISON_SEED = 2026
 #: the shipped tuned gain files (config/), with how results.md labels them
-TUNED_GAIN_FILES = (("tuned on the nominal plant", "gains_tuned_release_nominal.yaml"),
-                    ("tuned robustly", "gains_tuned_release.yaml"))
+TUNED_GAIN_FILES = (("tuned on the nominal plant", "gains_tuned_release.yaml"),
+                    ("tuned robustly", "gains_tuned_release_robust.yaml"))
 #: the laws the shipped files were tuned for
 TUNED_LAWS = ("pa", "lvd")
 #: the targets of the shipped gains (PA, release, true state)
