@@ -49,3 +49,11 @@ def attach_values(argv: Sequence[str], options: Sequence[str]) -> list[str]:
         out.append(token)
         i += 1
     return out
+
+
+def add_scheduler_argument(parser: argparse.ArgumentParser) -> None:
+    """``--scheduler ADDRESS``: run the command's parallel work on a Dask distributed cluster (study.executor)."""
+    parser.add_argument("--scheduler", default=None, metavar="ADDRESS",
+                        help="run the parallel work on the Dask distributed cluster of this scheduler "
+                             "(e.g. tcp://host:8786; --jobs is then the cluster's worker threads); "
+                             "default: --jobs local processes")

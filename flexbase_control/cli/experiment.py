@@ -14,6 +14,7 @@ from flexbase_control.cli.args import parse_laws, positive_float
 from flexbase_control.cli.errors import RunFailed, UserError, add_debug_flag, run_command
 from flexbase_control.core.laws.params import LAW_NAMES
 from flexbase_control.study.analysis import compute_metrics, write_metrics_json
+from flexbase_control.study.executor import open_executor
 from flexbase_control.study.experiment import (
     SCENARIOS,
     ExperimentError,
@@ -28,7 +29,6 @@ from flexbase_control.study.progress import SimulatedTime
 from flexbase_control.study.report import write_report
 from flexbase_control.study.ros_runs import check_ros_options, run_ros
 from flexbase_control.study.wording import metrics_line
-from flexbase_control.study.workers import Workers
 
 PROG = "flexbase-experiment"
 #: what the command writes into --out (what --overwrite removes)
@@ -133,7 +133,7 @@ def _run(args: argparse.Namespace, scenario: Scenario, laws: list[str], duration
     if args.transport == "offline" and args.jobs > 1 and len(laws) > 1:
         print(f"{len(laws)} laws, {args.scenario} scenario, {duration:.1f} s each, offline transport, "
               f"{args.state} state, {args.jobs} at a time ...", flush=True)
-        with Workers(args.jobs) as workers, SimulatedTime(duration * len(laws), "all laws") as meter:
+        with open_executor(args.jobs) as workers, SimulatedTime(duration * len(laws), "all laws") as meter:
             tasks = [(args.scenario, tuple(args.config), law, out, duration, args.state) for law in laws]
 
             def finished(result: RunResult) -> None:

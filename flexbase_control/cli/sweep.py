@@ -11,15 +11,15 @@ import sys
 from collections.abc import Sequence
 from pathlib import Path
 
-from flexbase_control.cli.args import attach_values
+from flexbase_control.cli.args import add_scheduler_argument, attach_values
 from flexbase_control.cli.errors import UserError, add_debug_flag, run_command
 from flexbase_control.core.laws.params import LAW_NAMES
 from flexbase_control.study.analysis import jsonable
+from flexbase_control.study.executor import ExecutorError, check_jobs
 from flexbase_control.study.experiment import SCENARIOS, Scenario
 from flexbase_control.study.outputs import prepare_out
 from flexbase_control.study.sweep import check_sweep_param, check_values, figure_sweep, run_sweep
 from flexbase_control.study.wording import millimetres, ratio, settling
-from flexbase_control.study.workers import check_jobs
 
 PROG = "flexbase-sweep"
 #: what the command writes into --out (what --overwrite removes)
@@ -72,6 +72,7 @@ def build_parser() -> argparse.ArgumentParser:
     parser.add_argument("--no-linear", action="store_true", help="skip the linearised base-mode eigenvalues")
     parser.add_argument("--keep-bags", action="store_true", help="write a bag per value under DIR/bags")
     parser.add_argument("--overwrite", action="store_true", help="replace the sweep in an --out that holds one")
+    add_scheduler_argument(parser)
     add_debug_flag(parser)
     return parser
 
@@ -99,9 +100,13 @@ def _main(argv: list[str]) -> int:
     prepare_out(out, overwrite=args.overwrite, outputs=OUTPUTS)
     print(f"[{args.law}] sweeping {args.param} over {values} in the {args.scenario} scenario, {duration:g} s each, "
           f"{args.state} state, {min(args.jobs, len(values))} process(es)", flush=True)
-    result = run_sweep(scenario, args.law, args.param, values, duration_s=duration, state_source=args.state,
-                       jobs=args.jobs, linear=not args.no_linear, bag_dir=out / "bags" if args.keep_bags else None,
-                       progress=lambda line: print(line, flush=True), meter=f"[{args.law}] {args.param}")
+    try:
+        result = run_sweep(scenario, args.law, args.param, values, duration_s=duration, state_source=args.state,
+                           jobs=args.jobs, linear=not args.no_linear, bag_dir=out / "bags" if args.keep_bags else None,
+                           progress=lambda line: print(line, flush=True), meter=f"[{args.law}] {args.param}",
+                           scheduler=args.scheduler)
+    except ExecutorError as exc:
+        raise UserError(str(exc)) from None
     result["command"] = "flexbase-sweep " + " ".join(argv)
     target = out / "sweep.json"
     target.write_text(json.dumps(jsonable(result), indent=2, allow_nan=False) + "\n", encoding="utf-8")

@@ -27,6 +27,8 @@ from flexbase_control.ros import schema
 WILDCARD = "/**"
 #: the section read by the command lines only, never by a node
 EXPERIMENT = "experiment"
+#: the record flexbase-tune writes beside the gains it found (its command, trials, figures); no node reads it
+PROVENANCE = "tune"
 #: the experiment section's parameters, in the nodes' schema format
 EXPERIMENT_SCHEMA = schema.load_resource("flexbase_control.study", "schemas/experiment.yaml")
 
@@ -147,6 +149,8 @@ def check_files(files: Iterable[str | Path]) -> list[str]:
                         unknown(f"{where}: {name}: not a parameter of any flexbase_control node"
                                 f"{schema.did_you_mean(name, shared)}", wildcard_allows)
                 continue
+            if section_name == PROVENANCE:
+                continue  # free-form: what a tune recorded about how these gains were found
             node_schema = schemas.get(section_name)
             if node_schema is None:
                 known = [WILDCARD, *schemas]

@@ -40,13 +40,13 @@ from flexbase_control.study.claims import (
     claim_e_ivd_tuning,
 )
 from flexbase_control.study.estimator_errors import run_estimator_errors
+from flexbase_control.study.executor import Executor, open_executor
 from flexbase_control.study.experiment import Scenario
 from flexbase_control.study.friction import ReproduceError
 from flexbase_control.study.linear import linearize
 from flexbase_control.study.progress import SimulatedTime
 from flexbase_control.study.sweep import simulate, summary
 from flexbase_control.study.wording import metrics_line
-from flexbase_control.study.workers import Workers
 
 #: the paper's release settling times (Section VI-C) as printed
 PAPER_RELEASE_TEXT = {"ci": "2.5 s", "ivd": "about 1.8 s", "lvd": "about 1.8 s", "pa": "less than 1.5 s"}
@@ -214,8 +214,11 @@ def check_reproduction(out: Path, *, laws: Sequence[str], durations: Mapping[str
 
 def reproduce(out: Path, *, laws: Sequence[str] = LAW_NAMES, durations: Mapping[str, float] = DURATIONS_S,
               sweeps: bool = True, jobs: int = 1, extra_config: Sequence[str | Path] = (), overwrite: bool = False,
-              progress: Callable[[str], None] | None = None) -> dict[str, Any]:
-    """Run everything the results need into ``out``; the JSON-ready reproduction (claims included)."""
+              progress: Callable[[str], None] | None = None, scheduler: str | None = None) -> dict[str, Any]:
+    """Run everything the results need into ``out``; the JSON-ready reproduction (claims included).
+
+    The runs go to ``jobs`` local processes, or to the Dask cluster at ``scheduler`` (study.executor).
+    """
     say = progress or (lambda line: None)
     release, disturbance = check_reproduction(out, laws=laws, durations=durations, extra_config=extra_config,
                                               overwrite=overwrite)
@@ -233,7 +236,7 @@ def reproduce(out: Path, *, laws: Sequence[str] = LAW_NAMES, durations: Mapping[
                                   "enable_threshold_m": release.controller.get("enable.threshold_m")},
                       "disturbance": {"start_s": disturbance.start_s}},
     }
-    with Workers(min(jobs, max(1, len(laws)))) as workers:
+    with open_executor(min(jobs, max(1, len(laws))), scheduler) as workers:
         for name, scenario, state in (("release", release, RELEASE_STATE),
                                       ("disturbance", disturbance, DISTURBANCE_STATE)):
             say(f"{name}: {', '.join(laws)}, {durations[name]:g} s, {state} state")
@@ -253,7 +256,8 @@ def reproduce(out: Path, *, laws: Sequence[str] = LAW_NAMES, durations: Mapping[
         reproduction["linear"] = linear_study(release, disturbance, laws)
         if sweeps:
             reproduction["sweeps"] = _run_sweeps(out, {"release": release, "disturbance": disturbance}, laws,
-                                                 workers.jobs, say)
+                                                 workers, say)
+            reproduction["tuned"] = tuned_comparison(laws, durations["release"], extra_config, workers, say)
     from flexbase_control.study.report import write_report
 
     figures = []
@@ -265,7 +269,7 @@ def reproduce(out: Path, *, laws: Sequence[str] = LAW_NAMES, durations: Mapping[
     return reproduction
 
 
-def _run_sweeps(out: Path, scenarios: Mapping[str, Scenario], laws: Sequence[str], jobs: int,
+def _run_sweeps(out: Path, scenarios: Mapping[str, Scenario], laws: Sequence[str], workers: Executor,
                 say: Callable[[str], None]) -> dict[str, Any]:
     """The SWEEPS (true state), each written to DIR/sweeps/<scenario>-<law>-<gain>/sweep.json and .png."""
     from flexbase_control.study.sweep import figure_sweep, run_sweep
@@ -276,10 +280,11 @@ def _run_sweeps(out: Path, scenarios: Mapping[str, Scenario], laws: Sequence[str
             continue
         say(f"sweep {law} in the {scenario_name} scenario: {param} over {list(values)}")
         result = run_sweep(scenarios[scenario_name], law, param, values, duration_s=duration, state_source="truth",
-                           jobs=jobs, progress=lambda line: say(f"  {line}"), meter=f"  sweep {law} {param}")
+                           jobs=workers.jobs, progress=lambda line: say(f"  {line}"), meter=f"  sweep {law} {param}",
+                           executor=workers)
         listed = ",".join(f"{v:g}" for v in values)
         result["command"] = (f"flexbase-sweep --law {law} --param {param} --values {listed} "
-                             f"--scenario {scenario_name} --duration {duration:g} --jobs {jobs}")
+                             f"--scenario {scenario_name} --duration {duration:g} --jobs {workers.jobs}")
         target = out / "sweeps" / f"{scenario_name}-{law}-{param.replace('.', '-')}"
         target.mkdir(parents=True, exist_ok=True)
         write_json(result, target / "sweep.json")
@@ -287,6 +292,54 @@ def _run_sweeps(out: Path, scenarios: Mapping[str, Scenario], laws: Sequence[str
         result["figure"] = str(target / "sweep.png")
         results[f"{scenario_name}-{law}"] = result
     return results
+
+
+def tuned_comparison(laws: Sequence[str], duration_s: float, extra_config: Sequence[str | Path], workers: Executor,
+                     say: Callable[[str], None]) -> list[dict[str, Any]]:
+    """The paper's release gains (Table II) against the shipped tuned ones, for PA and LVD (true state).
+
+    Each gain set runs on the nominal plant and on the comparison variants of study.tune (the target's
+    masses +15 % and spring +10 %, then sampled ones, the same for every set); a row per law and set
+    with the command that produced the gains (the ``tune`` section of the file).
+    """
+    from flexbase_control.study.tune import (
+        TUNED_GAIN_FILES,
+        TUNED_LAWS,
+        TrialTask,
+        comparison_summary,
+        comparison_variants,
+        run_trial,
+        tune_provenance,
+    )
+
+    sets: list[tuple[str, Path | None]] = [("paper (Table II)", None)]
+    for label, name in TUNED_GAIN_FILES:
+        try:
+            sets.append((label, resolve_config(name)))
+        except FileNotFoundError:
+            say(f"tuned gains: {name} not found, left out")
+    variants = tuple(comparison_variants())
+    tasks, rows = [], []
+    for law in (law for law in TUNED_LAWS if law in laws):
+        for label, path in sets:
+            scenario = Scenario.load("release", [*extra_config, *([path] if path else [])])
+            tasks.append(TrialTask(scenario, law, {}, duration_s, "truth", variants, True))
+            provenance = tune_provenance(path) if path else {}
+            gains = {name: scenario.controller.get(name) for name in scenario.controller
+                     if name.startswith(f"{law}.")}
+            rows.append({"law": law, "label": label, "file": None if path is None else path.name, "gains": gains,
+                         "command": provenance.get(f"{law}.command"),
+                         "tune": {key.split(".", 1)[1]: value for key, value in provenance.items()
+                                  if key.startswith(f"{law}.")}})
+    if not tasks:
+        return []
+    say(f"tuned gains against the paper's: {len(tasks)} gain sets, each on the nominal plant and "
+        f"{len(variants)} variants, {duration_s:g} s")
+    for row, result in zip(rows, workers.map(run_trial, tasks), strict=True):
+        row.update(comparison_summary(result))
+        say(f"  {row['law']} {row['label']}: settling {row['nominal'].get('base_settling_time_s')}, worst variant "
+            f"{(row['worst_variant'] or {}).get('base_settling_time_s')}")
+    return rows
 
 
 def _git_commit() -> str | None:
