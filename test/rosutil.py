@@ -21,10 +21,19 @@ BIN = Path(sys.executable).parent
 _next_domain = [0]
 
 
+#: the domains handed out, above those the fixed-domain runs use (conftest's ros_env, study.processes: 1..100);
+#: Linux allows up to 232 with the default port base for a handful of participants per domain
+FRESH_DOMAINS = range(101, 231)
+
+
 def fresh_domain_id() -> int:
-    """A ROS_DOMAIN_ID of this test process's own (0..101 are valid with the default port base)."""
+    """A ROS_DOMAIN_ID of this test process's own, not used before in this process while the range lasts.
+
+    A participant killed with SIGKILL leaves Fast DDS shared-memory state of its domain behind; a later test
+    on the same domain may then receive nothing (eProsima/Fast-DDS#5053), so domains are not reused early.
+    """
     _next_domain[0] += 1
-    return 1 + (os.getpid() * 7 + _next_domain[0]) % 100
+    return FRESH_DOMAINS[(os.getpid() * 7 + _next_domain[0]) % len(FRESH_DOMAINS)]
 
 
 def ros_env(domain_id: int, **extra: str) -> dict[str, str]:
