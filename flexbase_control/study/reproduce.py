@@ -46,7 +46,7 @@ from flexbase_control.study.friction import ReproduceError
 from flexbase_control.study.linear import linearize
 from flexbase_control.study.progress import SimulatedTime
 from flexbase_control.study.sweep import simulate, summary
-from flexbase_control.study.wording import metrics_line
+from flexbase_control.study.wording import metrics_line, settling
 
 #: the paper's release settling times (Section VI-C) as printed
 PAPER_RELEASE_TEXT = {"ci": "2.5 s", "ivd": "about 1.8 s", "lvd": "about 1.8 s", "pa": "less than 1.5 s"}
@@ -337,8 +337,8 @@ def tuned_comparison(laws: Sequence[str], duration_s: float, extra_config: Seque
         f"{len(variants)} variants, {duration_s:g} s")
     for row, result in zip(rows, workers.map(run_trial, tasks), strict=True):
         row.update(comparison_summary(result))
-        say(f"  {row['law']} {row['label']}: settling {row['nominal'].get('base_settling_time_s')}, worst variant "
-            f"{(row['worst_variant'] or {}).get('base_settling_time_s')}")
+        say(f"  {row['law']} {row['label']}: settling {settling(row['nominal'].get('base_settling_time_s'))}, "
+            f"worst variant {settling((row['worst_variant'] or {}).get('base_settling_time_s'))}")
     return rows
 
 
