@@ -333,6 +333,10 @@ estimator:
     use_sim_time: {str(sim_time).lower()}
     diagnostics_period_s: {DIAGNOSTICS_PERIOD_S}
     measurement_std_m: {MARKER_NOISE_M}
+    # the gate, the timeouts and the health states judged here do not depend on how the filter follows
+    # force jumps; the single filter's cost keeps a busy 2-core machine from holding the estimator up
+    # (the default IMM's cost: docs/performance.md)
+    jump_model: none
 """)
 
 
