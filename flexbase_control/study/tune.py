@@ -51,6 +51,7 @@ import numpy as np
 import yaml
 
 from flexbase_control.core.laws.params import GAIN_SPECS, LAW_NAMES, LawParameterError, check_gain
+from flexbase_control.study.bench import cpu_model
 from flexbase_control.study.config import unflatten
 from flexbase_control.study.executor import Executor
 from flexbase_control.study.experiment import ExperimentError, Scenario
@@ -792,16 +793,3 @@ def comparison_summary(result: Mapping[str, Any]) -> dict[str, Any]:
     return {"nominal": runs[0], "target_variant": variants[0] if variants else None, "worst_variant": worst,
             "worst_variant_text": None if worst is None else variant_text(worst["variant"]),
             "variants": len(variants), "linear": result.get("linear")}
-
-
-def cpu_model() -> str:
-    """The processor's model name (Linux), or the platform's."""
-    import platform
-
-    try:
-        for line in Path("/proc/cpuinfo").read_text().splitlines():
-            if line.startswith("model name"):
-                return line.split(":", 1)[1].strip()
-    except OSError:
-        pass
-    return platform.processor() or platform.machine()
