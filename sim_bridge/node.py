@@ -131,6 +131,7 @@ from flexbase_control.ros.common import (
     FaultLog,
     LoopOwnedGroup,
     NodeStartError,
+    WaitingNotice,
     run_node,
     s_to_stamp,
     status,
@@ -316,6 +317,7 @@ class SimBridge(ManagedNode):
         self._next_diag_s = 0.0
         self._diag_mark: tuple[float, float] | None = None
         self._last_wait_log_s = -math.inf
+        self._waiting_notice = WaitingNotice(self, "the simulation holds t = 0 until it comes")
 
     # ----- life cycle -----------------------------------------------------------------------
 
@@ -451,6 +453,7 @@ class SimBridge(ManagedNode):
             time.sleep(STARTUP_SETTLE_S)
             self.waits.estimator_present = self.wait_for_estimator
         self.state = "waiting for the first command"
+        self._waiting_notice.note(TOPIC_EFFORT_COMMANDS)
         self._anchor_wall_clock()
         self._emit_state()
         repeat_s = self.command_wait_s if self.lockstep else START_REPEAT_S
@@ -615,6 +618,7 @@ class SimBridge(ManagedNode):
         self._diag_mark = (now_mono_s, sim_now)
         values: dict[str, Any] = {
             "pacing": self.pacing, "state": self.state, "lifecycle_state": self.lifecycle_state, "pauses": self.pauses,
+            "waiting_for": self.waiting_for(),
             "real_time_factor": rtf, "sim_time_s": sim_now,
             "steps": self.step_index,
         }
@@ -631,6 +635,12 @@ class SimBridge(ManagedNode):
             values.update(self.waits.diagnostics())
         values.update(self.faults.as_values())
         return values
+
+    def waiting_for(self) -> str:
+        """What holds t = 0 ('' once running): the partners not matched yet, then the first command."""
+        if self.state == "waiting for partners":
+            return "; ".join(self._missing_partners())
+        return TOPIC_EFFORT_COMMANDS if self.state == "waiting for the first command" else ""
 
     def _publish_diagnostics(self, now_mono_s: float) -> None:
         self._next_diag_s = now_mono_s + DIAGNOSTICS_PERIOD_S

@@ -13,11 +13,13 @@ from __future__ import annotations
 import json
 import signal
 import subprocess
+import time
 from collections.abc import Callable, Mapping
 from dataclasses import dataclass, field
 from pathlib import Path
 
 import pytest
+import rclpy
 from rosutil import BIN, fresh_domain_id, ros_env
 
 from flexbase_control.cli import analyze, experiment, reproduce, sweep
@@ -281,25 +283,71 @@ def test_results_are_worded_alike_in_every_command():
     assert line.startswith("settling 2.500 s, peak deflection 75.00 mm")
 
 
-def test_a_controller_started_alone_says_what_it_waits_for():
+class _KeptLog:
+    """A logger stand-in that keeps the lines it is given."""
+
+    def __init__(self):
+        self.lines: list[str] = []
+
+    def info(self, text: str, **_kw) -> None:
+        self.lines.append(text)
+
+
+def test_the_waiting_notice_says_each_input_once():
+    from types import SimpleNamespace
+
+    from flexbase_control.ros.common import WaitingNotice
+
+    log = _KeptLog()
+    notice = WaitingNotice(SimpleNamespace(get_logger=lambda: log), "nothing until it comes")
+    for waiting in ("/clock", "/clock", "/a, /b", "/a, /b", "", "", "/b", "/b"):
+        assert notice.note(waiting) == waiting
+    assert log.lines == ["waiting for the first message on /clock: nothing until it comes",
+                         "waiting for the first message on /a, /b: nothing until it comes",
+                         "waiting for the first message on /b: nothing until it comes"]
+
+
+@pytest.mark.parametrize("which", ["controller", "estimator", "sim_bridge"])
+def test_a_node_started_alone_says_on_diagnostics_what_it_waits_for(which):
+    """Started with nothing else running, each node names on /diagnostics the input it waits for."""
+    from diagnostic_msgs.msg import DiagnosticArray
+    from rclpy.executors import SingleThreadedExecutor
     from rosutil import test_context
 
+    from flexbase_control.ros.common import QOS_RELIABLE, TOPIC_DIAGNOSTICS
     from flexbase_control.ros.controller import ControllerNode
-    from flexbase_control.topics import TOPIC_JOINT_STATES
+    from flexbase_control.ros.estimator import EstimatorNode
+    from flexbase_control.topics import TOPIC_EFFORT_COMMANDS, TOPIC_JOINT_STATES, TOPIC_MARKER_POSE
+    from sim_bridge.node import SimBridge
 
+    factory, status_name, expected, message = {
+        "controller": (ControllerNode, "controller: control loop", TOPIC_JOINT_STATES,
+                       f"waiting for {TOPIC_JOINT_STATES}: no torques published yet"),
+        "estimator": (EstimatorNode, "estimator: base estimator", f"{TOPIC_MARKER_POSE}, {TOPIC_JOINT_STATES}",
+                      f"waiting for {TOPIC_MARKER_POSE}, {TOPIC_JOINT_STATES}: no base estimate yet"),
+        "sim_bridge": (SimBridge, "sim_bridge", TOPIC_EFFORT_COMMANDS, "waiting for the first command"),
+    }[which]
     with test_context(fresh_domain_id()) as context:
-        node = ControllerNode(context=context)
+        node = factory(context=context)
+        listener = rclpy.create_node("diagnostics_listener", context=context)
+        seen = []
+        listener.create_subscription(DiagnosticArray, TOPIC_DIAGNOSTICS,
+                                     lambda msg: seen.extend(s for s in msg.status if s.name == status_name),
+                                     QOS_RELIABLE)
+        executor = SingleThreadedExecutor(context=context)
+        executor.add_node(node)
+        executor.add_node(listener)
         try:
-            assert node.waiting_for() == TOPIC_JOINT_STATES
-            node._stop.set()  # the loop thread says it too: stopped, so that only these calls can
-            if node._thread is not None:
-                node._thread.join(timeout=10.0)
-            node._said_waiting = ""
-            said = []
-            node.get_logger().info = lambda text, **_kw: said.append(text)
-            for _ in range(3):
-                node._say_waiting()
-            assert said == [f"waiting for the first message on {TOPIC_JOINT_STATES}: no torques until it comes"]
+            deadline = time.monotonic() + 60.0
+            while not seen and time.monotonic() < deadline:
+                executor.spin_once(timeout_sec=0.05)
+            assert seen, f"no /diagnostics from {which} within 60 s"
+            values = {kv.key: kv.value for kv in seen[-1].values}
+            assert values["waiting_for"] == expected
+            assert message in seen[-1].message
+            assert node.waiting_for() == expected
         finally:
+            executor.shutdown()
             node.close()
             node.destroy_node()
+            listener.destroy_node()

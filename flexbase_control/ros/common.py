@@ -153,6 +153,26 @@ class FaultLog:
         return {f"fault {topic} {kind}": count for (topic, kind), count in sorted(self.counts.items())}
 
 
+class WaitingNotice:
+    """Says once per input, in the node's log, that the node waits for its first message there.
+
+    A node started alone would otherwise look hung; /diagnostics carries the same name under
+    ``waiting_for`` (see docs/nodes.md, "Diagnostics").
+    """
+
+    def __init__(self, node: Node, consequence: str):
+        self._logger = node.get_logger()
+        self._consequence = consequence
+        self._said = ""
+
+    def note(self, waiting: str) -> str:
+        """Log ``waiting`` (the inputs not seen yet, '' for none) if it differs from the last one logged."""
+        if waiting and waiting != self._said:
+            self._logger.info(f"waiting for the first message on {waiting}: {self._consequence}")
+        self._said = waiting or self._said
+        return waiting
+
+
 class LoopOwnedGroup(CallbackGroup):
     """Callback group of subscriptions a loop takes from itself: no executor ever runs (or takes) them."""
 

@@ -92,6 +92,7 @@ from flexbase_control.ros.common import (
     MessageWaiter,
     NodeStartError,
     ParamSpec,
+    WaitingNotice,
     diagnostic_array,
     drop_clock_subscription,
     ignore_message,
@@ -264,7 +265,7 @@ class ControllerNode(ManagedNode):
         self.estimate_wait_timeouts = 0
         self.clock_s: float | None = None
         self.last_mode = None
-        self._said_waiting = ""  # the input whose absence was last logged (once per input)
+        self._waiting_notice = WaitingNotice(self, "no torques until it comes")
         self.internal_errors = 0
         self._last_error_log = -math.inf
         self._last_mode_log = -math.inf
@@ -589,10 +590,7 @@ class ControllerNode(ManagedNode):
 
     def _say_waiting(self) -> None:
         """Log once per input that the controller waits for it (a controller started alone would look hung)."""
-        waiting = self.waiting_for()
-        if waiting and waiting != self._said_waiting:
-            self._said_waiting = waiting
-            self.get_logger().info(f"waiting for the first message on {waiting}: no torques until it comes")
+        self._waiting_notice.note(self.waiting_for())
 
     def _read_joint_state(self, raw: bytes, now: float) -> bool | None:
         """Take the joint state in (True), count its fault (False), or skip another device's (None)."""

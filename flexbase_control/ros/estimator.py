@@ -139,6 +139,7 @@ from flexbase_control.ros.common import (
     MessageWaiter,
     NodeStartError,
     ParamSpec,
+    WaitingNotice,
     diagnostic_array,
     drop_clock_subscription,
     ignore_message,
@@ -446,6 +447,7 @@ class EstimatorNode(ManagedNode):
         self._last_estimate: BaseEstimate | None = None
         self._joint_seen: JointState | None = None  # the newest joint state taken and not yet used
         self.tag_wait_timeouts = 0
+        self._waiting_notice = WaitingNotice(self, "no base estimate until it comes")
         self.latency_ms = _Window()
         self.cycle_us = _Window()
         self.filter_us = _Window()
@@ -809,6 +811,16 @@ class EstimatorNode(ManagedNode):
             logger.info(f"base estimate {health} (was {previous})")
 
     # ------------------------------------------------------------------ diagnostics
+    def waiting_for(self) -> str:
+        """The inputs not seen yet while active ('' once filtering): /clock, then the markers and joint states."""
+        if self.lifecycle_state != "active":
+            return ""
+        if self.use_sim_time and self.clock_s is None:
+            return TOPIC_CLOCK
+        missing = [topic for topic, seen in ((TOPIC_MARKER_POSE, self.markers_received),
+                                             (TOPIC_JOINT_STATES, self.joint_states_used)) if not seen]
+        return ", ".join(missing)
+
     def counters(self) -> dict[str, int]:
         """The core's counters since start (kept across filter resets)."""
         return {key: self._counts_before_reset.get(key, 0) + count for key, count in self.estimator.counters.items()}
@@ -857,12 +869,16 @@ class EstimatorNode(ManagedNode):
         values.update(latency_p50_ms=latency[0], latency_p99_ms=latency[1], latency_max_ms=latency[2],
                       cycle_p50_us=cycle[0], cycle_p99_us=cycle[1], update_p50_us=filt[0], update_p99_us=filt[1])
         level = _HEALTH_LEVEL.get(health, ERROR)
+        values["waiting_for"] = waiting = self.waiting_for()
         if level == OK and values["joint_state_age_s"] > self.config.lost_timeout_s:
             level = WARN  # without the arm's CoM a moving arm looks like a moving base
         message = (f"{health}: {self.estimator.filter_name} ({self.config.kind}) at "
                    f"{values['publish_rate_hz']:.0f} Hz, {values['faults_total']} refused inputs")
         if values["joint_state_age_s"] > self.config.lost_timeout_s:
             message += ", no recent joint states"
+        if waiting:
+            self._waiting_notice.note(waiting)
+            message = f"waiting for {waiting}: no base estimate yet"
         return status(f"{self.get_name()}: base estimator", level, message, values)
 
 
