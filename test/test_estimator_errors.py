@@ -275,3 +275,27 @@ def test_one_exponential_gives_both_noise_densities():
     np.testing.assert_allclose(qd, ref_qd, rtol=1e-10, atol=1e-16)
     np.testing.assert_allclose(gamma_b, ref_gamma, rtol=1e-12, atol=1e-16)
     np.testing.assert_allclose(qd_unit, discretise(a, qu, 2e-3)[1], rtol=1e-10, atol=1e-16)
+
+
+@pytest.mark.parametrize("dim_z", [1, 3])
+def test_the_imms_likelihood_is_filterpys_gaussian_density(dim_z):
+    """The closed-form likelihood the IMM reads equals filterpy's own (scipy's multivariate normal)."""
+    from filterpy.kalman import KalmanFilter
+
+    from flexbase_control.core.estimation_jumps import _GaussianKF
+
+    rng = np.random.default_rng(dim_z)
+    dim_x = 3 * dim_z
+    for _ in range(50):
+        a = rng.normal(size=(dim_x, dim_x))
+        f, q, p = np.eye(dim_x) + 1e-2 * a, np.diag(rng.uniform(1e-6, 1e-2, dim_x)), a @ a.T + np.eye(dim_x)
+        h = np.hstack([np.eye(dim_z), np.zeros((dim_z, dim_x - dim_z))])
+        r = np.diag(rng.uniform(1e-6, 1e-3, dim_z))
+        z, x = rng.normal(size=dim_z), rng.normal(size=dim_x)
+        ours, theirs = _GaussianKF(dim_x=dim_x, dim_z=dim_z), KalmanFilter(dim_x=dim_x, dim_z=dim_z)
+        for kf in (ours, theirs):
+            kf.F, kf.Q, kf.H, kf.R, kf.P, kf.x = f, q, h, r, p.copy(), x.copy()
+            kf.predict()
+            kf.update(z)
+        assert ours.log_likelihood == pytest.approx(theirs.log_likelihood, rel=1e-10, abs=1e-12)
+        assert ours.likelihood == pytest.approx(theirs.likelihood, rel=1e-9)

@@ -122,6 +122,10 @@ class _GaussianKF(KalmanFilter):
 
     @property
     def log_likelihood(self) -> float:
+        if self.dim_z == 1:
+            # one base axis: the density of a scalar innovation, without numpy's per-call overhead
+            y0, s0 = float(self.y.flat[0]), float(self.S.flat[0])
+            return -0.5 * (y0 * y0 / s0 + math.log(2.0 * math.pi * s0))
         y = np.reshape(self.y, -1)
         s = np.reshape(self.S, (y.size, y.size))
         _, logdet = np.linalg.slogdet(2.0 * np.pi * s)
