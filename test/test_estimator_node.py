@@ -296,7 +296,10 @@ def _tracking_errors(h: Harness, since: float, until: float = math.inf) -> tuple
 
 
 def _start(tmp_path: Path, name: str, robot_file: str, domain: int, *extra: str):
-    args = [*NODE, "-p", f"model_file:={robot_file}", "-p", f"diagnostics_period_s:={DIAGNOSTICS_PERIOD_S}", *extra]
+    # the harness's camera delivers its markers LATENCY_S after capture, on this machine's clock: the node's
+    # measured clock offset adds it back (arrival times alone cannot tell it from an offset)
+    args = [*NODE, "-p", f"model_file:={robot_file}", "-p", f"diagnostics_period_s:={DIAGNOSTICS_PERIOD_S}",
+            "-p", f"inputs.marker_latency_s:={LATENCY_S}", *extra]
     return node_process(PYTHON, args, domain, tmp_path / f"{name}.log")
 
 

@@ -261,6 +261,7 @@ ESTIMATOR_MEANING: dict[str, list[Value]] = {
     "jump_model": [ok("adaptive", "adaptive"), ok("none", "none")],
     "marker_frame_id": [ok("empty: markers in any frame (documented)", "")],
     "marker_origin_m": [ok("empty list: the model's origin", None), ok("three values", [0.0, 0.0, 0.6])],
+    "inputs.marker_latency_s": [bad("not below inputs.max_clock_offset_s", 0.2), ok("the camera's latency", 0.002)],
     "autostart": AUTOSTART,
 }
 

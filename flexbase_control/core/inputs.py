@@ -88,9 +88,10 @@ class JointStateReader:
 class StampGuard:
     """Refuses stamps from the future, stamps going backwards and repeated stamps, per topic.
 
-    ``max_future_s`` allows for clock offsets between machines; a clock that jumps backwards
-    by more than ``reset_after_backwards_s`` (a restarted simulation) resets the guard
-    instead of locking the topic out forever.
+    ``max_future_s`` allows for /clock arriving after the data it dates (simulation time); a clock
+    that jumps backwards by more than ``reset_after_backwards_s`` (a restarted simulation) resets the
+    guard instead of locking the topic out forever. Under the wall clock the future check is
+    ArrivalGuard's, which uses :meth:`check_order` and :meth:`accept` for the rest.
     """
 
     def __init__(self, max_future_s: float = 0.005, reset_after_backwards_s: float = 1.0):
@@ -105,20 +106,146 @@ class StampGuard:
             raise InputFault("bad_stamp", f"stamp {stamp_s}")
         if stamp_s > now_s + self.max_future_s:
             raise InputFault("future_stamp", f"stamp {stamp_s:.6f} s is {stamp_s - now_s:.6f} s ahead of now")
+        self.accept(stamp_s, self.check_order(stamp_s, now_s))
+
+    def check_order(self, stamp_s: float, now_s: float) -> bool:
+        """Raise InputFault for a repeated or backwards stamp; True where accepting it resets the guard.
+
+        ``now_s`` is the time in the stamps' clock: a stamp far before the last one is a reset only if
+        the clock itself is before the last one too (the clock went back, not one message).
+        """
         last = self.last_s
-        if last is not None:
-            if stamp_s == last:
-                raise InputFault("duplicate", f"stamp {stamp_s:.6f} s seen already")
-            if stamp_s < last:
-                if last - stamp_s > self.reset_after_backwards_s and now_s < last:
-                    self.resets += 1  # the clock itself went back (simulation restarted)
-                else:
-                    raise InputFault("stamp_backwards", f"stamp {stamp_s:.6f} s before the last {last:.6f} s")
+        if last is None or stamp_s > last:
+            return False
+        if stamp_s == last:
+            raise InputFault("duplicate", f"stamp {stamp_s:.6f} s seen already")
+        if last - stamp_s > self.reset_after_backwards_s and now_s < last:
+            return True  # the clock itself went back (simulation restarted)
+        raise InputFault("stamp_backwards", f"stamp {stamp_s:.6f} s before the last {last:.6f} s")
+
+    def accept(self, stamp_s: float, resets: bool = False) -> None:
+        """Remember ``stamp_s`` as the last accepted (``resets``: counted as a reset, see check_order)."""
+        if resets:
+            self.resets += 1
         self.last_s = stamp_s
 
     def reset(self) -> None:
         """Forget the last stamp."""
         self.last_s = None
+
+
+class ClockOffset:
+    """How far a sender's stamps run ahead of this node's clock, measured from arrival times.
+
+    Each accepted message gives a sample ``stamp - arrival`` = (the sender's clock - ours) - (the
+    message's latency). The latency is never negative and its floor is nearly constant, so the
+    largest samples are the offset less that floor: the estimate is the median of the largest
+    sample of each of the last ``blocks`` blocks of ``block_s`` (the current block included). A
+    median, so that one block spoilt by a message with a wrong stamp does not move it; blocks on the
+    steady clock, so that the estimate follows a clock that drifts, or steps, within a few blocks.
+    The minimal latency itself cannot be told from an offset by arrival times alone: a sender on
+    the same clock shows as the negative of its fastest delivery (tens of microseconds over DDS on
+    one machine, the camera's own latency for markers).
+    """
+
+    def __init__(self, block_s: float = 0.1, blocks: int = 5):
+        self.block_s = block_s
+        self.blocks = blocks
+        self._closed: list[float] = []  # the largest sample of each closed block, oldest first
+        self._block_end = -math.inf
+        self._block_max = -math.inf
+        self.offset_s: float | None = None  # None before the first sample
+        self.samples = 0
+
+    def add(self, sample_s: float, steady_s: float) -> None:
+        """One accepted message's ``stamp - arrival`` (s), arriving at ``steady_s`` (monotonic clock)."""
+        self.samples += 1
+        if steady_s >= self._block_end:
+            if self._block_max > -math.inf:
+                self._closed.append(self._block_max)
+                del self._closed[:-(self.blocks - 1) or None]
+            if steady_s >= self._block_end + self.block_s:
+                # a gap longer than a block: what came before says nothing of the blocks it skipped
+                self._block_end = steady_s
+            self._block_end += self.block_s
+            self._block_max = sample_s
+        elif sample_s > self._block_max:
+            self._block_max = sample_s
+        else:
+            return  # the estimate depends on the block maxima only: unchanged
+        values = sorted((*self._closed, self._block_max))
+        mid = len(values) // 2
+        self.offset_s = values[mid] if len(values) % 2 else 0.5 * (values[mid - 1] + values[mid])
+
+    def reset(self) -> None:
+        """Forget every sample (the sender's clock or this one jumped)."""
+        self._closed.clear()
+        self._block_end = -math.inf
+        self._block_max = -math.inf
+        self.offset_s = None
+
+
+class ArrivalGuard:
+    """The stamp checks of one topic under the wall clock: freshness is judged by arrival, not by stamps.
+
+    Stamps from another machine's clock say nothing of a message's age here; arrivals do. The
+    stamps still order the messages: repeated and backwards stamps are refused as StampGuard does.
+    A stamp further than ``max_offset_s`` ahead of its arrival is refused as ``future_stamp``, one
+    further behind as ``stale_stamp`` (a sender's clock off by more than that, or a message that
+    late); the others' ``stamp - arrival`` feed the topic's ClockOffset (``clock``), and :meth:`check`
+    answers with the message's capture time in this node's clock, for the nodes that need it.
+    """
+
+    def __init__(self, max_offset_s: float, reset_after_backwards_s: float = 1.0, latency_s: float = 0.0):
+        if not max_offset_s > 0.0:
+            raise ValueError(f"max_offset_s must be > 0, got {max_offset_s}")
+        self.max_offset_s = max_offset_s
+        self.latency_s = latency_s  # the sender's least latency, known otherwise (arrivals cannot tell it)
+        self.order = StampGuard(math.inf, reset_after_backwards_s)
+        self.clock = ClockOffset()
+        self._last_local = -math.inf
+
+    @property
+    def offset_s(self) -> float | None:
+        """The sender's clock less this node's (s), the known latency added back; None before a message."""
+        measured = self.clock.offset_s
+        return None if measured is None else measured + self.latency_s
+
+    def check(self, stamp_s: float, arrival_s: float, steady_s: float) -> float:
+        """Accept the message stamped ``stamp_s`` that arrived at ``arrival_s`` (this node's wall clock,
+        ``steady_s`` its monotonic clock), or raise InputFault; its capture time in this node's clock.
+
+        The capture time is the stamp less the offset (this message's sample included), never after the
+        arrival less the known latency, and later than the last one (the stamps increase, so do their
+        times here, while the estimate of the offset moves).
+        """
+        if not math.isfinite(stamp_s):
+            raise InputFault("bad_stamp", f"stamp {stamp_s}")
+        sample = stamp_s - arrival_s
+        resets = self.order.check_order(stamp_s, stamp_s)  # in the sender's clock, now is this stamp
+        if sample > self.max_offset_s:
+            raise InputFault("future_stamp", f"stamp {stamp_s:.6f} s is {sample:.6f} s ahead of its arrival "
+                             f"(more than the {self.max_offset_s:g} s a clock may be off)")
+        if sample < -self.max_offset_s:
+            raise InputFault("stale_stamp", f"stamp {stamp_s:.6f} s is {-sample:.6f} s behind its arrival "
+                             f"(more than the {self.max_offset_s:g} s a clock may be off)")
+        if resets:
+            self.clock.reset()
+            self._last_local = -math.inf
+        self.order.accept(stamp_s, resets)
+        self.clock.add(sample, steady_s)
+        latest = arrival_s - self.latency_s
+        local = min(stamp_s - self.offset_s, latest)
+        if local <= self._last_local:
+            local = self._last_local + 1e-6
+        self._last_local = local
+        return local
+
+    def reset(self) -> None:
+        """Forget the last stamp and the offset."""
+        self.order.reset()
+        self.clock.reset()
+        self._last_local = -math.inf
 
 
 def check_frame(frame_id: str, expected: str) -> None:

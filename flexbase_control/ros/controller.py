@@ -73,7 +73,14 @@ from flexbase_control.core.controller import (
     ControllerConfigError,
     ControllerCore,
 )
-from flexbase_control.core.inputs import HUGE_DISTANCE_M, InputFault, JointStateReader, StampGuard, check_vector
+from flexbase_control.core.inputs import (
+    HUGE_DISTANCE_M,
+    ArrivalGuard,
+    InputFault,
+    JointStateReader,
+    StampGuard,
+    check_vector,
+)
 from flexbase_control.core.laws.params import LawParameterError
 from flexbase_control.core.model import ModelError, RobotModel
 from flexbase_control.core.realtime import RateStats, run_at_rate, tune_thread
@@ -248,6 +255,16 @@ class ControllerNode(ManagedNode):
         self.joint_stamps = StampGuard()
         self.base_stamps = StampGuard()
         self.momentum_stamps = StampGuard()  # a repeated or backwards momentum is refused like a base state
+        # wall clock: the inputs come from other machines' clocks; their ages are counted from their arrival
+        # (steady clock) and their stamps only order them (see the module docstring, "Clocks")
+        self.arrivals: dict[str, ArrivalGuard] | None = None
+        if not self.use_sim_time:
+            self.arrivals = {topic: ArrivalGuard(values["inputs.max_clock_offset_s"])
+                             for topic in (TOPIC_JOINT_STATES, TOPIC_BASE_STATE, TOPIC_MOMENTUM)}
+        self._steady_s = 0.0  # the monotonic clock when this cycle took its inputs (wall clock only)
+        self.joint_arrival_s = -math.inf
+        self.base_arrival_s = -math.inf
+        self.momentum_arrival_s = -math.inf
         self.base_frame_id = values["base_frame_id"]
         S = self.robot.base_axes
         self._S_T = S.T
@@ -535,6 +552,8 @@ class ControllerNode(ManagedNode):
         if now is None:
             self._say_waiting()
             return  # simulation time has not started
+        if self.arrivals is not None:
+            self._steady_s = time.monotonic()  # when the inputs taken above arrived, as far as ages go
         tag = None
         if joint_msg is not None:
             read = self._read_joint_state(joint_msg, now)
@@ -544,7 +563,8 @@ class ControllerNode(ManagedNode):
                 tag = parse_lockstep_tag(self.joint_wire.frame_id)
             # triggered (lockstep): this cycle answers that joint state, so it is the time of the cycle even
             # if its /clock has not arrived yet (the two topics need not arrive in order)
-            now = max(now, self.joint_stamp_s)
+            if self.use_sim_time:
+                now = max(now, self.joint_stamp_s)
         else:
             # the newest joint state of the arm decides (a fault in it is counted, older ones are not read)
             for raw in reversed(waiting):
@@ -556,14 +576,18 @@ class ControllerNode(ManagedNode):
             self._read_base_state(base_msg, now)
         if momentum_msg is not None:
             self._read_momentum(momentum_msg, now)
-        joint_age = now - self.joint_stamp_s
-        base_age = now - min(self.base_stamp_s, self.momentum_stamp_s)
-        # a stamp further ahead of now than the guards accept dates from before the clock jumped back (a restarted
-        # simulation): stale, not fresh (else the old timeline's last joint state would pass as fresh)
-        if joint_age < -self.joint_stamps.max_future_s:
-            joint_age = math.inf
-        if base_age < -self.base_stamps.max_future_s:
-            base_age = math.inf
+        if self.arrivals is not None:
+            joint_age = self._steady_s - self.joint_arrival_s
+            base_age = self._steady_s - min(self.base_arrival_s, self.momentum_arrival_s)
+        else:
+            joint_age = now - self.joint_stamp_s
+            base_age = now - min(self.base_stamp_s, self.momentum_stamp_s)
+            # a stamp further ahead of now than the guards accept dates from before the clock jumped back (a
+            # restarted simulation): stale, not fresh (else the old timeline's last joint state would pass as fresh)
+            if joint_age < -self.joint_stamps.max_future_s:
+                joint_age = math.inf
+            if base_age < -self.base_stamps.max_future_s:
+                base_age = math.inf
         if self.joint_stamp_s == -math.inf:
             self._say_waiting()
             return  # nothing to act on yet: publish nothing rather than a guess
@@ -602,7 +626,7 @@ class ControllerNode(ManagedNode):
             if read is None:
                 return None
             q, dq = read
-            self.joint_stamps.check(stamp, now)
+            self._check_stamp(TOPIC_JOINT_STATES, self.joint_stamps, stamp, now)
         except WireError as exc:
             self.faults.report(TOPIC_JOINT_STATES, "malformed", str(exc))
             return False
@@ -611,7 +635,15 @@ class ControllerNode(ManagedNode):
             return False
         self.q_m, self.dq_m = q, dq
         self.joint_stamp_s = stamp
+        self.joint_arrival_s = self._steady_s
         return True
+
+    def _check_stamp(self, topic: str, guard: StampGuard, stamp: float, now: float) -> None:
+        """The stamp checks of one message (InputFault): against its arrival (wall clock) or against now (sim)."""
+        if self.arrivals is None:
+            guard.check(stamp, now)
+        else:
+            self.arrivals[topic].check(stamp, now, self._steady_s)
 
     def _tagged_estimates(self, tag: tuple[int, int] | None) -> tuple[bytes | None, bytes | None]:
         """Triggered loop: the base state and momentum to read for this joint state (None: keep the current).
@@ -649,7 +681,7 @@ class ControllerNode(ManagedNode):
             if self.base_frame_id and msg.frame_id != self.base_frame_id:
                 raise InputFault("wrong_frame", f"frame_id {msg.frame_id!r}, expected {self.base_frame_id!r}")
             vectors = [check_vector(getattr(msg, name), limit, what) for name, limit, what in fields]
-            guard.check(msg.stamp_s, now)
+            self._check_stamp(topic, guard, msg.stamp_s, now)
         except WireError as exc:
             self.faults.report(topic, "malformed", str(exc))
             return None
@@ -672,6 +704,7 @@ class ControllerNode(ManagedNode):
         self.base.db = self._along_base(db)
         self.base.health = "lost" if covariance < 0 else "ok"
         self.base_stamp_s = stamp
+        self.base_arrival_s = self._steady_s
 
     def _read_momentum(self, raw: bytes, now: float) -> None:
         # its own stamp guard: a repeated or backwards momentum must be refused (and counted) too
@@ -682,6 +715,7 @@ class ControllerNode(ManagedNode):
         along = self._along_base
         self.base.p, self.base.dp, self.base.ddp = along(p), along(dp), along(ddp)
         self.momentum_stamp_s = stamp
+        self.momentum_arrival_s = self._steady_s
         self.have_base = True
 
     def _internal_error(self, exc: Exception) -> None:
@@ -747,7 +781,8 @@ class ControllerNode(ManagedNode):
                   "internal_errors": self.internal_errors,
                   "torques_clamped": core.guard.clamped, "torques_rate_limited": core.guard.rate_limited,
                   "torques_rejected": core.guard.rejected, "faults_total": self.faults.total(),
-                  **{f"cycles_in_{m}": c for m, c in core.mode_counts.items()}, **self.faults.as_values()}
+                  **{f"cycles_in_{m}": c for m, c in core.mode_counts.items()}, **self._clock_values(),
+                  **self.faults.as_values()}
         message = f"{core.law_name} {mode} at {summary['rate_hz']:.0f} Hz"
         values["waiting_for"] = waiting = self.waiting_for()
         if waiting:
@@ -757,6 +792,17 @@ class ControllerNode(ManagedNode):
         self.pub_diagnostics.publish(diagnostic_array(self, [status(f"{self.get_name()}: control loop", level,
                                                                       message, values)], stamp))
 
+
+    def _clock_values(self) -> dict[str, Any]:
+        """/diagnostics: what the inputs' ages are judged by, and each input's measured clock offset (ms)."""
+        if self.arrivals is None:
+            return {"input_ages_from": "stamps (simulation time)"}
+        values: dict[str, Any] = {"input_ages_from": "arrival (steady clock)",
+                                  "max_clock_offset_ms": round(1e3 * self.values["inputs.max_clock_offset_s"], 3)}
+        for topic, guard in self.arrivals.items():
+            offset = guard.offset_s
+            values[f"clock_offset_ms {topic}"] = "none" if offset is None else round(1e3 * offset, 3)
+        return values
 
 
 class _HandoverWatch:

@@ -118,6 +118,7 @@ from flexbase_control.core.estimation import (
 )
 from flexbase_control.core.inputs import (
     HUGE_DISTANCE_M,
+    ArrivalGuard,
     InputFault,
     JointStateReader,
     StampGuard,
@@ -427,6 +428,20 @@ class EstimatorNode(ManagedNode):
         self._arm_joints = frozenset(self.robot.arm_joint_names)
         self.marker_stamps = StampGuard(max_future_s=self.config.max_future_s)
         self.joint_stamps = StampGuard(max_future_s=self.config.max_future_s)
+        # wall clock: the camera and the robot stamp with their own clocks; the stamps are checked against the
+        # arrivals and, with inputs.clock_offset measured, turned into capture times in this node's clock
+        self.marker_arrivals: ArrivalGuard | None = None
+        self.joint_arrivals: ArrivalGuard | None = None
+        self.offset_measured = values["inputs.clock_offset"] == "measured"
+        if not self.use_sim_time:
+            max_offset = float(values["inputs.max_clock_offset_s"])
+            latency = float(values.get("inputs.marker_latency_s") or 0.0) if self.offset_measured else 0.0
+            if latency >= max_offset:
+                raise NodeStartError(f"inputs.marker_latency_s: {latency:g} s must be below "
+                                     f"inputs.max_clock_offset_s ({max_offset:g} s)")
+            self.marker_arrivals = ArrivalGuard(max_offset, latency_s=latency)
+            self.joint_arrivals = ArrivalGuard(max_offset)
+        self._steady_s = 0.0  # the monotonic clock when this wake-up took its inputs (wall clock only)
         self.faults = FaultLog(self)
         self._lock = threading.Lock()  # the loop's bookkeeping, read by the diagnostics timer
         self._counts_before_reset = dict.fromkeys(self.estimator.counters, 0)
@@ -561,6 +576,7 @@ class EstimatorNode(ManagedNode):
         if taken is not None:
             self._joint_seen = taken  # kept until a marker uses it (lockstep) or used now
         now = self._now_s()
+        self._steady_s = time.monotonic()
         if now is None:
             for _ in markers:
                 self.faults.report(TOPIC_MARKER_POSE, "no_clock", "no /clock received yet under use_sim_time")
@@ -719,6 +735,9 @@ class EstimatorNode(ManagedNode):
         self.estimator.reset()
         self.marker_stamps.reset()
         self.joint_stamps.reset()
+        for guard in (self.marker_arrivals, self.joint_arrivals):
+            if guard is not None:
+                guard.reset()
         self._last_published_stamp = -math.inf
         self._last_marker_stamp = -math.inf
         self._last_joint_stamp = -math.inf
@@ -749,10 +768,25 @@ class EstimatorNode(ManagedNode):
             position = check_vector((x, y, z), HUGE_DISTANCE_M, "the marker position")
         if not (isfinite(o.x) and isfinite(o.y) and isfinite(o.z) and isfinite(o.w)):
             raise InputFault("non_finite", "NaN or Inf in the marker orientation")
-        stamp = stamp_to_s(msg.header.stamp)
-        self._check_age(stamp, now)
-        self.marker_stamps.check(stamp, now)  # last: it remembers the stamp it accepts
+        stamp = self._checked_time(stamp_to_s(msg.header.stamp), now, self.marker_stamps, self.marker_arrivals)
         return stamp, self._S_T @ (position - self.marker_origin)
+
+    def _checked_time(self, stamp: float, now: float, guard: StampGuard, arrivals: ArrivalGuard | None) -> float:
+        """The time of a message stamped ``stamp`` in the filter's clock, its stamp checked (InputFault).
+
+        Simulation time: the stamp, checked against now (the guard, last: it remembers what it accepts).
+        Wall clock: checked against the arrival (now), then the capture time in this node's clock (the
+        stamp with inputs.clock_offset zero), which must lie within history_s.
+        """
+        if arrivals is None:
+            self._check_age(stamp, now)
+            guard.check(stamp, now)
+            return stamp
+        local = arrivals.check(stamp, now, self._steady_s)
+        if not self.offset_measured:
+            local = stamp
+        self._check_age(local, now)
+        return local
 
     def _use_joint_state(self, msg: JointState, now: float) -> None:
         try:
@@ -760,9 +794,7 @@ class EstimatorNode(ManagedNode):
             if read is None:
                 return  # another device's joints only
             q_m, dq_m = read
-            stamp = stamp_to_s(msg.header.stamp)
-            self._check_age(stamp, now)
-            self.joint_stamps.check(stamp, now)
+            stamp = self._checked_time(stamp_to_s(msg.header.stamp), now, self.joint_stamps, self.joint_arrivals)
         except InputFault as fault:
             self.faults.report(TOPIC_JOINT_STATES, fault.kind, fault.detail)
             return
@@ -849,6 +881,7 @@ class EstimatorNode(ManagedNode):
                           tag_wait_timeouts=self.tag_wait_timeouts,
                           **{f"entered_{h}": n for h, n in self.health_entries.items()},
                           faults_total=self.faults.total(), **self.faults.as_values())
+            values.update(self._clock_values())
             if est is not None and est.f_ext is not None:
                 values["external_force_n"] = "[" + ", ".join(f"{v:.4g}" for v in self.S @ est.f_ext) + "]"
         # percentiles outside the lock: the loop must not wait for them
@@ -865,6 +898,19 @@ class EstimatorNode(ManagedNode):
             message += ", no recent joint states"
         return status(f"{self.get_name()}: base estimator", level, message, values)
 
+
+    def _clock_values(self) -> dict[str, Any]:
+        """/diagnostics: what the inputs' times come from, and each input's measured clock offset (ms)."""
+        if self.marker_arrivals is None:
+            return {"input_times_from": "stamps (simulation time)"}
+        values: dict[str, Any] = {
+            "input_times_from": ("stamps less the measured clock offsets" if self.offset_measured
+                                 else "stamps (clocks synchronised)"),
+            "max_clock_offset_ms": round(1e3 * self.marker_arrivals.max_offset_s, 3)}
+        for topic, guard in ((TOPIC_MARKER_POSE, self.marker_arrivals), (TOPIC_JOINT_STATES, self.joint_arrivals)):
+            offset = guard.offset_s
+            values[f"clock_offset_ms {topic}"] = "none" if offset is None else round(1e3 * offset, 3)
+        return values
 
 
 def _stamp_ns(msg) -> int:

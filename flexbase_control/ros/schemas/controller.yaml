@@ -326,6 +326,17 @@ controller:
     description: period of /diagnostics
     validation:
       gt<>: [0.0]
+  inputs:
+    max_clock_offset_s:
+      type: double
+      default_value: 0.1
+      unit: s
+      read_only: true
+      description: "wall clock (use_sim_time false): how far a sender's clock may be off this node's; a stamp
+        further ahead of its arrival is refused as future_stamp, one further behind as stale_stamp (input ages
+        count from arrival, the stamps order the messages; under use_sim_time the stamps are the measure)"
+      validation:
+        gt<>: [0.0]
   autostart:
     type: bool
     default_value: true

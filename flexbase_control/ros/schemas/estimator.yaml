@@ -268,6 +268,37 @@ estimator:
     description: period of /diagnostics
     validation:
       gt<>: [0.0]
+  inputs:
+    max_clock_offset_s:
+      type: double
+      default_value: 0.1
+      unit: s
+      read_only: true
+      description: "wall clock (use_sim_time false): how far the camera's or the robot's clock may be off this
+        node's; a stamp further ahead of its arrival is refused as future_stamp, one further behind as
+        stale_stamp"
+      validation:
+        gt<>: [0.0]
+    clock_offset:
+      type: string
+      default_value: measured
+      read_only: true
+      description: "wall clock: how a stamp becomes a capture time in this node's clock, for the filter's latency
+        compensation: measured (the stamp less the sender's clock offset, measured per topic from arrival times)
+        or zero (the clocks are synchronised: the stamp is the capture time)"
+      validation:
+        one_of<>: [[measured, zero]]
+    marker_latency_s:
+      type: double
+      default_value: 0.0
+      unit: s
+      read_only: true
+      description: "the camera's least capture-to-arrival latency, which arrival times cannot tell from a clock
+        offset (0: a marker counts as captured when the fastest arrive)"
+      only_when: {inputs.clock_offset: measured}
+      validation:
+        gt_eq<>: [0.0]
+      constraints: below inputs.max_clock_offset_s
   autostart:
     type: bool
     default_value: true
