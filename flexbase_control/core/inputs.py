@@ -140,9 +140,10 @@ class ClockOffset:
     Each accepted message gives a sample ``stamp - arrival`` = (the sender's clock - ours) - (the
     message's latency). The latency is never negative and its floor is nearly constant, so the
     largest samples are the offset less that floor: the estimate is the median of the largest
-    sample of each of the last ``blocks`` blocks of ``block_s`` (the current block included). A
-    median, so that one block spoilt by a message with a wrong stamp does not move it; blocks on the
-    steady clock, so that the estimate follows a clock that drifts, or steps, within a few blocks.
+    sample of each of the last ``blocks`` closed blocks of ``block_s`` (before the first block
+    closes, the largest sample so far). A median, so that one block spoilt by a message with a
+    wrong stamp does not move it; blocks on the steady clock, so that the estimate follows a clock
+    that drifts, or steps, within a few blocks (half of ``blocks`` and one).
     The minimal latency itself cannot be told from an offset by arrival times alone: a sender on
     the same clock shows as the negative of its fastest delivery (tens of microseconds over DDS on
     one machine, the camera's own latency for markers).
@@ -160,22 +161,24 @@ class ClockOffset:
     def add(self, sample_s: float, steady_s: float) -> None:
         """One accepted message's ``stamp - arrival`` (s), arriving at ``steady_s`` (monotonic clock)."""
         self.samples += 1
-        if steady_s >= self._block_end:
-            if self._block_max > -math.inf:
-                self._closed.append(self._block_max)
-                del self._closed[:-(self.blocks - 1) or None]
-            if steady_s >= self._block_end + self.block_s:
-                # a gap longer than a block: what came before says nothing of the blocks it skipped
-                self._block_end = steady_s
-            self._block_end += self.block_s
-            self._block_max = sample_s
-        elif sample_s > self._block_max:
-            self._block_max = sample_s
+        if steady_s < self._block_end:
+            if sample_s > self._block_max:
+                self._block_max = sample_s
+                if not self._closed:
+                    self.offset_s = sample_s  # no block closed yet: the largest sample so far
+            return
+        if self._block_max > -math.inf:
+            self._closed.append(self._block_max)
+            del self._closed[:-self.blocks]
+            values = sorted(self._closed)
+            mid = len(values) // 2
+            self.offset_s = values[mid] if len(values) % 2 else 0.5 * (values[mid - 1] + values[mid])
         else:
-            return  # the estimate depends on the block maxima only: unchanged
-        values = sorted((*self._closed, self._block_max))
-        mid = len(values) // 2
-        self.offset_s = values[mid] if len(values) % 2 else 0.5 * (values[mid - 1] + values[mid])
+            self.offset_s = sample_s
+        # a gap longer than a block: the blocks it skipped are not counted, the next starts here
+        self._block_end = steady_s + self.block_s if steady_s >= self._block_end + self.block_s \
+            else self._block_end + self.block_s
+        self._block_max = sample_s
 
     def reset(self) -> None:
         """Forget every sample (the sender's clock or this one jumped)."""
