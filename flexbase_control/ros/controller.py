@@ -39,6 +39,13 @@ broadcaster publishes its other joints too); a message that names none of them (
 skipped without a fault. Outside triggered mode the loop takes every waiting joint state and uses the
 newest of the arm.
 
+Clocks: under ``use_sim_time`` the inputs' ages are their stamps against the simulated clock. Under
+the wall clock the stamps come from other machines' clocks (the robot's computer, the estimator's):
+an input's age counts from when the loop took it, on the steady clock, and its stamp only orders it
+(repeated and backwards stamps refused); a stamp further than ``inputs.max_clock_offset_s`` ahead of
+or behind its arrival is refused. Each topic's clock offset is measured (core.inputs.ArrivalGuard)
+and shown on /diagnostics as ``clock_offset_ms <topic>``.
+
 Base estimate health: the estimator marks a ``lost`` estimate with pose covariance[0] = -1
 (the ROS convention for "no estimate"); stale or lost estimates make the laws that need
 the base fall back to CI holding the pose, stale joint states switch to the safe mode.

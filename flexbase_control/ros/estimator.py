@@ -73,6 +73,15 @@ Time: the system clock, or under ``use_sim_time`` the newest /clock (nothing is 
 before the first). A clock that jumps backwards by more than ``clock_jump_tolerance_s`` (a
 restarted simulation) resets the filter and the stamp checks instead of predicting over a
 negative interval; it is counted (``clock_resets``) and logged.
+
+Clocks: under ``use_sim_time`` the stamps are the capture times. Under the wall clock the camera
+and the robot stamp with clocks of their own: each stamp is checked against its arrival (within
+``inputs.max_clock_offset_s``, and for order), each topic's clock offset is measured from arrival
+times (core.inputs.ArrivalGuard, shown on /diagnostics), and with ``inputs.clock_offset: measured``
+the filter takes a message at its capture time in this node's clock, the stamp less the offset
+(``inputs.marker_latency_s``, the camera's own latency, which arrivals cannot tell from an offset,
+added back), so that the latency compensation predicts from the capture; with ``zero`` the stamps
+are the capture times (synchronised clocks).
 """
 
 from __future__ import annotations
