@@ -296,7 +296,10 @@ def _tracking_errors(h: Harness, since: float, until: float = math.inf) -> tuple
 
 
 def _start(tmp_path: Path, name: str, robot_file: str, domain: int, *extra: str):
-    args = [*NODE, "-p", f"model_file:={robot_file}", "-p", f"diagnostics_period_s:={DIAGNOSTICS_PERIOD_S}", *extra]
+    # the harness's camera delivers its markers LATENCY_S after capture, on this machine's clock: the node's
+    # measured clock offset adds it back (arrival times alone cannot tell it from an offset)
+    args = [*NODE, "-p", f"model_file:={robot_file}", "-p", f"diagnostics_period_s:={DIAGNOSTICS_PERIOD_S}",
+            "-p", f"inputs.marker_latency_s:={LATENCY_S}", *extra]
     return node_process(PYTHON, args, domain, tmp_path / f"{name}.log")
 
 
@@ -325,7 +328,7 @@ def test_every_filter_setting_is_a_parameter_of_the_same_name_and_default():
     assert estimator_config(defaults) == _CONFIG
     unitless = {"kind", "gate_probability", "gate_chi2", "model_file", "stiffness.type", "base_frame_id",
                 "marker_frame_id", "jump_model", "jump_false_alarm_probability", "autostart",
-                "allow_unknown_parameters"}
+                "allow_unknown_parameters", "inputs.clock_offset"}
     for spec in PARAMETERS:  # every other setting carries its SI unit in its name
         assert spec.name in unitless or re.search(r"_(s|m|n|n_per_m|per_m2|sqrt_s|m_per_s|m_per_s2|hz)$", spec.name), \
             spec.name
