@@ -108,8 +108,8 @@ def _model_text() -> str:
         (lambda s: s.replace(' actuatorfrcrange="-45 45"', "", 1), "no actuatorfrcrange"),
         (lambda s: s.replace(' range="-2.0944 2.0944"', "", 1), "no range"),
         (lambda s: s.replace('type="slide" axis="0 1 0"', 'type="hinge" axis="0 1 0"'), "slide"),
-        (lambda s: s.replace('<mujoco model', '<robot model').replace("</mujoco>", "</robot>"),
-         "not an MJCF file"),
+        (lambda s: s.replace('<mujoco model', '<model model').replace("</mujoco>", "</model>"),
+         "not an MJCF or URDF file"),
         (lambda s: s.replace('range="-2.0944 2.0944"', 'range="-2.0944 abc"', 1), "not numeric"),
     ],
 )
