@@ -63,14 +63,14 @@ setup(
     packages=find_packages(include=[PACKAGE, f"{PACKAGE}.*", "sim_bridge", "sim_bridge.*"]),
     # the nodes' parameter schemas are read at start (flexbase_control/ros/schema.py), the experiment
     # section's by the offline checks of the parameter files (flexbase_control/study/config.py)
-    package_data={PACKAGE: ["models/*.xml", "ros/schemas/*.yaml", "study/schemas/*.yaml"],
+    package_data={PACKAGE: ["models/*.xml", "models/*.urdf", "ros/schemas/*.yaml", "study/schemas/*.yaml"],
                   "sim_bridge": ["schemas/*.yaml"]},
     data_files=[
         ("share/ament_index/resource_index/packages", [f"resource/{PACKAGE}"]),
         (f"share/{PACKAGE}", ["package.xml"]),
         (f"share/{PACKAGE}/config", glob("config/*.yaml")),
         (f"share/{PACKAGE}/launch", glob("launch/*.py")),
-        (f"share/{PACKAGE}/models", glob(f"{PACKAGE}/models/*.xml")),
+        (f"share/{PACKAGE}/models", glob(f"{PACKAGE}/models/*.xml") + glob(f"{PACKAGE}/models/*.urdf")),
     ],
     install_requires=["setuptools"],
     extras_require={"runtime": RUNTIME_REQUIRES, "test": TEST_REQUIRES},

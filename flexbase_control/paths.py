@@ -11,7 +11,7 @@ _HERE = Path(__file__).resolve().parent
 
 
 def models_dir() -> Path:
-    """Directory holding the MJCF robot models (shipped inside the Python package)."""
+    """Directory holding the robot models, MJCF (``.xml``) and their URDF twins (shipped inside the Python package)."""
     return _HERE / "models"
 
 
@@ -51,8 +51,8 @@ def resolve_model(name_or_path: str | Path) -> Path:
     shipped = models_dir() / path.name
     if shipped.is_file() and (path.parent == Path(".") or not path.exists()):
         return shipped
-    raise FileNotFoundError(f"robot model file not found: {name_or_path} (shipped models: "
-                            f"{sorted(p.name for p in models_dir().glob('*.xml'))})")
+    shipped_names = sorted(p.name for suffix in ("*.xml", "*.urdf") for p in models_dir().glob(suffix))
+    raise FileNotFoundError(f"robot model file not found: {name_or_path} (shipped models: {shipped_names})")
 
 
 def resolve_config(name_or_path: str | Path) -> Path:

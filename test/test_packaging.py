@@ -52,7 +52,10 @@ def test_share_directory_found_through_the_ament_index(colcon_install):
     share = Path(out.stdout.strip())
     assert share == prefix / "share" / "flexbase_control"
     assert (share / "package.xml").is_file()
-    for model in (ROOT / "flexbase_control" / "models").glob("*.xml"):
+    shipped = ROOT / "flexbase_control" / "models"
+    models = [*shipped.glob("*.xml"), *shipped.glob("*.urdf")]
+    assert {m.suffix for m in models} == {".xml", ".urdf"}
+    for model in models:
         assert (share / "models" / model.name).is_file()
     configs = sorted(p.name for p in (ROOT / "config").glob("*.yaml"))
     assert configs, "the package ships configuration presets"

@@ -385,10 +385,11 @@ class RobotModel:
         lock = sorted({c.joint_id for c in coords if c.name not in keep})
         if not lock:
             return model
-        mixed = sorted({c.name for c in coords if c.joint_id in lock and c.name in keep})
-        if mixed:
-            raise ModelError(f"{self._where}: joint {mixed[0]!r} shares its body with joints of neither the base "
-                             "nor the arm, which cannot be locked apart from it")
+        for coord in coords:  # an MJCF body's several joints are one pinocchio joint: all kept or all locked
+            kept = next((c.name for c in coords if c.joint_id == coord.joint_id and c.name in keep), None)
+            if coord.name not in keep and kept is not None:
+                raise ModelError(f"{self._where}: joint {coord.name!r} is of neither the base nor the arm, but shares "
+                                 f"its body with {kept!r}: it cannot be locked apart from it")
         return pin.buildReducedModel(model, lock, pin.neutral(model))
 
     def _set_rotor_inertia(self, rotor_inertia: Sequence[float] | None) -> None:
