@@ -16,6 +16,7 @@ import pytest
 from flexbase_control.core import mjcf_urdf
 from flexbase_control.core.model import ModelError, RobotModel
 from flexbase_control.paths import models_dir
+from flexbase_control.topics import TOPIC_BASE_TRUTH
 
 MODELS = ["miro_flexbase_3d", "miro_linear_guide"]
 ATOL = 1e-10
@@ -24,7 +25,7 @@ ATOL = 1e-10
 def _armature(name: str) -> list[float]:
     """The MJCF's rotor inertia of the arm joints: what a URDF run is given as robot.rotor_inertia_kgm2."""
     mjcf = RobotModel(f"{name}.xml")
-    return list(mjcf.model.armature[mjcf.nb:])
+    return [float(a) for a in mjcf.model.armature[mjcf.nb:]]
 
 
 def _urdf_text(name: str) -> str:
@@ -236,3 +237,42 @@ def test_bad_descriptions_are_refused_in_one_line(text, message):
     with pytest.raises(ModelError, match=message) as info:
         RobotModel.from_parameters({"robot_description": text, "robot.rotor_inertia_kgm2": [0.0] * 7})
     assert "\n" not in str(info.value)
+
+
+def _release_run(tmp_path, name: str, controller: dict) -> dict:
+    """The release scenario for PA offline, released at 0.1 s and run to 0.5 s; its bag's messages."""
+    import yaml
+
+    from flexbase_control.bag import read_bag
+    from flexbase_control.study.experiment import Scenario, run_offline
+
+    config = tmp_path / f"{name}.yaml"
+    config.write_text(yaml.safe_dump({"sim_bridge": {"ros__parameters": {"release": {"time_s": 0.1}}},
+                                      "controller": {"ros__parameters": controller}}))
+    scenario = Scenario.load("release", [config])
+    assert scenario.plant_model_file == "miro_linear_guide.xml"  # the simulation stays on the MJCF
+    result = run_offline(scenario, "pa", tmp_path / name, duration_s=0.5)
+    assert not result.diverged
+    return read_bag(result.bag)
+
+
+def test_a_release_run_on_the_urdf_records_what_the_mjcf_run_records(tmp_path):
+    """Controller and estimator on the URDF (rotor inertia as a parameter), the simulation on the MJCF:
+    every recorded message equals the all-MJCF run's to round-off."""
+    mjcf = _release_run(tmp_path, "mjcf", {"model_file": "miro_linear_guide.xml"})
+    urdf = _release_run(tmp_path, "urdf", {"model_file": "miro_linear_guide.urdf",
+                                           "robot": {"rotor_inertia_kgm2": _armature("miro_linear_guide")}})
+    assert set(mjcf) == set(urdf) and len(mjcf) >= 6
+    for topic, a in mjcf.items():
+        b = urdf[topic]
+        assert len(a) == len(b) > 0, topic
+        np.testing.assert_array_equal(a.t_s, b.t_s, err_msg=topic)
+        assert set(a.fields) == set(b.fields), topic
+        for key, value in a.fields.items():
+            if value.dtype.kind in "fc":
+                np.testing.assert_allclose(b.fields[key], value, rtol=1e-9, atol=1e-9, err_msg=f"{topic} {key}")
+            else:
+                np.testing.assert_array_equal(b.fields[key], value, err_msg=f"{topic} {key}")
+    # the run did something worth comparing: the base was released and the law commanded torque
+    base = mjcf[TOPIC_BASE_TRUTH]["position"][:, 2]
+    assert np.ptp(base) > 0.01

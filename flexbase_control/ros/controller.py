@@ -219,9 +219,9 @@ class ControllerNode(ManagedNode):
         values = SCHEMA.declare(self)  # each value checked against its type and range
         self.values = values
         try:
-            self.robot = RobotModel(values["model_file"])
-        except ModelError as exc:  # its message names the file, not the parameter
-            raise NodeStartError(f"model_file: {exc}") from None
+            self.robot = RobotModel.from_parameters(values)  # model_file or robot_description, and robot.*
+        except ModelError as exc:  # its message starts with the parameter
+            raise NodeStartError(str(exc)) from None
         try:
             spring = {"type": values["stiffness.type"], "k_n_per_m": values["stiffness.k_n_per_m"]}
             if values["stiffness.type"] == "cubic":
@@ -307,7 +307,7 @@ class ControllerNode(ManagedNode):
         # steady timers: under use_sim_time the node's own clock is not fed (the loop reads /clock itself)
         self.create_timer(values["diagnostics_period_s"], self._publish_diagnostics, clock=steady_clock())
         self.get_logger().info(f"kernels compiled or loaded in {self.kernel_load_s:.2f} s; law {self.core.law_name} "
-                               f"on {self.robot.path.name}")
+                               f"on {self.robot.source}")
 
     def activate(self) -> None:
         """Start the loop; its first command is the gravity torque where the arm stands.
@@ -332,7 +332,7 @@ class ControllerNode(ManagedNode):
             self._thread.start()
         self.get_logger().info(
             f"ready: law {self.core.law_name} at {values['rate_hz']:.0f} Hz ({values['loop.mode']} loop) on "
-            f"{self.robot.path.name}; enable: {self.core.enable.mode}; commands on {TOPIC_EFFORT_COMMANDS}")
+            f"{self.robot.source}; enable: {self.core.enable.mode}; commands on {TOPIC_EFFORT_COMMANDS}")
 
     def deactivate(self) -> None:
         """Hand over: the safe-mode torque within the rate limit for lifecycle.handover_s, then no more commands."""

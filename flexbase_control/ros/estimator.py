@@ -394,10 +394,8 @@ class EstimatorNode(ManagedNode):
         values = SCHEMA.declare(self)  # each value checked against its type and range
         self.values = values
         try:
-            try:
-                self.robot = RobotModel(values["model_file"])
-            except ModelError as exc:  # its message names the file, not the parameter
-                raise ModelError(f"model_file: {exc}") from None
+            self.robot = RobotModel.from_parameters(values)  # model_file or robot_description, and robot.*; its
+            # errors start with the parameter
             spring = {"type": values["stiffness.type"], "k_n_per_m": values["stiffness.k_n_per_m"]}
             if values["stiffness.type"] == "cubic":
                 spring["c_per_m2"] = values["stiffness.c_per_m2"]
@@ -481,7 +479,7 @@ class EstimatorNode(ManagedNode):
                           clock=RosClock(clock_type=ClockType.STEADY_TIME))
         origin = ", ".join(f"{v:.4f}" for v in self.marker_origin)
         self.get_logger().info(
-            f"{self.estimator.filter_name} ({self.config.kind}) on {self.robot.path.name}, nb = {self.robot.nb}, "
+            f"{self.estimator.filter_name} ({self.config.kind}) on {self.robot.source}, nb = {self.robot.nb}, "
             f"marker origin ({origin}) m{' [sim time]' if self.use_sim_time else ''}; publishing "
             f"{TOPIC_BASE_STATE} and {TOPIC_MOMENTUM}")
 

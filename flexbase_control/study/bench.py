@@ -93,12 +93,11 @@ def _trajectory(scenario_name: str, cycles: int) -> tuple[list[tuple], np.ndarra
 def law_cycle_times(states: list[tuple], scenario_name: str) -> dict[str, dict[str, float]]:
     """Per law: ControllerCore.step times (us) over the replayed states."""
     from flexbase_control.core.controller import ControllerCore
-    from flexbase_control.core.model import RobotModel
     from flexbase_control.core.stiffness import stiffness_from_config
     from flexbase_control.study.experiment import Scenario
 
     scenario = Scenario.load(scenario_name)
-    robot = RobotModel(scenario.model_file)
+    robot = scenario.robot_model()
     stiffness = stiffness_from_config(scenario.stiffness_config, robot.nb)
     clock = time.perf_counter_ns
     out = {}
@@ -123,12 +122,11 @@ def estimator_update_times(states: list[tuple], scenario_name: str, marker_origi
     the timed update interpolates a moving arm's input as it does in a run.
     """
     from flexbase_control.core.coordinates import ArmCom
-    from flexbase_control.core.model import RobotModel
     from flexbase_control.core.stiffness import stiffness_from_config
     from flexbase_control.study.experiment import Scenario, build_estimator
 
     scenario = Scenario.load(scenario_name)
-    robot = RobotModel(scenario.model_file)
+    robot = scenario.robot_model()
     estimator = build_estimator(scenario, robot, stiffness_from_config(scenario.stiffness_config, robot.nb))
     arm_com = ArmCom(robot)
     origin = marker_origin

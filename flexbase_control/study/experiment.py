@@ -82,7 +82,10 @@ class Scenario:
             scenario = cls(name, files, *(declared_parameters(files, node)
                                           for node in ("sim_bridge", "estimator", "controller", "experiment")),
                            warnings)
-            for model in {scenario.model_file, scenario.bridge.get("model_file", scenario.model_file)}:
+            models = {scenario.plant_model_file}
+            if not scenario.controller.get("robot_description"):
+                models.add(scenario.model_file)
+            for model in models:
                 resolve_model(model)
             return scenario
         except (ConfigError, FileNotFoundError) as exc:
@@ -90,8 +93,18 @@ class Scenario:
 
     @property
     def model_file(self) -> str:
-        """The robot model every node uses."""
+        """The controller's robot model file (the simulation's unless the controller is given its own)."""
         return self.controller.get("model_file", self.bridge.get("model_file"))
+
+    @property
+    def plant_model_file(self) -> str:
+        """The simulation's model file (MJCF): what the bags' task errors are measured on."""
+        return self.bridge.get("model_file", self.model_file)
+
+    def robot_model(self) -> RobotModel:
+        """The robot model of the controller and the estimator: their ``model_file`` (or
+        ``robot_description``) and ``robot.*`` parameters, as the nodes read them."""
+        return RobotModel.from_parameters({**self.controller, "model_file": self.model_file})
 
     @property
     def stiffness_config(self) -> dict[str, Any]:
@@ -175,7 +188,8 @@ def custom_data(scenario: Scenario, law: str, robot: RobotModel, b_rest: np.ndar
                 state_source: str, diverged: bool, core: ControllerCore | None = None) -> dict[str, str]:
     """The scenario facts an analysis needs, stored in the bag's metadata (string values, JSON arrays)."""
     facts = {
-        "law": law, "scenario": scenario.name, "model_file": Path(scenario.model_file).name,
+        "law": law, "scenario": scenario.name, "model_file": Path(scenario.plant_model_file).name,
+        "controller_model": robot.source,
         "b_rest_m": json.dumps(b_rest.tolist()), "base_axes": json.dumps(robot.base_axes.tolist()),
         "q_desired_rad": json.dumps(list(map(float, scenario.controller.get("task.q_desired_rad")))),
         "effort_limits_nm": json.dumps(robot.effort_limits.tolist()), "t_start_s": repr(scenario.start_s),
@@ -222,7 +236,7 @@ class OfflineLoop:
         self.scenario = scenario
         self.law = law
         self.state_source = state_source
-        self.robot = robot = RobotModel(scenario.model_file)
+        self.robot = robot = scenario.robot_model()
         # the controller's and the estimator's spring: a plant variant changes only the sim bridge's
         self.stiffness = stiffness_from_config(scenario.model_stiffness_config, robot.nb)
         self.plant = build_plant(scenario)

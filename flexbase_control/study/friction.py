@@ -215,10 +215,9 @@ def identify_friction(scenario: Scenario, *, stiction_n: float = FRICTION_STICTI
 
 def _spring_rate(scenario: Scenario) -> float:
     """The spring's stiffness along the first base axis at the rest point, N/m."""
-    from flexbase_control.core.model import RobotModel
     from flexbase_control.core.stiffness import stiffness_from_config
 
-    robot = RobotModel(scenario.model_file)
+    robot = scenario.robot_model()
     spring = stiffness_from_config(scenario.stiffness_config, robot.nb)
     return float(spring.hessian(spring.rest_point(robot.weight_on_base()))[0, 0])
 

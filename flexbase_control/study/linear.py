@@ -141,7 +141,7 @@ def closed_loop_matrix(scenario: Scenario, law: str, controller_params: Mapping[
     (the guide's ``guide_viscous_ns_per_m`` of the scenario, else the model file's), which is
     linear; stiction is not. ``step`` is the central-difference step on every state coordinate.
     """
-    robot = RobotModel(scenario.model_file)
+    robot = scenario.robot_model()
     stiffness = stiffness_from_config(scenario.stiffness_config, robot.nb)
     params = _law_params(scenario, controller_params)
     gains = gains_from(params)

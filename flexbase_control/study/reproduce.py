@@ -145,9 +145,7 @@ def linear_study(release: Scenario, disturbance: Scenario, laws: Sequence[str]) 
 
 
 def _total_mass(scenario: Scenario) -> float:
-    from flexbase_control.core.model import RobotModel
-
-    return RobotModel(scenario.model_file).m
+    return scenario.robot_model().m
 
 
 def evaluate_claims(reproduction: Mapping[str, Any]) -> list[dict[str, Any]]:

@@ -64,7 +64,6 @@ def run_ros(scenario: Scenario, law: str, out_dir: Path, *, duration_s: float, s
     ``node_parameters`` ({node: {name: value}}) adds to, or overrides, the run's parameters of those nodes.
     """
     from flexbase_control.bag import update_custom_data
-    from flexbase_control.core.model import RobotModel
     from flexbase_control.core.stiffness import stiffness_from_config
 
     check_ros_options(state_source, pacing)
@@ -104,7 +103,7 @@ def run_ros(scenario: Scenario, law: str, out_dir: Path, *, duration_s: float, s
     if system.exit_code("recorder") not in (0, None):
         raise ExperimentError(f"recorder ended with exit code {system.exit_code('recorder')} "
                               f"(log {system.logs['recorder']})")
-    robot = RobotModel(scenario.model_file)
+    robot = scenario.robot_model()
     stiffness = stiffness_from_config(scenario.stiffness_config, robot.nb)
     b_rest = stiffness.rest_point(robot.weight_on_base())
     diverged, simulated = _diverged_and_length(bag, robot, b_rest)

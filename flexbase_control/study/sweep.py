@@ -107,7 +107,7 @@ def simulate(scenario: Scenario, law: str, *, duration_s: float, state_source: s
     t_joint, q_m, tau = t_joint[:count], q_m[:count], tau[:count]
     t_b, b_arr = np.array(t_base), np.array(b).reshape(-1, robot.nb)
     facts = ScenarioFacts(
-        law=law, scenario=scenario.name, model_file=Path(scenario.model_file).name, b_rest_m=plant.b_rest.copy(),
+        law=law, scenario=scenario.name, model_file=Path(scenario.plant_model_file).name, b_rest_m=plant.b_rest.copy(),
         base_axes=robot.base_axes, q_desired_rad=np.asarray(scenario.controller["task.q_desired_rad"], dtype=float),
         effort_limits_nm=robot.effort_limits, t_start_s=scenario.start_s, diverged=reason is not None,
         stiffness=scenario.stiffness_config)

@@ -24,10 +24,54 @@ controller:
     type: string
     default_value: miro_flexbase_3d.xml
     read_only: true
-    description: robot model (MJCF path or shipped name)
+    description: robot model, MJCF or URDF (a path or a shipped model's name)
     validation:
       not_empty<>: []
-    constraints: an MJCF file that loads
+    constraints: an MJCF or URDF file that loads
+  robot_description:
+    type: string
+    default_value: ""
+    read_only: true
+    description: "the robot's URDF as text, as robot_state_publisher is given it (empty: model_file is the model;
+      given, it is, and model_file is not read)"
+    constraints: a URDF that loads (not xacro)
+  robot:
+    base_joints:
+      type: string_array
+      default_value: [""]
+      read_only: true
+      description: 'the base''s prismatic (MJCF slide) joints, 1 to 3, in chain order ([] or [""]: the model''s:
+        the MJCF''s base body''s joints, or the prismatic joints a URDF''s chain starts with)'
+      constraints: joints of the model, first in its chain, each once
+    arm_joints:
+      type: string_array
+      default_value: [""]
+      read_only: true
+      description: 'the arm''s revolute joints in chain order ([] or [""]: every joint but the base''s); joints of
+        neither list (a gripper''s) are locked at 0'
+      constraints: revolute joints of the model after the base, in its order, each once
+    ee_frame:
+      type: string
+      default_value: ""
+      read_only: true
+      description: "the end-effector frame (empty: the MJCF's flexbase_ee_site; for a URDF, ee)"
+      constraints: a frame of the model that moves with the arm
+    elbow_joint:
+      type: string
+      default_value: ""
+      read_only: true
+      description: "the joint of the task's elbow coordinate (empty: the MJCF's flexbase_elbow_joint; for a URDF,
+        joint3)"
+      constraints: one of the arm joints
+    rotor_inertia_kgm2:
+      type: double_array
+      unit: kg m^2
+      read_only: true
+      description: "reflected rotor inertia per arm joint, added to M's diagonal (unset or []: the MJCF's armature;
+        a URDF cannot hold it, so a URDF model needs it: 0 where the drives have none)"
+      validation:
+        gt_eq<>: [0.0]
+      constraints: one value per arm joint
   stiffness:
     type:
       type: string
