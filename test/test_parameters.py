@@ -201,6 +201,38 @@ ALLOW_UNKNOWN = [ok("on: unknown names are warned of", True)]
 MODEL_FILE = [bad("missing file", "no_such_robot.xml"), bad("missing path", "/nonexistent/robot.xml"),
               bad("a directory", str(ROOT)), bad("not an MJCF file", str(ROOT / "package.xml")),
               ok("the other shipped model", "miro_linear_guide.xml")]
+#: the shipped MJCF's rotor inertia (armature), which a URDF run is given as robot.rotor_inertia_kgm2
+ROTOR = [0.05, 0.05, 0.03, 0.03, 0.02, 0.01, 0.01]
+URDF_TEXT = (ROOT / "flexbase_control" / "models" / "miro_flexbase_3d.urdf").read_text()
+#: the URDF and the parameters that name a robot's parts, for the controller and the estimator alike
+ROBOT = {
+    "model_file": [*MODEL_FILE, ok("the shipped URDF, with its rotor inertia", "miro_flexbase_3d.urdf",
+                                   {"robot.rotor_inertia_kgm2": ROTOR}),
+                   bad("a URDF without its rotor inertia", "miro_flexbase_3d.urdf",
+                       also_named=("robot.rotor_inertia_kgm2",))],
+    "robot_description": [ok("the shipped URDF's text, with its rotor inertia", URDF_TEXT,
+                             {"robot.rotor_inertia_kgm2": ROTOR}),
+                          bad("a URDF without its rotor inertia", URDF_TEXT, also_named=("robot.rotor_inertia_kgm2",)),
+                          bad("an MJCF's text", (ROOT / "flexbase_control" / "models" / "miro_flexbase_3d.xml")
+                              .read_text()),
+                          bad("malformed XML", "<robot"),
+                          bad("xacro", '<robot name="r" xmlns:xacro="http://www.ros.org/wiki/xacro"><xacro:arg '
+                                       'name="a"/></robot>')],
+    "robot.base_joints": [bad("unknown name", ["base_x", "base_y", "base_w"]), bad("a revolute joint", ["joint1"]),
+                          bad("out of chain order", ["base_y", "base_x", "base_z"]),
+                          ok("the model's own", ["base_x", "base_y", "base_z"]), ok("empty list: the model's", None)],
+    "robot.arm_joints": [bad("unknown name", [*ARM[:6], "joint8"]), bad("out of chain order", ARM[::-1]),
+                         bad("a base joint too", ["base_z", *ARM]), ok("the model's own", ARM),
+                         ok("empty list: the model's", None)],
+    "robot.ee_frame": [bad("unknown frame", "tool0"), bad("a frame that does not move with the arm", "base"),
+                       ok("a link of the arm", "link7")],
+    "robot.elbow_joint": [bad("unknown joint", "joint9"), bad("a base joint", "base_z"),
+                          ok("another arm joint", "joint4")],
+    "robot.rotor_inertia_kgm2": [bad("too short", ROTOR[:6]), bad("too long", [*ROTOR, 0.01]),
+                                 bad("a negative element", [-0.01, *ROTOR[1:]]), bad("nan element", [NAN, *ROTOR[1:]]),
+                                 ok("zeros: drives without rotor inertia", [0.0] * 7),
+                                 ok("empty list: the MJCF's armature", None)],
+}
 
 
 def spring(*, carries_the_robot: bool = True) -> dict[str, list[Value]]:
@@ -229,7 +261,7 @@ JOINTS = [bad("too few", ARM[:6]), bad("too many", [*ARM, "joint8"]), bad("unkno
 CONTROLLER_MEANING: dict[str, list[Value]] = {
     "allow_unknown_parameters": ALLOW_UNKNOWN,
     "law": [ok("another law", "lvd")],
-    "model_file": MODEL_FILE,
+    **ROBOT,
     **spring(),
     "task.q_desired_rad": ARM_POSE,
     "enable.axis": [bad("out of range (3 base axes)", 3), ok("the last axis", 2)],
@@ -247,7 +279,7 @@ CONTROLLER_MEANING: dict[str, list[Value]] = {
 
 ESTIMATOR_MEANING: dict[str, list[Value]] = {
     "allow_unknown_parameters": ALLOW_UNKNOWN,
-    "model_file": MODEL_FILE,
+    **ROBOT,
     # the filter needs no rest point and checks none (the controller and the sim bridge refuse such a spring)
     **spring(carries_the_robot=False),
     "kind": [ok("model_free", "model_free")],
