@@ -202,6 +202,9 @@ class Plant:
         """
         try:
             self.model_file = resolve_model(model_file)
+            if self.model_file.suffix == ".urdf":  # MuJoCo would load it, without the metadata and the actuators
+                raise PlantError(f"model_file: {self.model_file.name} is a URDF; the simulation needs the MJCF "
+                                 "model (the controller and the estimator take either)")
             self.model = mujoco.MjModel.from_xml_path(str(self.model_file))
         except FileNotFoundError as exc:
             raise PlantError(f"model_file: {exc}") from None

@@ -160,8 +160,8 @@ def mjcf_to_urdf(path: str | Path) -> str:
     arm = [value for name, value in armature if name not in slides]
     header = (
         # no double hyphen in an XML comment: the command is named without its option
-        f"\n  {model}: written from {path.name} by python -m flexbase_control.core.mjcf_urdf (its write\n"
-        "  option); edit the MJCF file and rewrite this one.\n"
+        f"\n  {model}: the URDF twin of {path.name}, written from it by flexbase_control.core.mjcf_urdf\n"
+        "  (python -m, with its write option): edit the MJCF file, then rewrite this one.\n"
         "  Not in URDF, so given to the controller and the estimator as parameters:\n"
         f"    robot.rotor_inertia_kgm2: [{', '.join(arm)}]   # the MJCF's armature, kg m^2\n"
         f"    robot.ee_frame: {meta.get('flexbase_ee_site', '')}, robot.elbow_joint: "

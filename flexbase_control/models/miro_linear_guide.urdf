@@ -1,8 +1,8 @@
 <?xml version="1.0"?>
 <robot name="miro_linear_guide">
   <!--
-  miro_linear_guide: written from miro_linear_guide.xml by python -m flexbase_control.core.mjcf_urdf (its write
-  option); edit the MJCF file and rewrite this one.
+  miro_linear_guide: the URDF twin of miro_linear_guide.xml, written from it by flexbase_control.core.mjcf_urdf
+  (python -m, with its write option): edit the MJCF file, then rewrite this one.
   Not in URDF, so given to the controller and the estimator as parameters:
     robot.rotor_inertia_kgm2: [0.05, 0.05, 0.03, 0.03, 0.02, 0.01, 0.01]   # the MJCF's armature, kg m^2
     robot.ee_frame: ee, robot.elbow_joint: joint3   # the MJCF's metadata (these are the defaults for a URDF)
