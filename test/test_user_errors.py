@@ -35,6 +35,7 @@ ESTIMATOR_TYPO = "estimator:\n  ros__parameters:\n    measurement_std_mm: 0.001\
 BRIDGE_TYPO = "sim_bridge:\n  ros__parameters:\n    camera:\n      noise_std_mm: 0.001\n"
 WILDCARD_TYPO = "/**:\n  ros__parameters:\n    model_fle: miro_linear_guide.xml\n"
 SECTION_TYPO = "controler:\n  ros__parameters:\n    law: ci\n"
+URDF_NO_ROTOR = "controller:\n  ros__parameters:\n    model_file: miro_linear_guide.urdf\n"
 RELEASE = ["--scenario", "release", "--laws", "pa", "--duration", "0.6", "--out", "{out}", "--config", "{file}"]
 SWEEP = ["--law", "pa", "--param", "pa.kp_s_per_kg", "--values", "0,0.001", "--duration", "0.6", "--jobs", "1",
          "--out", "{out}", "--config", "{file}"]
@@ -115,6 +116,14 @@ CASES = [
     Case("gain, reproduce", "flexbase-reproduce", REPRODUCE, 2, "did you mean `pa.kp_s_per_kg`?", GAIN_TYPO),
     Case("estimator parameter, reproduce", "flexbase-reproduce", REPRODUCE, 2, "did you mean `measurement_std_m`?",
          ESTIMATOR_TYPO),
+    Case("URDF without its rotor inertia, offline", "flexbase-experiment", RELEASE, 2,
+         "controller: robot.rotor_inertia_kgm2: a URDF cannot hold rotor inertia", URDF_NO_ROTOR),
+    Case("controller node, URDF without its rotor inertia", "controller", ["-p", "model_file:=miro_linear_guide.urdf"],
+         2, "cannot start: robot.rotor_inertia_kgm2: a URDF cannot hold rotor inertia"),
+    Case("estimator node, an elbow the URDF lacks", "estimator", [], 2,
+         "cannot start: robot.elbow_joint: elbow joint 'joint03' is not an arm joint (did you mean 'joint3'?)",
+         "estimator:\n  ros__parameters:\n    model_file: miro_flexbase_3d.urdf\n    robot:\n"
+         "      elbow_joint: joint03\n      rotor_inertia_kgm2: [0.05, 0.05, 0.03, 0.03, 0.02, 0.01, 0.01]\n"),
     Case("controller node, gain", "controller", [], 2, "cannot start: pa.kp_s_per_kgg: not a parameter of the "
          "controller (did you mean `pa.kp_s_per_kg`?)", GAIN_TYPO),
     Case("estimator node, its parameter", "estimator", [], 2, "did you mean `measurement_std_m`?", ESTIMATOR_TYPO),

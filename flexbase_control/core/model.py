@@ -368,7 +368,8 @@ class RobotModel:
                                   "(prismatic joints)", PARAM_BASE_JOINTS if base_given else None)
         for name in arm:
             if kinds[name] != "revolute":
-                hint = " (the laws need its limits: type revolute)" if kinds[name] == "continuous" else ""
+                hint = (" (the laws need its limits: type revolute)" if kinds[name] == "continuous" else
+                        "" if arm_given else f" (name the arm's joints with {PARAM_ARM_JOINTS}; others are locked)")
                 raise self._error(f"arm joint {name!r} must be revolute (a hinge), not {kinds[name]}{hint}",
                                   PARAM_ARM_JOINTS if arm_given else None)
         kept = [n for n in dict.fromkeys(names) if n in set(base) | set(arm)]

@@ -29,7 +29,7 @@ from flexbase_control.bag import BagWriter
 from flexbase_control.core.controller import BaseInput, ControllerCore
 from flexbase_control.core.coordinates import ArmCom
 from flexbase_control.core.estimation import BaseEstimator, EstimatorConfig
-from flexbase_control.core.model import RobotModel
+from flexbase_control.core.model import ModelError, RobotModel
 from flexbase_control.core.stiffness import stiffness_from_config
 from flexbase_control.paths import resolve_config, resolve_model
 from flexbase_control.study.config import ConfigError, check_files, declared_parameters, node_parameters, section
@@ -65,7 +65,8 @@ class Scenario:
         """The preset ``config/scenario_<name>.yaml``, its gains file, then ``extra_files`` (later wins).
 
         Every file is checked as the nodes would check it (unknown sections and names, types,
-        rules) and the robot model must exist, before anything runs, on either transport.
+        rules) and the robot models must load (the simulation's file, the controller's model with
+        its ``robot.*`` parameters), before anything runs, on either transport.
         """
         if name not in SCENARIOS:
             raise ExperimentError(f"--scenario: unknown scenario {name!r} (known: {', '.join(SCENARIOS)})")
@@ -82,11 +83,11 @@ class Scenario:
             scenario = cls(name, files, *(declared_parameters(files, node)
                                           for node in ("sim_bridge", "estimator", "controller", "experiment")),
                            warnings)
-            models = {scenario.plant_model_file}
-            if not scenario.controller.get("robot_description"):
-                models.add(scenario.model_file)
-            for model in models:
-                resolve_model(model)
+            resolve_model(scenario.plant_model_file)
+            try:  # the controller's and the estimator's model, as the nodes would load it
+                scenario.robot_model()
+            except ModelError as exc:
+                raise ConfigError(f"controller: {exc}") from None
             return scenario
         except (ConfigError, FileNotFoundError) as exc:
             raise ExperimentError(str(exc)) from None
