@@ -325,9 +325,11 @@ def test_every_filter_setting_is_a_parameter_of_the_same_name_and_default():
     assert estimator_config(defaults) == _CONFIG
     unitless = {"kind", "gate_probability", "gate_chi2", "model_file", "stiffness.type", "base_frame_id",
                 "marker_frame_id", "jump_model", "jump_false_alarm_probability", "autostart",
-                "allow_unknown_parameters"}
+                "allow_unknown_parameters", "robot_description", "robot.base_joints", "robot.arm_joints",
+                "robot.ee_frame", "robot.elbow_joint"}
     for spec in PARAMETERS:  # every other setting carries its SI unit in its name
-        assert spec.name in unitless or re.search(r"_(s|m|n|n_per_m|per_m2|sqrt_s|m_per_s|m_per_s2|hz)$", spec.name), \
+        assert spec.name in unitless or re.search(r"_(s|m|n|n_per_m|per_m2|sqrt_s|m_per_s|m_per_s2|hz|kgm2)$",
+                                                  spec.name), \
             spec.name
 
 
