@@ -464,6 +464,8 @@ def test_plant_from_config_builds_and_names_bad_keys():
         plant_from_config({"stiffness": cfg["stiffness"]})
     with pytest.raises(PlantError, match="model_file"):
         plant_from_config(cfg | {"model_file": "no_such_robot.xml"})
+    with pytest.raises(PlantError, match=r"miro_linear_guide\.urdf is a URDF; the simulation needs the MJCF"):
+        plant_from_config(cfg | {"model_file": "miro_linear_guide.urdf"})
     with pytest.raises(ValueError, match=r"stiffness\.type"):
         plant_from_config(cfg | {"stiffness": {"type": "rubber"}})
     with pytest.raises(PlantError, match="stiffness"):
