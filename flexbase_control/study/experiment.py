@@ -29,7 +29,7 @@ from flexbase_control.bag import BagWriter
 from flexbase_control.core.controller import BaseInput, ControllerCore
 from flexbase_control.core.coordinates import ArmCom
 from flexbase_control.core.estimation import BaseEstimator, EstimatorConfig
-from flexbase_control.core.model import RobotModel
+from flexbase_control.core.model import ModelError, RobotModel
 from flexbase_control.core.stiffness import stiffness_from_config
 from flexbase_control.paths import resolve_config, resolve_model
 from flexbase_control.study.config import ConfigError, check_files, declared_parameters, node_parameters, section
@@ -65,7 +65,8 @@ class Scenario:
         """The preset ``config/scenario_<name>.yaml``, its gains file, then ``extra_files`` (later wins).
 
         Every file is checked as the nodes would check it (unknown sections and names, types,
-        rules) and the robot model must exist, before anything runs, on either transport.
+        rules) and the robot models must load (the simulation's file, the controller's model with
+        its ``robot.*`` parameters), before anything runs, on either transport.
         """
         if name not in SCENARIOS:
             raise ExperimentError(f"--scenario: unknown scenario {name!r} (known: {', '.join(SCENARIOS)})")
@@ -82,16 +83,29 @@ class Scenario:
             scenario = cls(name, files, *(declared_parameters(files, node)
                                           for node in ("sim_bridge", "estimator", "controller", "experiment")),
                            warnings)
-            for model in {scenario.model_file, scenario.bridge.get("model_file", scenario.model_file)}:
-                resolve_model(model)
+            resolve_model(scenario.plant_model_file)
+            try:  # the controller's and the estimator's model, as the nodes would load it
+                scenario.robot_model()
+            except ModelError as exc:
+                raise ConfigError(f"controller: {exc}") from None
             return scenario
         except (ConfigError, FileNotFoundError) as exc:
             raise ExperimentError(str(exc)) from None
 
     @property
     def model_file(self) -> str:
-        """The robot model every node uses."""
+        """The controller's robot model file (the simulation's unless the controller is given its own)."""
         return self.controller.get("model_file", self.bridge.get("model_file"))
+
+    @property
+    def plant_model_file(self) -> str:
+        """The simulation's model file (MJCF): what the bags' task errors are measured on."""
+        return self.bridge.get("model_file", self.model_file)
+
+    def robot_model(self) -> RobotModel:
+        """The robot model of the controller and the estimator: their ``model_file`` (or
+        ``robot_description``) and ``robot.*`` parameters, as the nodes read them."""
+        return RobotModel.from_parameters({**self.controller, "model_file": self.model_file})
 
     @property
     def stiffness_config(self) -> dict[str, Any]:
@@ -175,7 +189,8 @@ def custom_data(scenario: Scenario, law: str, robot: RobotModel, b_rest: np.ndar
                 state_source: str, diverged: bool, core: ControllerCore | None = None) -> dict[str, str]:
     """The scenario facts an analysis needs, stored in the bag's metadata (string values, JSON arrays)."""
     facts = {
-        "law": law, "scenario": scenario.name, "model_file": Path(scenario.model_file).name,
+        "law": law, "scenario": scenario.name, "model_file": Path(scenario.plant_model_file).name,
+        "controller_model": robot.source,
         "b_rest_m": json.dumps(b_rest.tolist()), "base_axes": json.dumps(robot.base_axes.tolist()),
         "q_desired_rad": json.dumps(list(map(float, scenario.controller.get("task.q_desired_rad")))),
         "effort_limits_nm": json.dumps(robot.effort_limits.tolist()), "t_start_s": repr(scenario.start_s),
@@ -222,7 +237,7 @@ class OfflineLoop:
         self.scenario = scenario
         self.law = law
         self.state_source = state_source
-        self.robot = robot = RobotModel(scenario.model_file)
+        self.robot = robot = scenario.robot_model()
         # the controller's and the estimator's spring: a plant variant changes only the sim bridge's
         self.stiffness = stiffness_from_config(scenario.model_stiffness_config, robot.nb)
         self.plant = build_plant(scenario)
