@@ -490,6 +490,18 @@ class SimBridge(ManagedNode):
         return missing
 
     def _republish_initial_state(self) -> None:
+        if not self.sim_time and self._last_joint_bytes is not None:
+            # wall-clock stamps: the plant held at t = 0 is the robot's state now. Repeating the first stamp
+            # would age it as a clock running further and further behind, which the partners refuse beyond
+            # inputs.max_clock_offset_s (their ages run from arrival, their stamp checks against it)
+            self._anchor_wall_clock()
+            plant, order = self.plant, self._to_msg
+            self._last_joint_bytes = self._joint_wire.render(
+                plant.time_s + self._wall_offset_s, frame_id=None, position=plant.q_m[order],
+                velocity=plant.dq_m[order], effort=self._last_applied[order])
+            self._joint_pub.publish(self._last_joint_bytes)
+            self._step_ns = stamp_ns(self._last_joint_bytes)
+            return
         if self._last_clock_bytes is not None and self._clock_pub is not None:
             self._clock_pub.publish(self._last_clock_bytes)
         if self._last_joint_bytes is not None:

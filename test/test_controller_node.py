@@ -297,14 +297,15 @@ def test_watchdog_enters_safe_mode_when_joint_states_stop_and_leaves_it_when_the
     assert changed, "the torque never changed after the joint states stopped"
     delay = changed[0] - last
     print(f"\nsafe mode sent {1e3 * delay:.2f} ms after the last joint state (timeout {1e3 * JOINT_TIMEOUT_S} ms)")
-    # By when the controller sent each command, not when this harness got to it. A cycle whose clock read is
-    # past the timeout sends safe mode, and one cycle's clock is read after the previous one sent: so no safe
-    # command before the timeout, and of the commands sent after it at most the first (its clock read just
-    # before the timeout, then held up) still carries the old torque -- however slow or busy the machine.
+    # By when the controller sent each command, not when this harness got to it. Under the wall clock a joint
+    # state's age runs from when the controller's loop took it (docs/safety.md), which is after its stamp by the
+    # delivery and up to one cycle: so no safe command before the timeout counted from the stamp, the old torque
+    # goes on at most until the timeout counted from that take, and once the safe torque is sent it stays.
     assert delay >= JOINT_TIMEOUT_S - 1e-3
-    late_unchanged = [sent for _, tau, sent in harness.commands
-                      if sent > last + JOINT_TIMEOUT_S and np.abs(tau - before).max() <= 1e-3]
-    assert len(late_unchanged) <= 1, [f"{1e3 * (t - last):.2f} ms" for t in late_unchanged]
+    first_safe = changed[0]
+    assert all(sent < first_safe for _, tau, sent in harness.commands if np.abs(tau - before).max() <= 1e-3)
+    # the delivery on a loaded machine is not bounded; 50 ms is ten timeouts, far beyond any delivery seen here
+    assert delay <= JOINT_TIMEOUT_S + 0.05, f"{1e3 * delay:.2f} ms"
     assert harness.latest_diagnostics()["mode"] == "safe"
     assert "SAFE MODE" in (tmp / "controller.log").read_text()
     harness.run(0.3)

@@ -470,7 +470,11 @@ def test_the_sim_bridge_killed_and_restarted_puts_the_controller_in_safe_mode_an
         safe_window = listener.first_window(SAFE, killed)
         safe_lines = log_times(log, "SAFE MODE", after=killed)
         restarted = time.time()
-        with node_process(PYTHON, bridge_args, domain, tmp_path / "bridge2.log") as bridge:
+        # the new bridge talks over UDP: Fast DDS's shared memory may deliver nothing between a participant started
+        # after another was SIGKILLed and the others (as for the restarted estimator below; seen once here: the new
+        # bridge, held at t = 0, received no command while the controller took its joint states)
+        with node_process(PYTHON, bridge_args, domain, tmp_path / "bridge2.log",
+                          FASTDDS_BUILTIN_TRANSPORTS="UDPv4") as bridge:
             deadline = time.monotonic() + 60
             while not log_times(log, hold_text, after=restarted) and time.monotonic() < deadline:
                 assert controller.poll() is None and bridge.poll() is None, log.read_text()
