@@ -656,6 +656,36 @@ def _reordered(h: Harness, now: float) -> list[JointState]:
     return [h.joint_state(now, [h.robot.arm_joint_names[i] for i in order], [Q_ARM[i] for i in order])]
 
 
+def test_joint_states_of_the_whole_robot_and_of_other_devices_are_taken_by_name(running):
+    """/joint_states as ros2_control publishes it: the arm's joints among others, and a gripper's own messages.
+
+    The estimator takes the arm's joints by name and skips the gripper-only messages without a fault,
+    so it goes on using joint states and tracking as with the arm's joints alone.
+    """
+    h, proc, _ = running
+    others = ["finger_joint_1", "finger_joint_2", "guide_encoder"]
+    names = [others[0], *h.robot.arm_joint_names[:4], others[2], *h.robot.arm_joint_names[4:], others[1]]
+    position = [0.01, *Q_ARM[:4], 0.5, *Q_ARM[4:], 0.02]
+
+    def whole_robot(harness, now):
+        robot_msg = serialize_message(harness.joint_state(now, names=names, position=position))
+        gripper = serialize_message(harness.joint_state(now, names=others[:2], position=[0.01, 0.02]))
+        return [robot_msg, gripper]
+
+    before = h.wait_for_diagnostics(lambda d: True)
+    start = h.now()
+    h.run(1.5, joint_hook=whole_robot)
+    after = h.wait_for_diagnostics(lambda d: True, joint_hook=whole_robot)
+    delta = _deltas(before, after)
+    assert proc.poll() is None
+    assert after["health"] == "ok", after
+    assert delta["joint_states_used"] > 0 and delta.get("arm_accepted", 0) > 0, delta
+    assert delta["faults_total"] == delta.get(f"fault {TOPIC_MARKER_POSE} stale_stamp", 0), delta
+    assert not any(key.startswith(f"fault {TOPIC_JOINT_STATES}") and n for key, n in delta.items()), delta
+    err_b, err_b_dot, _ = _tracking_errors(h, start + 0.2, h.now())
+    assert np.all(err_b <= B_RMS_BOUND_M) and np.all(err_b_dot <= B_DOT_RMS_BOUND_M_S), (err_b, err_b_dot)
+
+
 def test_bad_inputs_change_nothing_and_are_counted(running):
     h, proc, tmp = running
     h.run(0.3)
@@ -739,12 +769,15 @@ def test_a_marker_gap_degrades_then_loses_the_estimate_and_resumes(running):
     # still published through the gap (every idle_publish_period_s = 5 ms on an idle machine)
     assert len(gap) >= 20
     # marked lost exactly when the estimate's stamp is lost_timeout_s past the last accepted marker
-    # (the last one sent, unless the last one or two were lost in transport)
+    # (the last one sent, unless the last one or two were lost in transport), as captured in the node's
+    # clock: the stamp less the clock offset it measured from arrivals, which on one machine is the
+    # fastest delivery (so the node's capture time is up to that much after the stamp)
     age = gap[:, 1] - last_marker
     lost = gap[:, 8] < 0
     timeout = _CONFIG.lost_timeout_s
+    delivery = max(0.0, -1e-3 * float(before[f"clock_offset_ms {TOPIC_MARKER_POSE}"]))
     assert not lost[age < timeout - 0.002].any()
-    assert lost[age > timeout].all() and lost.any()
+    assert lost[age > timeout + delivery + 0.001].all() and lost.any(), delivery
     first_lost = age[lost].min()
     assert first_lost <= timeout + 0.1
     lost_at = dict(zip(gap[:, 1], lost, strict=True))
