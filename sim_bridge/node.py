@@ -495,11 +495,7 @@ class SimBridge(ManagedNode):
             # would age it as a clock running further and further behind, which the partners refuse beyond
             # inputs.max_clock_offset_s (their ages run from arrival, their stamp checks against it)
             self._anchor_wall_clock()
-            plant, order = self.plant, self._to_msg
-            self._last_joint_bytes = self._joint_wire.render(
-                plant.time_s + self._wall_offset_s, frame_id=None, position=plant.q_m[order],
-                velocity=plant.dq_m[order], effort=self._last_applied[order])
-            self._joint_pub.publish(self._last_joint_bytes)
+            self._publish_joint_state(self.plant.time_s + self._wall_offset_s, tag=None)
             self._step_ns = stamp_ns(self._last_joint_bytes)
             return
         if self._last_clock_bytes is not None and self._clock_pub is not None:
@@ -534,11 +530,8 @@ class SimBridge(ManagedNode):
             marker_ns = max(marker_ns, stamp_ns(raw))
         if not self.lockstep:  # realtime: the markers first, as the camera delivered them before this state
             self._publish_markers(markers)
-        order = self._to_msg
         tag = lockstep_tag(self.waits.base_tag_ns(), marker_ns) if self.lockstep else None
-        self._last_joint_bytes = self._joint_wire.render(stamp, frame_id=tag, position=plant.q_m[order],
-                                                         velocity=plant.dq_m[order], effort=self._last_applied[order])
-        self._joint_pub.publish(self._last_joint_bytes)
+        self._publish_joint_state(stamp, tag)
         if self.lockstep:
             # lockstep: the joint state first, the critical path (the controller answers it at once); the
             # estimator, woken by the marker, then finds the joint state tagged with it already there
@@ -552,6 +545,13 @@ class SimBridge(ManagedNode):
                               and self.waits.estimator_present)
         self._emitted_step = self.step_index
         self._answered = False
+
+    def _publish_joint_state(self, stamp: float, tag: str | None) -> None:
+        """The plant's joint state, stamped and (lockstep) tagged, kept for a repeat while held at t = 0."""
+        plant, order = self.plant, self._to_msg
+        self._last_joint_bytes = self._joint_wire.render(stamp, frame_id=tag, position=plant.q_m[order],
+                                                         velocity=plant.dq_m[order], effort=self._last_applied[order])
+        self._joint_pub.publish(self._last_joint_bytes)
 
     def _publish_markers(self, markers: list[bytes]) -> None:
         for raw in markers:

@@ -34,6 +34,7 @@ from test_controller_node import Q_HELD, Q_TASK
 from test_estimator_node import Oscillation
 
 from flexbase_control.core.model import RobotModel
+from flexbase_control.core.realtime import Deadlines
 from flexbase_control.paths import config_dir
 from flexbase_control.ros.common import QOS_HIGH_RATE, QOS_RELIABLE, s_to_stamp
 from flexbase_control.topics import TOPIC_BASE_STATE, TOPIC_JOINT_STATES, TOPIC_MARKER_POSE, TOPIC_MOMENTUM
@@ -93,9 +94,13 @@ class Probe:
 
     def run(self, duration_s: float) -> None:
         """Publish for duration_s, passing the estimates on, reading the diagnostics."""
-        deadline = time.monotonic()
-        end = deadline + duration_s
-        while deadline < end:
+        # a stall of more than 10 ms starts the schedule afresh: no burst to catch up
+        schedule = Deadlines(TICK_S, stall_s=0.01)
+        end = schedule.deadline + duration_s
+        while True:
+            schedule.sleep_until_due()  # a stall moves the deadline: checked after it
+            if schedule.deadline >= end:
+                break
             now = time.time()
             self.pub_joints.publish(self._stamp(self._joint_raw, now + self.offset_s))
             if self.ticks % 3 == 0:
@@ -111,12 +116,7 @@ class Probe:
             if self.ticks % 30 == 0:
                 self._read_diagnostics()
             self.ticks += 1
-            deadline += TICK_S
-            delay = deadline - time.monotonic()
-            if delay > 0:
-                time.sleep(delay)
-            elif delay < -0.01:
-                deadline = time.monotonic()  # a stall: no burst to catch up
+            schedule.finish(time.monotonic())
 
     def _relay(self) -> None:
         for topic, sub in self.sub_estimates.items():

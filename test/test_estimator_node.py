@@ -46,6 +46,7 @@ from flexbase_control.core.estimation import (
     EstimatorConfig,
 )
 from flexbase_control.core.model import RobotModel
+from flexbase_control.core.realtime import Deadlines
 from flexbase_control.ros import estimator as estimator_node
 from flexbase_control.ros.common import QOS_HIGH_RATE, QOS_RELIABLE, TOPIC_CLOCK, TOPIC_DIAGNOSTICS, s_to_stamp
 from flexbase_control.ros.estimator import (
@@ -195,11 +196,15 @@ class Harness:
 
     def run(self, duration_s: float, *, markers: bool = True, marker_hook=None, joint_hook=None) -> None:
         """Publish for duration_s; hooks return the messages to send instead of (or besides) the good one."""
-        deadline = time.monotonic()
+        # a stall of more than 10 ms starts the schedule afresh: no burst to catch up
+        schedule = Deadlines(TICK_S, stall_s=0.01)
         # half a tick short of the end: summing TICK_S lands within round-off of it, which ran one tick more (or
         # less) in most calls and sent a 21st marker of a kind meant to be sent 20 times
-        end = deadline + duration_s - 0.5 * TICK_S
-        while deadline < end:
+        end = schedule.deadline + duration_s - 0.5 * TICK_S
+        while True:
+            schedule.sleep_until_due()  # a stall moves the deadline: checked after it
+            if schedule.deadline >= end:
+                break
             now = self.now()
             stamp_now = s_to_stamp(now)
             if self.sim:
@@ -223,12 +228,7 @@ class Harness:
                         self.bad_sent[kind] = self.bad_sent.get(kind, 0) + 1
                 self.drain()
             self.ticks += 1
-            deadline += TICK_S
-            delay = deadline - time.monotonic()
-            if delay > 0:
-                time.sleep(delay)
-            elif delay < -0.01:
-                deadline = time.monotonic()  # a stall: no burst to catch up
+            schedule.finish(time.monotonic())
         self.drain()
 
     def drain(self) -> None:
