@@ -82,6 +82,8 @@ MARKER_NOISE_M = 2e-4
 #: estimate's: an estimator held up by a CPU hog for 50 ms made a merely degraded estimate look stale; it stays
 #: below lost_timeout_s, so only the estimator's health decides the fallback in a dropout)
 JOINT_TIMEOUT_S = 0.02
+#: the environment of a node process that talks over UDP only (no Fast DDS shared memory)
+UDP_ONLY = {"FASTDDS_BUILTIN_TRANSPORTS": "UDPv4"}
 BASE_TIMEOUT_S = 0.15
 LOST_TIMEOUT_S = EstimatorConfig().lost_timeout_s
 DIAGNOSTICS_PERIOD_S = 0.05
@@ -446,7 +448,9 @@ def test_the_sim_bridge_killed_and_restarted_puts_the_controller_in_safe_mode_an
     hold_text = "holding the pose with CI"
     with node_process(PYTHON, controller_args, domain, log) as controller, ros_context(domain) as context:
         listener = Harness(context, RobotModel(MODEL), 0.0)  # it only listens here
-        with node_process(PYTHON, bridge_args, domain, tmp_path / "bridge1.log") as bridge:
+        # both bridges talk over UDP: a writer of Fast DDS's shared memory whose reader was SIGKILLed may block for
+        # its port's health check (1-2 s, docs/safety.md), which is the middleware's answer, not the controller's
+        with node_process(PYTHON, bridge_args, domain, tmp_path / "bridge1.log", **UDP_ONLY) as bridge:
             deadline = time.monotonic() + 60
             # holding the pose, and this process discovered (it hears the commands and the diagnostics)
             while not (log_times(log, hold_text) and listener.commands.seq and listener.controller) \
@@ -470,18 +474,26 @@ def test_the_sim_bridge_killed_and_restarted_puts_the_controller_in_safe_mode_an
         safe_window = listener.first_window(SAFE, killed)
         safe_lines = log_times(log, "SAFE MODE", after=killed)
         restarted = time.time()
-        # the new bridge talks over UDP: Fast DDS's shared memory may deliver nothing between a participant started
-        # after another was SIGKILLed and the others (as for the restarted estimator below; seen once here: the new
-        # bridge, held at t = 0, received no command while the controller took its joint states)
-        with node_process(PYTHON, bridge_args, domain, tmp_path / "bridge2.log",
-                          FASTDDS_BUILTIN_TRANSPORTS="UDPv4") as bridge:
+        # (over UDP too: Fast DDS's shared memory may deliver nothing between a participant started after another
+        # was SIGKILLed and the others, as for the restarted estimator below)
+        bridge_log = tmp_path / "bridge2.log"
+        with node_process(PYTHON, bridge_args, domain, bridge_log, **UDP_ONLY) as bridge:
             deadline = time.monotonic() + 60
-            while not log_times(log, hold_text, after=restarted) and time.monotonic() < deadline:
+            # Until discovery has matched the bridge's command subscription, the bridge holds t = 0 and repeats its
+            # state every 0.1 s: the controller holds for the 20 ms after each and is in safe mode in between.
+            # Judged from the first hold after the bridge has taken a command (it steps from then on).
+            while not (log_times(bridge_log, "/effort_controller/commands: commands flowing")
+                       and log_times(log, hold_text, after=restarted)) and time.monotonic() < deadline:
                 assert controller.poll() is None and bridge.poll() is None, log.read_text()
                 listener.listen(0.1)
             held_again = log_times(log, hold_text, after=restarted)
+            stepping = log_times(bridge_log, "/effort_controller/commands: commands flowing")
+            assert stepping, f"the new bridge took no command:\n{bridge_log.read_text()[-3000:]}"
+            while not log_times(log, hold_text, after=stepping[0]) and time.monotonic() < deadline:
+                listener.listen(0.1)
+            listener.listen(0.2)
             first_status = listener.latest()
-            listener.listen(1.0)
+            listener.listen(2.0)
             last_status = listener.latest()
             assert controller.poll() is None and bridge.poll() is None
         listener.node.destroy_node()
@@ -499,13 +511,14 @@ def test_the_sim_bridge_killed_and_restarted_puts_the_controller_in_safe_mode_an
     latency = min(safe_window[1], safe_lines[0]) - killed
     assert latency <= 0.2 + 0.05, f"safe mode {latency:.3f} s after the bridge was killed ({safe_window}, {safe_lines})"
     assert held_again, "the controller did not hold the pose again with the new bridge"
-    # mostly holding over the last second (a loaded machine may still delay a joint state beyond the timeout)
+    # mostly holding over the last 2 s: a loaded machine may still delay a joint state beyond the timeout, and a
+    # Fast DDS port opened by the bridge's first /diagnostics was seen to stall it once for 0.33 s (docs/safety.md)
     grown = {mode: int(last_status[f"cycles_in_{mode}"]) - int(first_status[f"cycles_in_{mode}"])
              for mode in ("safe", "hold", "fallback", "run")}
     assert grown["hold"] > 0.5 * sum(grown.values()), grown
     report(f"sim bridge killed: safe mode sent by {1e3 * latency:.1f} ms after the SIGKILL (joint state timeout "
            f"{1e3 * JOINT_TIMEOUT_S:g} ms); holding the pose again {held_again[0] - restarted:.2f} s after the new "
-           f"bridge was started (cycles over the last second {grown}); {len(tau)} commands, largest change per "
+           f"bridge was started (cycles over the last 2 s {grown}); {len(tau)} commands, largest change per "
            f"cycle {largest:.4f} N m (limit {MAX_STEP_NM:.4f})")
 
 
@@ -531,7 +544,8 @@ def system(tmp_path_factory):
     domain = fresh_domain_id()
     robot = RobotModel(MODEL)
     with controller_process(tmp, domain, "lvd", sim_time=False) as controller, ros_context(domain) as context:
-        with estimator_process(tmp, domain, sim_time=False) as estimator:
+        # over UDP: it is SIGKILLed below, and a shared-memory writer of a killed reader may block (docs/safety.md)
+        with estimator_process(tmp, domain, sim_time=False, **UDP_ONLY) as estimator:
             harness = Harness(context, robot, _b_held(robot))
             system = System(harness, controller, [estimator], tmp, domain, reference_torques(_b_held(robot)),
                             mujoco_effort_limits(MODEL))
@@ -655,7 +669,7 @@ def test_the_estimator_killed_falls_back_to_ci_and_a_new_one_resumes(system):
     # started after another was SIGKILLed (eProsima/Fast-DDS#5053, #5469; seen once here: the new estimator
     # received no marker for 60 s), a fault of the middleware, not of the fallback and resume checked here
     with estimator_process(system.tmp, system.domain, sim_time=False, log_name="estimator2",
-                           FASTDDS_BUILTIN_TRANSPORTS="UDPv4") as new_estimator:
+                           **UDP_ONLY) as new_estimator:
         system.estimators.append(new_estimator)
         _wait_running(h, "pa", 180.0)
         resumed = log_times(log, "running pa", after=started)
