@@ -311,3 +311,46 @@ def test_watchdog_enters_safe_mode_when_joint_states_stop_and_leaves_it_when_the
     harness.run(0.3)
     assert harness.latest_diagnostics()["mode"] == "run"
     assert proc.poll() is None
+
+
+@pytest.mark.ros
+def test_a_triggered_controller_starts_once_the_estimates_are_matched_or_after_its_wait():
+    """loop.estimate_match_wait_s: the first estimate a lockstep joint state names must not be missed."""
+    from rclpy.parameter import Parameter
+
+    from flexbase_control.ros import controller as controller_node
+
+    def build(context, wait_s: float):
+        return controller_node.ControllerNode(context=context, parameter_overrides=[
+            Parameter("loop.mode", value="triggered"), Parameter("loop.estimate_match_wait_s", value=wait_s)])
+
+    with ros_context(fresh_domain_id()) as context:
+        started = time.monotonic()
+        alone = build(context, 0.5)
+        try:
+            assert alone.estimates_matched is False
+            assert time.monotonic() - started >= 0.5  # it waited the whole time for an estimator
+        finally:
+            alone.close()
+            alone.destroy_node()
+        estimator = rclpy_node("fake_estimator", context)
+        publishers = [estimator.create_publisher(Odometry, topic, 10) for topic in ("/flexbase/base_state",
+                                                                                    "/flexbase/momentum")]
+        try:
+            matched = build(context, 60.0)
+            try:
+                assert matched.estimates_matched is True
+            finally:
+                matched.close()
+                matched.destroy_node()
+        finally:
+            for publisher in publishers:
+                estimator.destroy_publisher(publisher)
+            estimator.destroy_node()
+
+
+def rclpy_node(name: str, context):
+    """A plain rclpy node in context (a stand-in partner)."""
+    from rclpy.node import Node
+
+    return Node(name, context=context)

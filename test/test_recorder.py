@@ -252,6 +252,53 @@ def test_a_stop_signal_leaves_a_bag_with_every_message_up_to_the_signal(tmp_path
     print("recorder process CPU per message (us, per 1 s window):", [s["process_cpu_per_message_us"] for s in statuses])
 
 
+def _log_time(log: str, text: str) -> float | None:
+    """The wall time of the first log line holding text (the recorder's log), or None."""
+    for line in log.splitlines():
+        if text in line:
+            return float(line.split("] [", 2)[1].split("]", 1)[0])
+    return None
+
+
+@pytest.mark.ros
+def test_match_wait_holds_activation_until_every_topic_has_a_publisher(tmp_path):
+    """match_wait_s: recording starts once every topic has a matched publisher, or after it, naming those without."""
+    unpublished = "/flexbase_test/unpublished"
+    published = [TOPIC_JOINT_STATES, TOPIC_BASE_TRUTH, EXTRA_TOPIC]
+    domain = fresh_domain_id()
+    logs = {}
+    with ros_context(domain) as context:
+        publisher = SeqPublisher(context)
+        publisher.start()
+        try:
+            for case, topics, wait_s in (("all_published", published, 60.0),
+                                         ("one_unpublished", [*published, unpublished], 3.0)):
+                log_path = tmp_path / f"{case}.log"
+                args = [*RECORDER, "-p", f"output_dir:={tmp_path / case}", "-p", f"topics:=[{','.join(topics)}]",
+                        "-p", f"match_wait_s:={wait_s}"]
+                with open(log_path, "w") as log:
+                    proc = subprocess.Popen(args, env=ros_env(domain), stdout=log, stderr=subprocess.STDOUT,
+                                            start_new_session=True)
+                    try:
+                        deadline = time.monotonic() + 90.0
+                        while "recording " not in log_path.read_text() and time.monotonic() < deadline:
+                            assert proc.poll() is None, log_path.read_text()
+                            time.sleep(0.05)
+                    finally:
+                        stop(proc)
+                logs[case] = log_path.read_text()
+        finally:
+            publisher.finish()
+    # every topic had a publisher: no warning, and the recording began (discovery alone took the time)
+    assert "recording 3 topics" in logs["all_published"] and "match_wait_s" not in logs["all_published"]
+    # one never gets one: the bag opens after the whole wait, the warning names it
+    one = logs["one_unpublished"]
+    warning = next(line for line in one.splitlines() if "match_wait_s: no publisher matched" in line)
+    assert unpublished in warning, warning
+    waited = _log_time(one, "recording 4 topics") - _log_time(one, "configured")
+    assert waited >= 3.0, one
+
+
 @pytest.mark.ros
 def test_sigkill_loses_at_most_the_last_flush_interval_and_recover_bag_makes_it_open(tmp_path):
     flush_s = 0.25

@@ -221,6 +221,8 @@ class ControllerNode(ManagedNode):
         super().__init__("controller", **kwargs)
         self.io: Node | None = None
         self._thread: threading.Thread | None = None
+        #: triggered: whether both estimates had a matched publisher when the loop started (None: not triggered)
+        self.estimates_matched: bool | None = None
         self._loop_timer = None
         self._stop = threading.Event()
         self._handover_done = threading.Event()
@@ -353,11 +355,31 @@ class ControllerNode(ManagedNode):
         elif values["loop.mode"] == "timer":
             self._loop_timer = self.create_timer(self.period_s, self._timer_cycle, clock=steady_clock())
         else:
+            self.estimates_matched = self._await_estimate_publishers(values["loop.estimate_match_wait_s"])
             self._thread = threading.Thread(target=self._run_triggered, name="control-loop", daemon=True)
             self._thread.start()
         self.get_logger().info(
             f"ready: law {self.core.law_name} at {values['rate_hz']:.0f} Hz ({values['loop.mode']} loop) on "
             f"{self.robot.source}; enable: {self.core.enable.mode}; commands on {TOPIC_EFFORT_COMMANDS}")
+
+    def _await_estimate_publishers(self, limit_s: float) -> bool:
+        """Triggered: wait (wall time, bounded) until the estimates' subscriptions each have a matched publisher.
+
+        A lockstep joint state names the estimate to use; one published before discovery had matched
+        this node would never come, and the wait for it would end in a timeout (the run then repeats no
+        longer). Without an estimator in the graph after limit_s, the loop starts anyway, with a warning.
+        """
+        deadline = time.monotonic() + limit_s
+        subscriptions = (self.sub_base, self.sub_momentum)
+        while any(sub.get_publisher_count() < 1 for sub in subscriptions):
+            if time.monotonic() >= deadline:
+                if limit_s > 0:
+                    self.get_logger().warning(
+                        f"loop.estimate_match_wait_s: no publisher matched on {TOPIC_BASE_STATE} and "
+                        f"{TOPIC_MOMENTUM} within {limit_s:g} s: starting without")
+                return False
+            time.sleep(0.02)
+        return True
 
     def deactivate(self) -> None:
         """Hand over: the safe-mode torque within the rate limit for lifecycle.handover_s, then no more commands."""

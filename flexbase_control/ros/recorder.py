@@ -282,10 +282,31 @@ class Recorder(ManagedNode):
             raise
         for topic in self._topics.values():
             topic.connection = None  # a new bag: each topic is added to it with its first message
+        if self.match_wait_s > 0:
+            self._await_publishers(self.match_wait_s)
         self._last_flush = time.monotonic()
         self._recording = True
         self.get_logger().info(f"recording {len(self._topics)} topics into {self.bag.path} "
                                f"(chunks completed every {self.flush_interval_s:g} s)")
+
+    def _await_publishers(self, limit_s: float) -> None:
+        """Wait (wall time, bounded) until every topic has a matched publisher; warn of those that have none.
+
+        Discovery between processes started together takes up to a second or more on a busy
+        machine: without this, the first messages of a run started at once would be missing.
+        """
+        deadline = time.monotonic() + limit_s
+        while True:
+            unmatched = [topic.name for topic in self._topics.values() if not topic.skipped and (
+                topic.subscription is None or topic.subscription.get_publisher_count() < 1)]
+            if not unmatched:
+                return
+            if time.monotonic() >= deadline:
+                self.get_logger().warning(f"match_wait_s: no publisher matched within {limit_s:g} s on "
+                                          f"{', '.join(unmatched)}: recording without them")
+                return
+            time.sleep(0.02)
+            self._discover()
 
     def deactivate(self) -> None:
         """Write every message received until now, then close the bag."""
@@ -332,6 +353,7 @@ class Recorder(ManagedNode):
         self.queue_depth = int(values["queue_depth"])
         self.flush_interval_s = float(values["flush_interval_s"])
         self.stop_drain_s = float(values["stop_drain_s"])
+        self.match_wait_s = float(values["match_wait_s"])
         self.min_free_space_mb = int(values["min_free_space_mb"])
         output = Path(values["output_dir"]).expanduser() if values["output_dir"] else default_output_dir()
         self.output_dir = output.absolute()

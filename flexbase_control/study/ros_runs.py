@@ -41,6 +41,10 @@ def check_ros_options(state_source: str, pacing: str) -> None:
         raise ExperimentError(f"--pacing: expected one of {PACINGS}, got {pacing!r}")
 
 
+#: the recorder's wait at activation for a publisher on every topic (the run's first messages recorded), s
+RECORDER_MATCH_WAIT_S = 20.0
+
+
 def run_parameters(law: str, bag: Path, duration_s: float, pacing: str) -> dict:
     """The per-run parameter file: what differs between the runs of one experiment."""
     sim = {"use_sim_time": True}
@@ -50,7 +54,8 @@ def run_parameters(law: str, bag: Path, duration_s: float, pacing: str) -> dict:
         "controller": {"ros__parameters": {**sim, "law": law,
                                            "loop": {"mode": "triggered" if pacing == "lockstep" else "thread"}}},
         "estimator": {"ros__parameters": sim},
-        "recorder": {"ros__parameters": {**sim, "output_dir": str(bag)}},
+        # every topic matched before the run starts: its first messages are in the bag
+        "recorder": {"ros__parameters": {**sim, "output_dir": str(bag), "match_wait_s": RECORDER_MATCH_WAIT_S}},
     }
 
 

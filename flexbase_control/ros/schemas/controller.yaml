@@ -342,6 +342,16 @@ controller:
         the newest at hand (counted as estimate_wait_timeouts)"
       validation:
         gt<>: [0.0]
+    estimate_match_wait_s:
+      type: double
+      default_value: 10.0
+      unit: s
+      read_only: true
+      description: "triggered: at activate, longest wait (wall time) until /flexbase/base_state and
+        /flexbase/momentum each have a matched publisher, so that the first estimates a lockstep joint state
+        names are not missed (0: do not wait)"
+      validation:
+        bounds<>: [0.0, 600.0]
     cpu:
       type: int
       default_value: -1

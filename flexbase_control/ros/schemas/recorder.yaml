@@ -52,6 +52,15 @@ recorder:
     validation:
       gt_eq<>: [0]
     constraints: free on the file system of output_dir at start
+  match_wait_s:
+    type: double
+    default_value: 0.0
+    unit: s
+    read_only: true
+    description: "at activate, wait at most this long (wall time) until every topic has a matched publisher, so
+      that a run started next is recorded from its first message (the experiments set it; 0: do not wait)"
+    validation:
+      bounds<>: [0.0, 600.0]
   stop_drain_s:
     type: double
     default_value: 0.2
