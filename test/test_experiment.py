@@ -6,6 +6,7 @@ from __future__ import annotations
 import gc
 import json
 import math
+import os
 import sys
 
 import matplotlib.image
@@ -138,3 +139,26 @@ def test_a_run_freezes_the_collector_and_gives_everything_back():
         assert gc.get_freeze_count() > before
         raise RuntimeError("a failed run")
     assert gc.get_freeze_count() == before
+
+
+def test_the_recorder_of_a_ros_run_gets_a_higher_priority_where_permitted():
+    """Only the recorder is in no lockstep wait: on a loaded machine it must not be the process left behind."""
+    import subprocess
+
+    from flexbase_control.study.processes import RECORDER_NICE, _raise_priority
+
+    proc, probe = subprocess.Popen(["sleep", "30"]), subprocess.Popen(["sleep", "30"])
+    try:
+        before = os.getpriority(os.PRIO_PROCESS, proc.pid)
+        _raise_priority(proc.pid)
+        after = os.getpriority(os.PRIO_PROCESS, proc.pid)
+        try:  # whether this user may raise a priority at all (on another child: this process stays as it is)
+            os.setpriority(os.PRIO_PROCESS, probe.pid, before - 1)
+            permitted = True
+        except OSError:
+            permitted = False
+        assert after == (RECORDER_NICE if permitted else before)
+    finally:
+        for child in (proc, probe):
+            child.kill()
+            child.wait()

@@ -434,8 +434,12 @@ def test_a_simulation_clock_jumping_back_resets_the_timers_and_filter(tmp_path):
 # ---------------------------------------------------------------------------- (b) the sim bridge dies
 
 
-def test_the_sim_bridge_killed_and_restarted_puts_the_controller_in_safe_mode_and_back(tmp_path):
+def test_the_sim_bridge_killed_and_restarted_puts_the_controller_in_safe_mode_and_back(tmp_path, monkeypatch):
     domain = fresh_domain_id()
+    # this process listens over UDP too: beside stress-ng in the full suite the controller once logged its SAFE
+    # MODE line 2.0 s after the kill with both bridges on UDP, its only shared-memory reader being this process
+    # (a writer blocks on a shared-memory port whose reader falls behind: docs/safety.md)
+    monkeypatch.setenv("FASTDDS_BUILTIN_TRANSPORTS", "UDPv4")
     presets = ["--params-file", str(config_dir() / "gains_table2.yaml"),
                "--params-file", str(config_dir() / "scenario_release.yaml")]
     controller_args = ["-m", "flexbase_control.ros.controller", "--ros-args", *presets,

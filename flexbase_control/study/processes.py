@@ -55,6 +55,17 @@ def ros_environment(domain_id: int | None = None) -> dict[str, str]:
     return env
 
 
+#: the recorder's nice value where permitted: of the four nodes only it is in no lockstep wait, so on a
+#: loaded machine it alone can fall behind (and Fast DDS's shared memory drops what overflows its queue)
+RECORDER_NICE = -5
+
+
+def _raise_priority(pid: int) -> None:
+    """Give a freshly started process RECORDER_NICE (its threads, made later, inherit it); nothing if not permitted."""
+    with contextlib.suppress(OSError):
+        os.setpriority(os.PRIO_PROCESS, pid, RECORDER_NICE)
+
+
 def stop_process(proc: subprocess.Popen, sig: int = signal.SIGINT, timeout_s: float = 15.0) -> int | None:
     """Send ``sig`` and wait; SIGKILL if it does not end in time. The exit code."""
     if proc.poll() is None:
@@ -111,6 +122,8 @@ class NodeSystem:
             self.processes[name] = subprocess.Popen(
                 [sys.executable, "-m", module, "--ros-args", *params, "-r", f"__node:={name}", "-p",
                  "autostart:=false"], env=self.env, stdout=handle, stderr=subprocess.STDOUT, start_new_session=True)
+            if name == "recorder":
+                _raise_priority(self.processes[name].pid)
         self.bring_up(self.startup_timeout_s)
 
     def _client(self):
