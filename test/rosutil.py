@@ -15,6 +15,7 @@ from pathlib import Path
 import rclpy
 from rclpy.executors import SingleThreadedExecutor
 
+from flexbase_control.core.realtime import Deadlines
 from flexbase_control.study.processes import stop_process
 
 BIN = Path(sys.executable).parent
@@ -89,3 +90,31 @@ def spin_until(node, condition: Callable[[], bool], timeout_s: float, executor=N
         return condition()
     finally:
         executor.remove_node(node)
+
+
+def paced_ticks(period_s: float, duration_s: float) -> Iterator[None]:
+    """Once per period for duration_s on absolute deadlines (core.realtime.Deadlines): a harness's publishing.
+
+    A stall of more than 10 ms starts the schedule afresh (no burst to catch up). The end lies half a period
+    short of duration_s: summing the period lands within round-off of it, which ran one tick more (or less)
+    than duration_s / period_s in most calls.
+    """
+    schedule = Deadlines(period_s, stall_s=0.01)
+    end = schedule.deadline + duration_s - 0.5 * period_s
+    while True:
+        schedule.sleep_until_due()  # a stall moves the deadline: checked after it
+        if schedule.deadline >= end:
+            return
+        yield
+        schedule.finish(time.monotonic())
+
+
+def run_until(run: Callable[[float], None], condition: Callable[[], bool], limit_s: float,
+              chunk_s: float = 0.05) -> bool:
+    """Call run(chunk_s) (a harness publishing and collecting) until condition() holds (True) or limit_s passes."""
+    deadline = time.monotonic() + limit_s
+    while time.monotonic() < deadline:
+        run(chunk_s)
+        if condition():
+            return True
+    return False

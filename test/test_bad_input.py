@@ -53,7 +53,7 @@ from nav_msgs.msg import Odometry
 from rclpy.qos import HistoryPolicy, QoSProfile, ReliabilityPolicy
 from rclpy.serialization import serialize_message
 from rosgraph_msgs.msg import Clock
-from rosutil import fresh_domain_id, node_process
+from rosutil import fresh_domain_id, node_process, paced_ticks
 from rosutil import test_context as ros_context
 from sensor_msgs.msg import JointState
 from std_msgs.msg import Float64MultiArray
@@ -61,7 +61,6 @@ from std_msgs.msg import Float64MultiArray
 from flexbase_control.core.controller import BaseInput, ControllerCore
 from flexbase_control.core.laws.params import flatten
 from flexbase_control.core.model import RobotModel
-from flexbase_control.core.realtime import Deadlines
 from flexbase_control.core.safety import SafetyConfig
 from flexbase_control.core.stiffness import LinearStiffness
 from flexbase_control.paths import config_dir, resolve_model
@@ -444,13 +443,7 @@ class Harness:
     def run(self, duration_s: float, bad: dict[str, Callable[[float], bytes | None]] | None = None) -> None:
         """Publish for duration_s at 3 kHz (joints, clock) and 1 kHz (base, momentum); ``bad`` replaces topics."""
         bad = bad or {}
-        # a stall of more than 10 ms starts the schedule afresh: no burst to catch up
-        schedule = Deadlines(TICK_S, stall_s=0.01)
-        end = schedule.deadline + duration_s
-        while True:
-            schedule.sleep_until_due()  # a stall moves the deadline: checked after it
-            if schedule.deadline >= end:
-                break
+        for _ in paced_ticks(TICK_S, duration_s):
             now = self.now()
             topics = [TOPIC_JOINTS, *((TOPIC_CLOCK,) if self.sim else ())]
             if self.ticks % BASE_EVERY == 0:
@@ -463,7 +456,6 @@ class Harness:
                 self.pubs[topic].publish(raw)
             self.collect()
             self.ticks += 1
-            schedule.finish(time.monotonic())
 
     def collect(self) -> None:
         self.commands.take_from(self.sub_commands)

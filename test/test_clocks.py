@@ -27,14 +27,13 @@ from diagnostic_msgs.msg import DiagnosticArray
 from geometry_msgs.msg import PoseStamped
 from nav_msgs.msg import Odometry
 from rclpy.serialization import deserialize_message, serialize_message
-from rosutil import fresh_domain_id, node_process
+from rosutil import fresh_domain_id, node_process, paced_ticks, run_until
 from rosutil import test_context as ros_context
 from sensor_msgs.msg import JointState
 from test_controller_node import Q_HELD, Q_TASK
 from test_estimator_node import Oscillation
 
 from flexbase_control.core.model import RobotModel
-from flexbase_control.core.realtime import Deadlines
 from flexbase_control.paths import config_dir
 from flexbase_control.ros.common import QOS_HIGH_RATE, QOS_RELIABLE, s_to_stamp
 from flexbase_control.topics import TOPIC_BASE_STATE, TOPIC_JOINT_STATES, TOPIC_MARKER_POSE, TOPIC_MOMENTUM
@@ -94,13 +93,7 @@ class Probe:
 
     def run(self, duration_s: float) -> None:
         """Publish for duration_s, passing the estimates on, reading the diagnostics."""
-        # a stall of more than 10 ms starts the schedule afresh: no burst to catch up
-        schedule = Deadlines(TICK_S, stall_s=0.01)
-        end = schedule.deadline + duration_s
-        while True:
-            schedule.sleep_until_due()  # a stall moves the deadline: checked after it
-            if schedule.deadline >= end:
-                break
+        for _ in paced_ticks(TICK_S, duration_s):
             now = time.time()
             self.pub_joints.publish(self._stamp(self._joint_raw, now + self.offset_s))
             if self.ticks % 3 == 0:
@@ -116,7 +109,6 @@ class Probe:
             if self.ticks % 30 == 0:
                 self._read_diagnostics()
             self.ticks += 1
-            schedule.finish(time.monotonic())
 
     def _relay(self) -> None:
         for topic, sub in self.sub_estimates.items():
@@ -142,12 +134,7 @@ class Probe:
 
     def run_until(self, condition, limit_s: float) -> bool:
         """Publish until condition() holds (True) or limit_s passes (False)."""
-        deadline = time.monotonic() + limit_s
-        while time.monotonic() < deadline:
-            self.run(0.05)
-            if condition():
-                return True
-        return False
+        return run_until(self.run, condition, limit_s)
 
 
 def _offset_ms(values: dict[str, str], topic: str) -> float:

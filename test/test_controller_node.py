@@ -23,7 +23,7 @@ from rcl_interfaces.msg import ParameterType, ParameterValue
 from rcl_interfaces.srv import SetParameters
 from rclpy.qos import HistoryPolicy, QoSProfile, ReliabilityPolicy
 from rclpy.serialization import serialize_message
-from rosutil import fresh_domain_id, node_process
+from rosutil import fresh_domain_id, node_process, run_until
 from rosutil import test_context as ros_context
 from sensor_msgs.msg import JointState
 from std_msgs.msg import Float64MultiArray
@@ -112,12 +112,7 @@ class Harness:
         stale-input guard to answer with the safe-mode torque for a moment; a law's own torque
         then returns with the next fresh inputs, which this waits for.
         """
-        deadline = time.monotonic() + limit_s
-        while time.monotonic() < deadline:
-            self.run(chunk_s)
-            if self.commands and condition():
-                return True
-        return False
+        return run_until(self.run, lambda: bool(self.commands) and condition(), limit_s, chunk_s)
 
     def run(self, duration_s: float, *, joints: bool = True, hook=None) -> None:
         """Publish at 3 kHz (joints) and 1 kHz (base) for duration_s, collecting as it goes."""
@@ -316,6 +311,7 @@ def test_watchdog_enters_safe_mode_when_joint_states_stop_and_leaves_it_when_the
 @pytest.mark.ros
 def test_a_triggered_controller_starts_once_the_estimates_are_matched_or_after_its_wait():
     """loop.estimate_match_wait_s: the first estimate a lockstep joint state names must not be missed."""
+    from rclpy.node import Node
     from rclpy.parameter import Parameter
 
     from flexbase_control.ros import controller as controller_node
@@ -333,7 +329,7 @@ def test_a_triggered_controller_starts_once_the_estimates_are_matched_or_after_i
         finally:
             alone.close()
             alone.destroy_node()
-        estimator = rclpy_node("fake_estimator", context)
+        estimator = Node("fake_estimator", context=context)  # a stand-in publisher of both
         publishers = [estimator.create_publisher(Odometry, topic, 10) for topic in ("/flexbase/base_state",
                                                                                     "/flexbase/momentum")]
         try:
@@ -347,10 +343,3 @@ def test_a_triggered_controller_starts_once_the_estimates_are_matched_or_after_i
             for publisher in publishers:
                 estimator.destroy_publisher(publisher)
             estimator.destroy_node()
-
-
-def rclpy_node(name: str, context):
-    """A plain rclpy node in context (a stand-in partner)."""
-    from rclpy.node import Node
-
-    return Node(name, context=context)

@@ -32,7 +32,7 @@ from nav_msgs.msg import Odometry
 from rclpy.qos import HistoryPolicy, QoSProfile, ReliabilityPolicy
 from rclpy.serialization import deserialize_message, serialize_message
 from rosgraph_msgs.msg import Clock
-from rosutil import fresh_domain_id, node_process, ros_env
+from rosutil import fresh_domain_id, node_process, paced_ticks, ros_env
 from rosutil import test_context as ros_context
 from sensor_msgs.msg import JointState
 
@@ -46,7 +46,6 @@ from flexbase_control.core.estimation import (
     EstimatorConfig,
 )
 from flexbase_control.core.model import RobotModel
-from flexbase_control.core.realtime import Deadlines
 from flexbase_control.ros import estimator as estimator_node
 from flexbase_control.ros.common import QOS_HIGH_RATE, QOS_RELIABLE, TOPIC_CLOCK, TOPIC_DIAGNOSTICS, s_to_stamp
 from flexbase_control.ros.estimator import (
@@ -196,15 +195,7 @@ class Harness:
 
     def run(self, duration_s: float, *, markers: bool = True, marker_hook=None, joint_hook=None) -> None:
         """Publish for duration_s; hooks return the messages to send instead of (or besides) the good one."""
-        # a stall of more than 10 ms starts the schedule afresh: no burst to catch up
-        schedule = Deadlines(TICK_S, stall_s=0.01)
-        # half a tick short of the end: summing TICK_S lands within round-off of it, which ran one tick more (or
-        # less) in most calls and sent a 21st marker of a kind meant to be sent 20 times
-        end = schedule.deadline + duration_s - 0.5 * TICK_S
-        while True:
-            schedule.sleep_until_due()  # a stall moves the deadline: checked after it
-            if schedule.deadline >= end:
-                break
+        for _ in paced_ticks(TICK_S, duration_s):
             now = self.now()
             stamp_now = s_to_stamp(now)
             if self.sim:
@@ -228,7 +219,6 @@ class Harness:
                         self.bad_sent[kind] = self.bad_sent.get(kind, 0) + 1
                 self.drain()
             self.ticks += 1
-            schedule.finish(time.monotonic())
         self.drain()
 
     def drain(self) -> None:

@@ -22,7 +22,7 @@ import pytest
 import rclpy
 from diagnostic_msgs.msg import DiagnosticArray, DiagnosticStatus, KeyValue
 from rclpy.qos import HistoryPolicy, QoSProfile, ReliabilityPolicy
-from rosutil import fresh_domain_id, node_process, ros_env
+from rosutil import fresh_domain_id, node_process, ros_env, run_until
 from rosutil import test_context as ros_context
 from test_controller_node import Q_HELD, Harness
 
@@ -140,12 +140,7 @@ def _within_rate_limit(commands: list[tuple[float, np.ndarray, float]]) -> float
 
 def _until(h: Harness, condition, limit_s: float) -> bool:
     """Run the harness (publishing and collecting) until condition() holds, commands or not; whether it held."""
-    deadline = time.monotonic() + limit_s
-    while time.monotonic() < deadline:
-        h.run(0.05)
-        if condition():
-            return True
-    return False
+    return run_until(h.run, condition, limit_s)
 
 
 def test_the_controller_publishes_nothing_inactive_and_hands_over_within_the_rate_limit(client, tmp_path):
