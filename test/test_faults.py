@@ -682,12 +682,15 @@ def test_the_estimator_killed_falls_back_to_ci_and_a_new_one_resumes(system):
     seq, _, tau = h.commands.since(first)
     largest = check_commands(seq, tau, system.limits)
     assert system.controller.poll() is None
-    # The first fallback cycle was sent within the window: late for certain only if the window began after the
-    # bound. Its end bounds it from above only while the statuses come on time: beside a CPU hog the controller's
-    # executor thread (its statuses) was once held up for 1 s after the kill, while its loop went on.
-    assert fell_window[0] - killed <= BASE_TIMEOUT_S + 0.2 + DIAGNOSTICS_PERIOD_S, fell_window
-    report(f"estimator killed: fallback {1e3 * (fell_window[0] - killed):.0f}-{1e3 * entered:.0f} ms after the "
-           f"SIGKILL (base_state_timeout_s "
+    # PA stopped on the stale estimate in time: the first cycle of fallback, or of the safe mode, was sent within
+    # the first window that had one, late for certain only if that window began after the bound (its end bounds
+    # it only while the statuses come on time). The safe mode counts: this harness's joint states once stopped
+    # for 1.0 s at the kill (the controller refused the first one after as 1.0 s stale), and the controller
+    # rightly went from PA to the safe mode, and to fallback only once joint states came again.
+    left = min(w for w in (fell_window, h.first_window(SAFE, killed)) if w is not None)
+    assert left[0] - killed <= BASE_TIMEOUT_S + 0.2 + DIAGNOSTICS_PERIOD_S, (left, fell_window)
+    report(f"estimator killed: PA left {1e3 * (left[0] - killed):.0f}-{1e3 * (left[1] - killed):.0f} ms after the "
+           f"SIGKILL, fallback by {1e3 * entered:.0f} ms (base_state_timeout_s "
            f"{BASE_TIMEOUT_S}); pa again {resumed[0] - started:.2f} s after a new estimator was started "
            f"(process start-up included); largest change per cycle {largest:.4f} N m (limit {MAX_STEP_NM:.4f})")
     print("\n" + "\n".join(REPORT))
