@@ -20,10 +20,10 @@ from flexbase_control.core.laws import LAW_NAMES
 from flexbase_control.core.model import RobotModel
 from flexbase_control.core.stiffness import LinearStiffness
 
-#: pinocchio calls per cycle: computeAllTerms, updateFramePlacements and getFrameJacobian for every law;
-#: computeCoriolisMatrix and computeCentroidalMapTimeVariation for the transformation (LVD, PA). The rotation
+#: pinocchio calls per cycle: crba, updateFramePlacements and getFrameJacobian for every law; jacobianCenterOfMass
+#: for the impedance laws (CI, IVD); computeCoriolisMatrix and dccrba for the transformation (LVD, PA). The rotation
 #: error's log3 is part of the compiled kernel (flexbase_control/core/kernels.py), which the cycle calls once.
-PINOCCHIO_CALLS = {"ci": 3, "ivd": 3, "lvd": 5, "pa": 5}
+PINOCCHIO_CALLS = {"ci": 4, "ivd": 4, "lvd": 5, "pa": 5}
 #: peak memory allocated during one cycle above what was live before it, bytes (measured: CI 1.2 kB,
 #: IVD 1.6 kB, LVD and PA 5.5 kB on numpy 2.4 -- a few dozen 10x10 temporaries at most at a time)
 PEAK_TRANSIENT_BYTES = {"ci": 2_000, "ivd": 2_500, "lvd": 6_000, "pa": 6_000}
@@ -56,7 +56,8 @@ def test_pinocchio_calls_per_cycle(guide, law, monkeypatch):
     counts: dict[str, int] = {}
     for name in ("computeAllTerms", "updateFramePlacements", "getFrameJacobian", "computeCoriolisMatrix",
                  "computeCentroidalMapTimeVariation", "computeJointJacobiansTimeVariation", "crba", "rnea",
-                 "computeGeneralizedGravity", "log3", "centerOfMass", "jacobianCenterOfMass", "forwardKinematics"):
+                 "computeGeneralizedGravity", "log3", "centerOfMass", "jacobianCenterOfMass", "forwardKinematics",
+                 "dccrba", "computeCentroidalMap", "ccrba", "computeJointJacobians", "nonLinearEffects"):
         original = getattr(pin, name)
 
         def counted(*args, _name=name, _original=original, **kwargs):

@@ -123,19 +123,27 @@ class Coordinates:
 
     # ------------------------------------------------------------------ per-cycle update
     def update_terms(self, q: np.ndarray, dq: np.ndarray, *, with_transform: bool = True) -> None:
-        """pinocchio's terms of this cycle at (q, dq): M, J_c, the frames, the end-effector Jacobian; with the
-        transform also C and the centroidal map with its rate. Both implementations start here."""
+        """pinocchio's terms of this cycle at (q, dq): M, the frames, the end-effector Jacobian; with the transform
+        also C and the centroidal map Ag with its rate (whose linear rows are m J_c), without it J_c. Both
+        implementations start here."""
         model, data = self.model, self.data
         # the caller's arrays are used as they are (no copy): they must not change until the next update
         self.q, self.dq = q, dq
-        pin.computeAllTerms(model, data, q, dq)
+        # only the algorithms whose results are used (computeAllTerms would add the nonlinear effects, the
+        # energies and the composite inertias, about a third of the cycle's pinocchio time); each leaves the
+        # joint placements and Jacobians (data.oMi, data.J) that the frame calls below read
+        pin.crba(model, data, q)
+        if with_transform:
+            pin.computeCoriolisMatrix(model, data, q, dq)
+            # dccrba, not computeCentroidalMapTimeVariation: that one reads the CoM velocity data.vcom, which
+            # only centerOfMass(q, v) or computeAllTerms sets, and without it returns a wrong dAg
+            pin.dccrba(model, data, q, dq)
+        else:
+            pin.jacobianCenterOfMass(model, data, q)
         pin.updateFramePlacements(model, data)
         self.J_ee_local = pin.getFrameJacobian(model, data, self.robot.ee_frame_id, _LOCAL)
         self.transform_valid = False
         self._lambda = None
-        if with_transform:
-            pin.computeCoriolisMatrix(model, data, q, dq)
-            pin.computeCentroidalMapTimeVariation(model, data, q, dq)
 
     def update_compiled(self, q: np.ndarray, dq: np.ndarray) -> None:
         """The transformation of this cycle by the compiled kernel, into ``self.work`` (see kernels.transform)."""
@@ -159,6 +167,16 @@ class Coordinates:
         J_local = self.J_ee_local
         if not with_transform:  # the impedance laws: no basis to carry
             return None if kernel(*arguments, J_local, False) == kernels.NON_FINITE else self.work.tau
+        if self._work_seeded:  # the usual cycle: the carried basis, one call and no closure (run_kernel inlined)
+            try:
+                status = kernel(*arguments, J_local, True)
+            except np.linalg.LinAlgError:
+                status = kernels.SINGULAR
+            if status == kernels.OK:
+                return self.work.tau
+            if status != kernels.NEEDS_SEED:
+                return self._check_status(status)
+            self._work_seeded = False  # the carried basis drifted (left unchanged): run_kernel seeds a new one
         return self.run_kernel(lambda seeded: kernel(*arguments, J_local, seeded))
 
     def run_kernel(self, call) -> np.ndarray | None:
@@ -191,10 +209,12 @@ class Coordinates:
         nb = self.nb
         self.update_terms(q, dq, with_transform=with_transform)
         data = self.data
-        # g(q) = -(m J_c)^T g_vec for any tree: the gradient of the potential energy -m g^T c.
-        self.g = self._minus_weight @ self.Jc
+        # g(q) = -(m J_c)^T g_vec for any tree: the gradient of the potential energy -m g^T c. With the transform
+        # m J_c is the linear rows of the centroidal map (data.Jcom is then not computed)
         if not with_transform:
+            self.g = self._minus_weight @ self.Jc
             return
+        self.g = (self._minus_weight @ data.Ag[:3]) * self._inv_m
 
         C = self.C
         T, dT = self.T, self.dT

@@ -463,6 +463,21 @@ def _gravity(vecs, c, Jc):
 
 
 @njit(**_JIT)
+def _gravity_from_centroidal(vecs, c, Ag):
+    """g(q) = -(m J_c)^T g_vec into vecs[G_SLOT], with m J_c the linear rows of the centroidal map Ag (the
+    transformation's cycles, for which pinocchio computes Ag rather than J_c)."""
+    g = vecs[G_SLOT]
+    nv = Ag.shape[1]
+    inv_m = c[C_INV_M]
+    for j in range(nv):
+        s = 0.0
+        for i in range(3):
+            s += c[C_MINUS_WEIGHT + i] * Ag[i, j]
+        g[j] = s * inv_m
+    return g
+
+
+@njit(**_JIT)
 def _task(mats, vecs, c, base_t, ee_t, ee_R, J_local, q_m, elbow, nb):
     """The task error e and its Jacobian J_x (see laws.base.Task) into the workspace."""
     n = q_m.shape[0]
@@ -593,7 +608,7 @@ def _xi_u(xi, nb):
 
 
 @njit(**_JIT)
-def lvd_torque(mats, nulls, vecs, c, M, C, Jc, base_t, ee_t, ee_R, J_local, q, elbow, nb):
+def lvd_torque(mats, nulls, vecs, c, M, C, Ag, base_t, ee_t, ee_R, J_local, q, elbow, nb):
     """The linear vibration damper (25a-c) via (17) into vecs[TAU_SLOT], after :func:`_transform_core`.
 
     Gains: C_GAIN_1..4 = K_r, D_r, K_b, D_v; the rest point b_d at C_REST.
@@ -601,7 +616,7 @@ def lvd_torque(mats, nulls, vecs, c, M, C, Jc, base_t, ee_t, ee_R, J_local, q, e
     xi = vecs[XI_SLOT]
     r = vecs[R_SLOT]
     b = q[:nb]
-    _gravity(vecs, c, Jc)
+    _gravity_from_centroidal(vecs, c, Ag)
     lu, swaps, lam = _factor_transform(mats, vecs, M, nb)
     dT = mats[DT_SLOT]
     k_r, d_r, k_b, d_v = c[C_GAIN_1], c[C_GAIN_2], c[C_GAIN_3], c[C_GAIN_4]
@@ -617,7 +632,7 @@ def lvd_torque(mats, nulls, vecs, c, M, C, Jc, base_t, ee_t, ee_R, J_local, q, e
 
 
 @njit(**_JIT)
-def pa_torque(mats, nulls, vecs, c, M, C, Jc, base_t, ee_t, ee_R, J_local, q, momentum, elbow, nb):
+def pa_torque(mats, nulls, vecs, c, M, C, Ag, base_t, ee_t, ee_R, J_local, q, momentum, elbow, nb):
     """The momentum-based approach (13), (14), (16) via (17) into vecs[TAU_SLOT], after :func:`_transform_core`.
 
     ``momentum`` (3, nb) holds the estimate's rows p, p_dot, p_ddot. Gains: C_GAIN_1..4 = K_r, D_r, D_v, K_p.
@@ -625,7 +640,7 @@ def pa_torque(mats, nulls, vecs, c, M, C, Jc, base_t, ee_t, ee_R, J_local, q, mo
     p, dp, ddp = momentum[0], momentum[1], momentum[2]
     xi = vecs[XI_SLOT]
     r = vecs[R_SLOT]
-    _gravity(vecs, c, Jc)
+    _gravity_from_centroidal(vecs, c, Ag)
     lu, swaps, lam = _factor_transform(mats, vecs, M, nb)
     dT = mats[DT_SLOT]
     k_r, d_r, d_v, k_p = c[C_GAIN_1], c[C_GAIN_2], c[C_GAIN_3], c[C_GAIN_4]
@@ -682,7 +697,7 @@ def lvd_cycle(mats, nulls, vecs, c, M, C, Ag, dAg, com, base_t, Jc, ee_t, ee_R, 
     status = _transform_core(mats, nulls, vecs, c, M, C, Ag, dAg, com, base_t, dq, nb, seeded)
     if status != OK:
         return status
-    lvd_torque(mats, nulls, vecs, c, M, C, Jc, base_t, ee_t, ee_R, J_local, q, elbow, nb)
+    lvd_torque(mats, nulls, vecs, c, M, C, Ag, base_t, ee_t, ee_R, J_local, q, elbow, nb)
     return _finite_status(vecs, q.shape[0] - nb)
 
 
@@ -693,7 +708,7 @@ def pa_cycle(mats, nulls, vecs, c, M, C, Ag, dAg, com, base_t, Jc, ee_t, ee_R, q
     status = _transform_core(mats, nulls, vecs, c, M, C, Ag, dAg, com, base_t, dq, nb, seeded)
     if status != OK:
         return status
-    pa_torque(mats, nulls, vecs, c, M, C, Jc, base_t, ee_t, ee_R, J_local, q, momentum, elbow, nb)
+    pa_torque(mats, nulls, vecs, c, M, C, Ag, base_t, ee_t, ee_R, J_local, q, momentum, elbow, nb)
     return _finite_status(vecs, q.shape[0] - nb)
 
 
