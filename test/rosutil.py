@@ -118,3 +118,19 @@ def run_until(run: Callable[[float], None], condition: Callable[[], bool], limit
         if condition():
             return True
     return False
+
+
+# ---------------------------------------------------------------------------- broken messages
+def truncated(raw: bytes) -> bytes:
+    """The first half of a message: a header that promises more than follows."""
+    return raw[: len(raw) // 2]
+
+
+#: a message of zero length: the CDR encapsulation header and nothing after it (an empty payload, b"",
+#: never reaches another process: Fast DDS drops it, which the row empty_payload shows)
+ZERO_LENGTH = b"\x00\x01\x00\x00"
+
+
+def big_endian(raw: bytes) -> bytes:
+    """The same bytes under a big-endian CDR encapsulation header."""
+    return b"\x00\x00\x00\x00" + raw[4:]

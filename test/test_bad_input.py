@@ -53,7 +53,7 @@ from nav_msgs.msg import Odometry
 from rclpy.qos import HistoryPolicy, QoSProfile, ReliabilityPolicy
 from rclpy.serialization import serialize_message
 from rosgraph_msgs.msg import Clock
-from rosutil import fresh_domain_id, node_process, paced_ticks
+from rosutil import ZERO_LENGTH, big_endian, fresh_domain_id, node_process, paced_ticks, truncated
 from rosutil import test_context as ros_context
 from sensor_msgs.msg import JointState
 from std_msgs.msg import Float64MultiArray
@@ -153,21 +153,6 @@ class Wire:
     @staticmethod
     def clock() -> bytes:
         return bytes(serialize_message(Clock()))
-
-
-def truncated(raw: bytes) -> bytes:
-    """The first half of a message: a header that promises more than follows."""
-    return raw[: len(raw) // 2]
-
-
-#: a message of zero length: the CDR encapsulation header and nothing after it (an empty payload, b"",
-#: never reaches another process: Fast DDS drops it, which the row empty_payload shows)
-ZERO_LENGTH = b"\x00\x01\x00\x00"
-
-
-def big_endian(raw: bytes) -> bytes:
-    """The same bytes under a big-endian CDR encapsulation header."""
-    return b"\x00\x00\x00\x00" + raw[4:]
 
 
 # ---------------------------------------------------------------------------- the table

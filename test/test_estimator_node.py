@@ -32,7 +32,7 @@ from nav_msgs.msg import Odometry
 from rclpy.qos import HistoryPolicy, QoSProfile, ReliabilityPolicy
 from rclpy.serialization import deserialize_message, serialize_message
 from rosgraph_msgs.msg import Clock
-from rosutil import fresh_domain_id, node_process, paced_ticks, ros_env
+from rosutil import big_endian, fresh_domain_id, node_process, paced_ticks, ros_env, truncated
 from rosutil import test_context as ros_context
 from sensor_msgs.msg import JointState
 
@@ -57,6 +57,7 @@ from flexbase_control.ros.estimator import (
     estimator_config,
     marker_origin_from_model,
 )
+from flexbase_control.ros.wire import PoseStampedInput
 from flexbase_control.topics import TOPIC_BASE_STATE, TOPIC_JOINT_STATES, TOPIC_MARKER_POSE, TOPIC_MOMENTUM
 
 pytestmark = pytest.mark.ros
@@ -450,7 +451,8 @@ def test_an_idle_wake_up_under_sim_time_keeps_the_joint_state_for_the_next_marke
             with node._lock:
                 assert node._cycle([], idle=True) is None  # nothing to predict before the first marker
                 assert node.joint_states_used == 1 and node.published == 0
-                assert node._cycle([harness.marker(0.0)], idle=False) == estimator_node._PUBLISHED_MARKERS
+                marker = PoseStampedInput(serialize_message(harness.marker(0.0)))  # as the loop takes it
+                assert node._cycle([marker], idle=False) == estimator_node._PUBLISHED_MARKERS
             assert node.published == 1
         finally:
             harness.node.destroy_node()
@@ -601,6 +603,9 @@ def _bad_marker(kind: str):
             "duplicate": lambda: h.marker(stamp, offset_m=0.05),
             "huge": lambda: h.marker(stamp + 1e-4, offset_m=1e4),
             "stale": lambda: h.marker(now - 5.0),
+            # bytes that are no PoseStamped: read from the wire, refused before the filter
+            "truncated": lambda: truncated(bytes(serialize_message(h.marker(stamp + 1e-4)))),
+            "big_endian": lambda: big_endian(bytes(serialize_message(h.marker(stamp + 1e-4)))),
         }[kind]()
         return [good, bad]
     hook.kind = kind  # the harness counts the bad markers it sent by this
@@ -614,7 +619,7 @@ def _with_position(msg: PoseStamped, value: float) -> PoseStamped:
 
 MARKER_FAULTS = {"nan": "non_finite", "inf": "non_finite", "wrong_frame": "wrong_frame", "future": "future_stamp",
                  "backwards": "stamp_backwards", "duplicate": "duplicate", "huge": "huge_values",
-                 "stale": "stale_stamp"}
+                 "stale": "stale_stamp", "truncated": "malformed", "big_endian": "malformed"}
 
 
 def _bad_joints(kind: str):
@@ -631,6 +636,7 @@ def _bad_joints(kind: str):
             # from 1 ms ahead of the window's start (accepted once), then slowly back in time
             "backwards": lambda: h.joint_state(h.window_start + 1e-3 - 0.2 * (now - h.window_start)),
             "duplicate": lambda: h.joint_state(h.window_start + 1e-3),  # accepted once, then repeated
+            "truncated": lambda: truncated(bytes(serialize_message(h.joint_state(now)))),
         }[kind]()
         return [bad]
     return hook
@@ -638,7 +644,7 @@ def _bad_joints(kind: str):
 
 JOINT_FAULTS = {"missing": "missing_joints", "renamed": "missing_joints", "empty": "empty",
                 "wrong_length": "wrong_length", "nan": "non_finite", "huge": "huge_values", "future": "future_stamp",
-                "backwards": "stamp_backwards", "duplicate": "duplicate"}
+                "backwards": "stamp_backwards", "duplicate": "duplicate", "truncated": "malformed"}
 
 
 def _reordered(h: Harness, now: float) -> list[JointState]:

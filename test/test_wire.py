@@ -15,12 +15,13 @@ from std_msgs.msg import Float64MultiArray, MultiArrayDimension
 from flexbase_control.ros.common import s_to_stamp
 from flexbase_control.ros.wire import (
     Float64ArrayWriter,
+    JointStateInput,
     JointStateWire,
+    PoseStampedInput,
     WireError,
     read_clock,
     read_float64_array,
     read_odometry,
-    read_pose_stamped,
 )
 
 RNG = np.random.default_rng(9)
@@ -41,6 +42,16 @@ def test_joint_state_reader(frame, names):
         np.testing.assert_array_equal(pos, msg.position)
         np.testing.assert_array_equal(vel, msg.velocity)
         np.testing.assert_array_equal(eff, msg.effort)
+    # an input keeps what it read when the same reader reads the next message
+    first = JointStateInput(reader, serialize_message(msg))
+    other = JointState(name=["x"], position=[1.0], velocity=[2.0])
+    other.header.frame_id = "other"
+    JointStateInput(reader, serialize_message(other))
+    assert (first.frame_id, first.name, first.stamp_s) == (frame, names, stamp)
+    np.testing.assert_array_equal(first.position, msg.position)
+    np.testing.assert_array_equal(first.velocity, msg.velocity)
+    with pytest.raises(WireError):
+        JointStateInput(reader, bytes(serialize_message(msg))[:20])
 
 
 @pytest.mark.parametrize(("frame", "child"), [("world", "base"), ("", ""), ("w", "momentum"), ("odom_frame", "x")])
@@ -70,10 +81,15 @@ def test_pose_stamped_and_clock_readers():
     msg.header.frame_id = "world"
     msg.pose.position.x, msg.pose.position.y, msg.pose.position.z = 1.0, -2.0, 3.5
     msg.pose.orientation.w = 1.0
-    stamp, frame, position, orientation = read_pose_stamped(serialize_message(msg))
-    assert (stamp, frame) == (7.25, "world")
-    np.testing.assert_array_equal(position, [1.0, -2.0, 3.5])
-    np.testing.assert_array_equal(orientation, [0, 0, 0, 1.0])
+    for frame in ("", "w", "world", "camera_marker_frame"):
+        msg.header.frame_id = frame
+        pose = PoseStampedInput(serialize_message(msg))
+        assert (pose.error, pose.stamp_s, pose.stamp_ns, pose.frame_id) == ("", 7.25, 7_250_000_000, frame)
+        assert pose.position == (1.0, -2.0, 3.5) and pose.orientation == (0.0, 0.0, 0.0, 1.0)
+    raw = bytes(serialize_message(msg))
+    for broken in (raw[: len(raw) // 2], raw[:-1], b"\x00\x01\x00\x00", b"\x00\x00\x00\x00" + raw[4:], b""):
+        pose = PoseStampedInput(broken)
+        assert pose.error.startswith("not a PoseStamped") and pose.stamp_ns == -1, broken
     clock = Clock()
     clock.clock = s_to_stamp(99.000333)
     assert read_clock(serialize_message(clock)) == pytest.approx(99.000333, abs=1e-9)

@@ -42,6 +42,9 @@ Threads and cost. A loop thread waits on the marker subscription of a hidden I/O
 executor spins it) and takes, per marker, only the newest joint state and /clock: 3 kHz joint
 states cost nothing between markers (taking and converting each would cost about as much as
 the filter), and the filter interpolates the arm's CoM between the samples it is given. The
+markers and joint states are taken as bytes and read by wire.PoseStampedInput and
+wire.JointStateInput (rclpy's message objects cost 16 us per marker here, the bytes 2 us); bytes
+that are no such message are refused as ``malformed``. The
 two estimates are published as pre-serialised messages patched in place (OdometryWire). The
 node's own executor serves parameters and the diagnostics timer (on the steady clock, so a
 paused or restarted simulation does not stop it); under ``use_sim_time`` rclpy's own /clock
@@ -158,12 +161,19 @@ from flexbase_control.ros.common import (
     s_to_stamp,
     stamp_to_s,
     status,
-    take_all,
     take_all_raw,
     take_latest,
 )
 from flexbase_control.ros.lifecycle import ManagedNode, spin_managed
-from flexbase_control.ros.wire import TAG_ANY, parse_lockstep_tag, zero_padded
+from flexbase_control.ros.wire import (
+    TAG_ANY,
+    JointStateInput,
+    JointStateWire,
+    PoseStampedInput,
+    WireError,
+    parse_lockstep_tag,
+    zero_padded,
+)
 from flexbase_control.topics import TOPIC_BASE_STATE, TOPIC_JOINT_STATES, TOPIC_MARKER_POSE, TOPIC_MOMENTUM
 
 #: the markers queue up to history_s at 1 kHz: after a stall each is still used at its own stamp
@@ -467,7 +477,8 @@ class EstimatorNode(ManagedNode):
         self._last_marker_stamp = -math.inf
         self._last_joint_stamp = -math.inf
         self._last_estimate: BaseEstimate | None = None
-        self._joint_seen: JointState | None = None  # the newest joint state taken and not yet used
+        self._joint_seen: JointStateInput | None = None  # the newest joint state taken and not yet used
+        self._joint_wire = JointStateWire()
         self.tag_wait_timeouts = 0
         self._waiting_notice = WaitingNotice(self, "no base estimate until it comes")
         self.latency_ms = _Window()
@@ -536,13 +547,18 @@ class EstimatorNode(ManagedNode):
             self._thread.join(timeout=2.0)
             self._thread = None
 
-    def _take_joint_state(self) -> JointState | None:
+    def _take_joint_state(self) -> JointStateInput | None:
         """The newest waiting joint state that names any of the arm's joints (another device's are skipped).
 
-        One naming no joint at all is not another device's but a broken message: the reader counts it.
+        One naming no joint at all is not another device's but a broken message: the reader counts it, as it
+        counts bytes that are no JointState (malformed).
         """
         for raw in reversed(take_all_raw(self.sub_joints, JointState)):
-            msg = deserialize_message(raw, JointState)
+            try:
+                msg = JointStateInput(self._joint_wire, raw)
+            except WireError as exc:
+                self.faults.report(TOPIC_JOINT_STATES, "malformed", str(exc))
+                continue
             if not msg.name or not self._arm_joints.isdisjoint(msg.name):
                 return msg
         return None
@@ -554,7 +570,7 @@ class EstimatorNode(ManagedNode):
         while not self._stop.is_set() and self.context.ok():
             try:
                 waiter.wait(next_idle - time.monotonic())
-                markers = take_all(self.sub_marker, PoseStamped)
+                markers = [PoseStampedInput(raw) for raw in take_all_raw(self.sub_marker, PoseStamped)]
                 woke = time.monotonic()
             except Exception as exc:
                 if not self.context.ok() or self._stop.is_set():
@@ -576,7 +592,7 @@ class EstimatorNode(ManagedNode):
             if published is not None or woke >= next_idle:
                 next_idle = woke + self.idle_period_s
 
-    def _cycle(self, markers: list[PoseStamped], idle: bool) -> str | None:
+    def _cycle(self, markers: list[PoseStampedInput], idle: bool) -> str | None:
         """One wake-up: clock, newest joint state, the markers, then publish; what it published (or None)."""
         if not markers and not idle:
             return None
@@ -600,7 +616,7 @@ class EstimatorNode(ManagedNode):
                 return None
             markers, joint_msg = self._tagged_joint_state(markers)
             if joint_msg is not None:
-                now = stamp_to_s(joint_msg.header.stamp)  # the step that delivered the markers: now, exactly
+                now = joint_msg.stamp_s  # the step that delivered the markers: now, exactly
                 self._joint_seen = None
                 self._flush_idle(now)
         if joint_msg is None:
@@ -645,14 +661,15 @@ class EstimatorNode(ManagedNode):
         self.latency_ms.add((published_at - newest_stamp) * 1e3)
         return _PUBLISHED_MARKERS
 
-    def _wait_for_joint_state(self, markers: list[PoseStamped]) -> None:
+    def _wait_for_joint_state(self, markers: list[PoseStampedInput]) -> None:
         """Simulation time, no joint state yet: wait (bounded) for one, so the first marker is not refused for it."""
         deadline = time.monotonic() + JOINT_TAG_WAIT_S
         while self._joint_seen is None and time.monotonic() < deadline and not self._stop.is_set():
             self._tag_waiter.wait(min(deadline - time.monotonic(), 0.05))
             self._joint_seen = self._take_joint_state()
 
-    def _tagged_joint_state(self, markers: list[PoseStamped]) -> tuple[list[PoseStamped], JointState | None]:
+    def _tagged_joint_state(self, markers: list[PoseStampedInput]
+                            ) -> tuple[list[PoseStampedInput], JointStateInput | None]:
         """Lockstep: the markers of this step and the joint state the bridge sent with the newest of them.
 
         The bridge tags each joint state with the newest marker it published with it (wire.lockstep_tag):
@@ -661,20 +678,20 @@ class EstimatorNode(ManagedNode):
         did not come, or the bridge stopped waiting for this node (its tags say TAG_ANY); the caller then
         uses what it has.
         """
-        newest = max(_stamp_ns(m) for m in markers)
+        newest = max(m.stamp_ns for m in markers)
         deadline = time.monotonic() + JOINT_TAG_WAIT_S
         while not self._stop.is_set():
             latest = self._joint_seen
-            tag = parse_lockstep_tag(latest.header.frame_id) if latest is not None else None
+            tag = parse_lockstep_tag(latest.frame_id) if latest is not None else None
             if tag is None or tag[0] == TAG_ANY:
                 return markers, None
             if tag[1] == newest:
                 return markers, latest
             if tag[1] > newest:  # a marker sent with it is still on its way
-                more = take_all(self.sub_marker, PoseStamped)
+                more = [PoseStampedInput(raw) for raw in take_all_raw(self.sub_marker, PoseStamped)]
                 if more:
                     markers = markers + more
-                    newest = max(newest, *(_stamp_ns(m) for m in more))
+                    newest = max(newest, *(m.stamp_ns for m in more))
                     continue
             remaining = deadline - time.monotonic()
             if remaining <= 0:
@@ -763,11 +780,13 @@ class EstimatorNode(ManagedNode):
             raise InputFault("stale_stamp", f"stamp {stamp:.6f} s is {now - stamp:.6f} s old "
                              f"(more than history_s = {self.config.history_s} s)")
 
-    def _read_marker(self, msg: PoseStamped, now: float) -> tuple[float, np.ndarray]:
+    def _read_marker(self, msg: PoseStampedInput, now: float) -> tuple[float, np.ndarray]:
         """(stamp, b) of one marker message, or InputFault."""
-        check_frame(msg.header.frame_id, self.marker_frame_id)
-        p, o = msg.pose.position, msg.pose.orientation
-        x, y, z = p.x, p.y, p.z
+        if msg.error:
+            raise InputFault("malformed", msg.error)
+        check_frame(msg.frame_id, self.marker_frame_id)
+        x, y, z = msg.position
+        ox, oy, oz, ow = msg.orientation
         isfinite = math.isfinite
         # the usual marker checked with plain floats (numpy's per-call overhead was most of this function);
         # anything else goes through check_vector, which raises the fault with its usual detail
@@ -775,9 +794,9 @@ class EstimatorNode(ManagedNode):
             position = np.array((x, y, z))
         else:
             position = check_vector((x, y, z), HUGE_DISTANCE_M, "the marker position")
-        if not (isfinite(o.x) and isfinite(o.y) and isfinite(o.z) and isfinite(o.w)):
+        if not (isfinite(ox) and isfinite(oy) and isfinite(oz) and isfinite(ow)):
             raise InputFault("non_finite", "NaN or Inf in the marker orientation")
-        stamp = self._checked_time(stamp_to_s(msg.header.stamp), now, self.marker_stamps, self.marker_arrivals)
+        stamp = self._checked_time(msg.stamp_s, now, self.marker_stamps, self.marker_arrivals)
         return stamp, self._S_T @ (position - self.marker_origin)
 
     def _checked_time(self, stamp: float, now: float, guard: StampGuard, arrivals: ArrivalGuard | None) -> float:
@@ -797,13 +816,13 @@ class EstimatorNode(ManagedNode):
         self._check_age(local, now)
         return local
 
-    def _use_joint_state(self, msg: JointState, now: float) -> None:
+    def _use_joint_state(self, msg: JointStateInput, now: float) -> None:
         try:
             read = self.reader.read(msg.name, msg.position, msg.velocity)
             if read is None:
                 return  # another device's joints only
             q_m, dq_m = read
-            stamp = self._checked_time(stamp_to_s(msg.header.stamp), now, self.joint_stamps, self.joint_arrivals)
+            stamp = self._checked_time(msg.stamp_s, now, self.joint_stamps, self.joint_arrivals)
         except InputFault as fault:
             self.faults.report(TOPIC_JOINT_STATES, fault.kind, fault.detail)
             return
@@ -936,14 +955,9 @@ class EstimatorNode(ManagedNode):
         return values
 
 
-def _stamp_ns(msg) -> int:
-    """A message's header stamp in integer nanoseconds (as the lockstep tags give stamps)."""
-    return msg.header.stamp.sec * 1_000_000_000 + msg.header.stamp.nanosec
-
-
-def _bridge_waits(joint_state: JointState | None) -> bool:
+def _bridge_waits(joint_state: JointStateInput | None) -> bool:
     """Whether this joint state comes from a lockstep bridge that waits for this node's answers (its tag)."""
-    tag = parse_lockstep_tag(joint_state.header.frame_id) if joint_state is not None else None
+    tag = parse_lockstep_tag(joint_state.frame_id) if joint_state is not None else None
     return tag is not None and tag[0] != TAG_ANY
 
 

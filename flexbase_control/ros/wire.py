@@ -10,6 +10,7 @@ checks every reader and writer against rclpy's own (de)serialisation.
 
 from __future__ import annotations
 
+import math
 import struct
 
 import numpy as np
@@ -134,15 +135,49 @@ def read_odometry(raw: bytes) -> OdometryFields:
     return OdometryFields(raw)
 
 
-def read_pose_stamped(raw: bytes) -> tuple[float, str, np.ndarray, np.ndarray]:
-    """(stamp_s, frame_id, position (3,), orientation xyzw (4,)) of a geometry_msgs/PoseStamped."""
-    try:
-        buf = _check(raw)
-        stamp, frame_id, offset = _header(buf)
-        pose, _ = _doubles(buf, offset, 7)
-    except struct.error as exc:
-        raise WireError(f"truncated PoseStamped ({exc})") from None
-    return stamp, frame_id, pose[:3], pose[3:]
+_POSE = struct.Struct("<7d")
+
+
+class PoseStampedInput:
+    """One geometry_msgs/PoseStamped from its bytes, as the estimator takes its markers: the stamp (ns and s),
+    the frame and the pose as plain floats; or, for bytes that are not one, ``error`` (the stamp then -1).
+
+    A third of the cost of having rclpy build the message object (2 against 16 us here), which is most of
+    what taking a marker costs.
+    """
+
+    __slots__ = ("error", "frame_id", "orientation", "position", "stamp_ns", "stamp_s")
+
+    def __init__(self, raw: bytes):
+        try:
+            buf = _check(raw)
+            sec, nanosec = _STAMP.unpack_from(buf, 4)
+            frame_id, offset = _string(buf, 12)
+            offset = _align(offset, 8)
+            if offset + _POSE.size > len(buf):
+                raise WireError("the pose does not fit in the message")
+            pose = _POSE.unpack_from(buf, offset)
+        except (WireError, struct.error) as exc:
+            self.stamp_ns, self.stamp_s, self.frame_id = -1, math.nan, ""
+            self.position, self.orientation = (), ()
+            self.error = f"not a PoseStamped ({exc})"
+            return
+        self.stamp_ns = sec * 1_000_000_000 + nanosec
+        self.stamp_s = sec + 1e-9 * nanosec
+        self.frame_id = frame_id
+        self.position, self.orientation = pose[:3], pose[3:]
+        self.error = ""
+
+
+class JointStateInput:
+    """One sensor_msgs/JointState from its bytes (read by a :class:`JointStateWire`): stamp, frame (a lockstep
+    bridge's tag), names, positions and velocities, kept after the wire reads the next message."""
+
+    __slots__ = ("frame_id", "name", "position", "stamp_s", "velocity")
+
+    def __init__(self, wire: JointStateWire, raw: bytes):
+        self.stamp_s, self.name, self.position, self.velocity, _ = wire.read(raw)
+        self.frame_id = wire.frame_id
 
 
 def read_clock(raw: bytes) -> float:
