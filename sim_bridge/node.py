@@ -140,7 +140,9 @@ from flexbase_control.ros.lifecycle import ManagedNode
 from flexbase_control.ros.wire import (
     TAG_NONE,
     PatchedMessage,
+    WireError,
     lockstep_tag,
+    read_float64_array,
     stamp_ns,
 )
 from flexbase_control.topics import (
@@ -595,10 +597,16 @@ class SimBridge(ManagedNode):
 
     # ----- taking messages ------------------------------------------------------------------
 
-    def _accept(self, msg: Float64MultiArray) -> bool:
-        """Hold a valid command (received now), or count and log its fault; whether it was held."""
+    def _accept(self, raw: bytes) -> bool:
+        """Hold a valid command (its bytes, received now), or count and log its fault; whether it was held.
+
+        The command is read from its bytes (wire.read_float64_array): rclpy's message object cost about a tenth
+        of a lockstep step's CPU here."""
         try:
-            tau = check_effort_command(msg.data, self.plant.n)
+            tau = check_effort_command(read_float64_array(raw), self.plant.n)
+        except WireError as exc:
+            self.faults.report(TOPIC_EFFORT_COMMANDS, "malformed", str(exc))
+            return False
         except InputFault as fault:
             self.faults.report(TOPIC_EFFORT_COMMANDS, fault.kind, fault.detail)
             return False

@@ -71,7 +71,7 @@ class PartnerWaits:
 
     def take_command(self) -> bool | None:
         """Take one command: None if none waits, False if refused (counted by accept), True if now held."""
-        taken = self._command_sub.handle.take_message(Float64MultiArray, False)
+        taken = self._command_sub.handle.take_message(Float64MultiArray, True)  # bytes: read by accept
         return None if taken is None else self._accept(taken[0])
 
     def drain_stale(self, running: bool) -> None:
@@ -80,7 +80,7 @@ class PartnerWaits:
         While the controller is considered lost, a command is used as in realtime pacing instead
         (and makes the bridge wait for the controller again from the next step on).
         """
-        while (taken := self._command_sub.handle.take_message(Float64MultiArray, False)) is not None:
+        while (taken := self._command_sub.handle.take_message(Float64MultiArray, True)) is not None:
             if running and not self.controller_present:
                 self._accept(taken[0])
             else:

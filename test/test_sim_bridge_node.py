@@ -123,7 +123,10 @@ class Probe:
         return out
 
     def command(self, values: Any) -> None:
-        """Publish one effort command."""
+        """Publish one effort command (bytes are sent as they are: a broken message)."""
+        if isinstance(values, bytes):
+            self.command_pub.publish(values)
+            return
         self.command_pub.publish(self.Float64MultiArray(data=[float(x) for x in values]))
 
     def close(self) -> None:
@@ -429,11 +432,14 @@ def test_holds_the_last_command_and_brakes_within_5_ms_of_the_timeout(tmp_path):
 
 @pytest.mark.ros
 def test_bad_commands_never_reach_the_plant_and_are_counted(tmp_path):
-    from rosutil import fresh_domain_id
+    from rclpy.serialization import serialize_message
+    from rosutil import fresh_domain_id, truncated
+    from std_msgs.msg import Float64MultiArray
 
     good = np.full(7, 0.5)
     bad = {"wrong_length": [1.0] * 6, "empty": [], "non_finite": [float("nan")] + [0.0] * 6,
-           "huge_values": [1.0e9] * 7}
+           "huge_values": [1.0e9] * 7,
+           "malformed": truncated(bytes(serialize_message(Float64MultiArray(data=[0.25] * 7))))}
     inf_command = [0.0] * 6 + [float("inf")]
     domain = fresh_domain_id()
     sent = dict.fromkeys(bad, 0)
