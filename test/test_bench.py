@@ -55,3 +55,20 @@ def test_render_shows_every_figure():
     text = bench.render(figures)
     for piece in ("PA cycle", "loop floor", "14 us", "lockstep real-time factor | 0.50", "2999.0 Hz"):
         assert piece in text, piece
+
+
+@pytest.mark.ros
+def test_the_publish_floor_publishes_to_reader_processes_that_take_the_messages():
+    from flexbase_control.study.publish_floor import measure
+
+    figures = measure((0, 1), 1.0)
+    assert set(figures["readers"]) == {"0", "1"}
+    for count, row in figures["readers"].items():
+        assert row["matched"] == int(count)
+        assert len(row["taken"]) == int(count)
+        # 1 s at 3 kHz: the writer keeps a deadline schedule, so it never sends more than the rate allows
+        assert 0 < row["published"] <= 3001
+        assert 0 < row["p50_us"] <= row["p90_us"] <= row["p99_us"]
+    # the reader process really received what was published (best effort, keep last 1: some may be overwritten)
+    assert 0 < figures["readers"]["1"]["taken"][0] <= figures["readers"]["1"]["published"]
+    assert "per_reader_p50_us" in figures

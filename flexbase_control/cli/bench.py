@@ -23,7 +23,15 @@ def main(argv: Sequence[str] | None = None) -> int:
     parser.add_argument("--loop-floor", action="store_true",
                         help="only the machine's own floor: the controller's deadline loop with an empty cycle "
                              "and nothing else running (JSON)")
+    parser.add_argument("--publish-floor", action="store_true",
+                        help="only the middleware's floor: what one publish of the command costs at 3 kHz with 0 to 3 "
+                             "reader processes, and what each more reader adds (JSON)")
     args = parser.parse_args(argv)
+    if args.publish_floor:
+        from flexbase_control.study.publish_floor import measure
+
+        print(json.dumps(measure(duration_s=3.0 if args.quick else 10.0), indent=2))
+        return 0
     if args.loop_floor:
         print(json.dumps(loop_floor(10.0 if args.quick else 30.0), indent=2))
         return 0
