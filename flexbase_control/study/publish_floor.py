@@ -15,6 +15,7 @@ the measurement's own.
 from __future__ import annotations
 
 import os
+import select
 import subprocess
 import sys
 import time
@@ -39,7 +40,8 @@ def _qos():
 
 
 def reader_main(seconds: float) -> int:
-    """A reader process: take every message on TOPIC until the writer stops (or ``seconds``); print how many."""
+    """A reader process: say ``ready`` once it has matched the writer, then take every message on TOPIC until the
+    writer stops (or ``seconds``); print how many it took."""
     import rclpy
     from std_msgs.msg import Float64MultiArray
 
@@ -54,6 +56,9 @@ def reader_main(seconds: float) -> int:
     taken = 0
     now = time.monotonic()
     end, last = now + seconds, None
+    while sub.get_publisher_count() < 1 and time.monotonic() < end:
+        time.sleep(0.01)
+    print("ready", flush=True)  # the writer starts once every reader has matched it on its side too
     while now < end:
         waiter.wait(0.05)
         before = taken
@@ -70,18 +75,22 @@ def reader_main(seconds: float) -> int:
     return 0
 
 
-def _publish_times(node, readers: int, duration_s: float) -> tuple[np.ndarray, int]:
-    """(publish call times in us, matched readers) of one writer at RATE_HZ for duration_s."""
+def _publish_times(node, procs: list[subprocess.Popen], duration_s: float) -> tuple[np.ndarray, int]:
+    """(publish call times in us, matched readers) of one writer at RATE_HZ for duration_s, to the reader
+    processes ``procs``."""
     from rclpy.serialization import serialize_message
     from std_msgs.msg import Float64MultiArray
 
     publisher = node.create_publisher(Float64MultiArray, TOPIC, _qos())
     try:
         deadline = time.monotonic() + MATCH_WAIT_S
-        while publisher.get_subscription_count() < readers and time.monotonic() < deadline:
+        while publisher.get_subscription_count() < len(procs) and time.monotonic() < deadline:
             time.sleep(0.05)
         matched = publisher.get_subscription_count()
-        time.sleep(0.5)  # the readers' side of the match settles too
+        for proc in procs:  # each reader's side of the match (discovery takes seconds on a busy machine)
+            ready = select.select([proc.stdout], [], [], max(deadline - time.monotonic(), 0.0))[0]
+            if not ready or proc.stdout.readline().strip() != "ready":
+                raise RuntimeError(f"publish floor: a reader did not match the writer within {MATCH_WAIT_S:g} s")
         raw = bytes(serialize_message(Float64MultiArray(data=[0.1] * 7)))
         period = 1.0 / RATE_HZ
         clock = time.perf_counter_ns
@@ -127,7 +136,7 @@ def measure(reader_counts: Sequence[int] = (0, 1, 2, 3), duration_s: float = 5.0
                                       stdout=subprocess.PIPE, stderr=subprocess.DEVNULL, text=True)
                      for _ in range(count)]
             try:
-                times, matched = _publish_times(node, count, duration_s)
+                times, matched = _publish_times(node, procs, duration_s)
                 # each reader ends READER_IDLE_END_S after the last message and prints what it took
                 taken = [int(proc.communicate(timeout=reader_seconds + 10.0)[0].split()[-1]) for proc in procs]
             finally:
