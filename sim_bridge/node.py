@@ -136,7 +136,7 @@ from flexbase_control.ros.common import (
     s_to_stamp,
     status,
 )
-from flexbase_control.ros.lifecycle import ManagedNode
+from flexbase_control.ros.lifecycle import ManagedNode, spin_once_unless_shut_down
 from flexbase_control.ros.wire import (
     TAG_NONE,
     PatchedMessage,
@@ -689,7 +689,8 @@ def spin(node: SimBridge) -> None:
     executor.add_node(node)
     try:
         while node.context.ok() and not node.finalized and not node.run_ended:
-            executor.spin_once(timeout_sec=0.1)
+            if not spin_once_unless_shut_down(executor, node.context, 0.1):
+                break
     finally:
         executor.remove_node(node)
     node.raise_loop_error()

@@ -282,3 +282,39 @@ def test_task_desired_from_current_holds_the_arm_where_it_is_activated(tmp_path,
         assert ("task.desired_from current: the task is the pose at q" in log) == (source == "current")
     assert motion["current"] < 0.005, motion  # held where it stood (gravity compensated, the base held)
     assert motion["parameter"] > 0.03, motion  # the task's pose pulls it across
+
+
+def test_a_callback_cut_short_by_the_shutdown_ends_the_spin_and_any_other_failure_is_raised():
+    """SIGINT ends the context at once: a timer that then publishes fails, which is the end, not a failure."""
+    from rclpy.executors import SingleThreadedExecutor
+    from std_msgs.msg import Float64MultiArray
+
+    from flexbase_control.ros.lifecycle import spin_once_unless_shut_down
+
+    for shut_down in (True, False):
+        with ros_context(fresh_domain_id()) as context:
+            node = rclpy.create_node("shutdown_probe", context=context, enable_rosout=False,
+                                     start_parameter_services=False)
+            publisher = node.create_publisher(Float64MultiArray, "/shutdown_probe", 1)
+            ran = []
+
+            def tick(_shut_down=shut_down, _context=context, _publisher=publisher, _ran=ran):
+                _ran.append(True)
+                if _shut_down:
+                    _context.shutdown()  # what rclpy's SIGINT handler does
+                    _publisher.publish(Float64MultiArray())  # raises: the publisher's context is invalid
+                raise ValueError("a bug in a callback")
+
+            node.create_timer(0.01, tick)
+            executor = SingleThreadedExecutor(context=context)
+            executor.add_node(node)
+            if shut_down:
+                deadline = time.monotonic() + 5.0
+                while not ran and time.monotonic() < deadline:
+                    assert spin_once_unless_shut_down(executor, context, 0.05) or ran
+                assert ran and not context.ok()
+            else:
+                with pytest.raises(ValueError, match="a bug in a callback"):
+                    for _ in range(100):
+                        spin_once_unless_shut_down(executor, context, 0.05)
+                node.destroy_node()

@@ -278,18 +278,37 @@ class ManagedNode(LifecycleNode):
             self._release_all()
 
 
+def spin_once_unless_shut_down(executor, context, timeout_s: float) -> bool:
+    """One ``executor.spin_once``; False when SIGINT or SIGTERM shut the context down under the callback it ran.
+
+    rclpy's signal handler ends the context at once, so a timer already running (the diagnostics' publish)
+    then fails with "publisher's context is invalid": the process is ending, not failing, and no traceback
+    should say otherwise. Any other exception, or one while the context is still valid, is raised.
+    """
+    try:
+        executor.spin_once(timeout_sec=timeout_s)
+    except Exception:
+        if context.ok():
+            raise
+        return False
+    return True
+
+
 def spin_managed(node: ManagedNode) -> None:
     """Serve a managed node's executor (services, timers, transitions) until the context ends or it is finalized."""
     executor = SingleThreadedExecutor(context=node.context)
     executor.add_node(node)
+    context = node.context
     try:
-        while node.context.ok() and not node.finalized:
-            executor.spin_once(timeout_sec=0.1)
+        while context.ok() and not node.finalized:
+            if not spin_once_unless_shut_down(executor, context, 0.1):
+                return
         if node.finalized:
             # the answer to the shutdown request is on its way: a moment for the middleware to deliver it
             end = time.monotonic() + FINALIZED_LINGER_S
-            while node.context.ok() and time.monotonic() < end:
-                executor.spin_once(timeout_sec=0.05)
+            while context.ok() and time.monotonic() < end:
+                if not spin_once_unless_shut_down(executor, context, 0.05):
+                    return
     finally:
         executor.remove_node(node)
 
