@@ -190,6 +190,7 @@ class SimBridge(ManagedNode):
         self._finished = threading.Event()
         self._pause_requested = threading.Event()
         self._paused = threading.Event()
+        self._error: BaseException | None = None  # what ended the loop (a node stopped before configure has none)
         self.autostart()
 
     def configure(self) -> None:
@@ -315,7 +316,7 @@ class SimBridge(ManagedNode):
         self._pause_requested.clear()
         self._paused.clear()
         self.pauses = 0
-        self._error: BaseException | None = None
+        self._error = None
         self._next_diag_s = 0.0
         self._diag_mark: tuple[float, float] | None = None
         self._last_wait_log_s = -math.inf

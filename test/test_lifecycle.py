@@ -318,3 +318,48 @@ def test_a_callback_cut_short_by_the_shutdown_ends_the_spin_and_any_other_failur
                     for _ in range(100):
                         spin_once_unless_shut_down(executor, context, 0.05)
                 node.destroy_node()
+
+
+def test_a_query_whose_answer_is_lost_is_asked_again(monkeypatch):
+    """Just after discovery Fast DDS can drop a service's answer (ros2/rclcpp#2760): get_state asks again."""
+    from lifecycle_msgs.srv import GetState
+    from rclpy.executors import SingleThreadedExecutor
+
+    from flexbase_control.ros import lifecycle
+
+    monkeypatch.setattr(lifecycle, "QUERY_RETRY_S", 0.5)
+    with ros_context(fresh_domain_id()) as context:
+        server = rclpy.create_node("fake_node", context=context, enable_rosout=False, start_parameter_services=False)
+
+        def answer(_request, response):
+            response.current_state.label = "unconfigured"
+            return response
+
+        service = server.create_service(GetState, "/fake_node/get_state", answer)
+        dropped, stop = [], threading.Event()
+
+        def serve() -> None:
+            # the first request is taken and never answered, as a lost answer looks to the client
+            while not dropped and not stop.is_set():
+                request, _header = service.handle.service_take_request(GetState.Request)
+                if request is not None:
+                    dropped.append(time.monotonic())
+                time.sleep(0.005)
+            executor = SingleThreadedExecutor(context=context)
+            executor.add_node(server)
+            while not stop.is_set():
+                executor.spin_once(timeout_sec=0.05)
+
+        thread = threading.Thread(target=serve, daemon=True)
+        thread.start()
+        node = rclpy.create_node("lifecycle_client", context=context, enable_rosout=False,
+                                 start_parameter_services=False)
+        try:
+            client = LifecycleClient(node, timeout_s=20.0)
+            assert client.get_state("fake_node") == "unconfigured"
+            assert len(dropped) == 1  # the first was lost, the second answered
+        finally:
+            stop.set()
+            thread.join(timeout=5.0)
+            node.destroy_node()
+            server.destroy_node()

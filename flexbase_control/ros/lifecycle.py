@@ -278,6 +278,10 @@ class ManagedNode(LifecycleNode):
             self._release_all()
 
 
+#: how long an unanswered query waits before it is asked again (LifecycleClient._query)
+QUERY_RETRY_S = 2.0
+
+
 def spin_once_unless_shut_down(executor, context, timeout_s: float) -> bool:
     """One ``executor.spin_once``; False when SIGINT or SIGTERM shut the context down under the callback it ran.
 
@@ -381,18 +385,44 @@ class LifecycleClient:
             self._executor.spin_once(timeout_sec=0.05)
         return future.result()
 
+    def _query(self, node_name: str, service: str, srv_type: Any, request: Any, timeout_s: float | None = None,
+               ready_timeout_s: float | None = None) -> Any:
+        """A call that changes nothing (get_state, get_available_transitions), asked again every QUERY_RETRY_S.
+
+        Just after discovery a server can answer before it has matched the client's response reader; Fast DDS
+        then drops the answer ("failed to send response (timeout): client will not receive response", see
+        ros2/rclcpp#2760) and the call would wait its whole timeout for nothing. A query can simply be repeated.
+        """
+        timeout_s = self.timeout_s if timeout_s is None else timeout_s
+        deadline = time.monotonic() + timeout_s
+        ready_deadline = time.monotonic() + (self.timeout_s if ready_timeout_s is None else ready_timeout_s)
+        while True:
+            ready_left = max(ready_deadline - time.monotonic(), 0.0)
+            try:
+                return self._call(node_name, service, srv_type, request,
+                                  timeout_s=max(min(QUERY_RETRY_S, deadline - time.monotonic()), 0.05),
+                                  ready_timeout_s=ready_left)
+            except LifecycleError as exc:
+                if "no answer" not in str(exc):
+                    raise  # no such service: asking again cannot help
+                if time.monotonic() >= deadline:
+                    raise LifecycleError(f"{self.full_name(node_name)}/{service}: no answer within {timeout_s:g} s") \
+                        from None
+                ready_deadline = max(ready_deadline, time.monotonic())  # the service was there: it still is
+
     def wait_for(self, node_name: str, timeout_s: float) -> None:
-        """Block until the node's lifecycle services are up (LifecycleError after timeout_s)."""
-        self._call(node_name, "get_state", GetState, GetState.Request(), ready_timeout_s=timeout_s)
+        """Block until the node's lifecycle services are up and answer (LifecycleError after timeout_s)."""
+        self._query(node_name, "get_state", GetState, GetState.Request(), timeout_s=timeout_s,
+                    ready_timeout_s=timeout_s)
 
     def get_state(self, node_name: str) -> str:
         """The label of the node's current state."""
-        return self._call(node_name, "get_state", GetState, GetState.Request()).current_state.label
+        return self._query(node_name, "get_state", GetState, GetState.Request()).current_state.label
 
     def available_transitions(self, node_name: str) -> list[tuple[str, str]]:
         """(transition label, goal state label) of every transition the node's current state offers."""
-        answer = self._call(node_name, "get_available_transitions", GetAvailableTransitions,
-                            GetAvailableTransitions.Request())
+        answer = self._query(node_name, "get_available_transitions", GetAvailableTransitions,
+                             GetAvailableTransitions.Request())
         return [(t.transition.label, t.goal_state.label) for t in answer.available_transitions]
 
     def change_state(self, node_name: str, transition: str, timeout_s: float | None = None) -> TransitionResult:
