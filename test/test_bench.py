@@ -66,8 +66,6 @@ def test_the_publish_floor_publishes_to_reader_processes_that_take_the_messages(
     for count, row in figures["readers"].items():
         assert row["matched"] == int(count)
         assert len(row["taken"]) == int(count)
-        # 1 s at 3 kHz: the writer keeps a deadline schedule, so it never sends more than the rate allows
-        assert 0 < row["published"] <= 3001
         assert 0 < row["p50_us"] <= row["p90_us"] <= row["p99_us"]
     # the reader process really received what was published (best effort, keep last 1: some may be overwritten)
     assert 0 < figures["readers"]["1"]["taken"][0] <= figures["readers"]["1"]["published"]

@@ -151,7 +151,7 @@ class Coordinates:
         work = self.work
         args = (work.mats, work.nulls, work.vecs, self.constants, self.M, self.C, self._Ag, self._dAg, self._com,
                 self.base_position, dq, self.nb)
-        self.run_kernel(lambda seeded: kernels.transform(*args, seeded))
+        self.run_kernel(kernels.transform, args)
 
     def cycle_arguments(self, constants: np.ndarray, q: np.ndarray, dq: np.ndarray, momentum: np.ndarray,
                         elbow: int) -> tuple:
@@ -167,26 +167,17 @@ class Coordinates:
         J_local = self.J_ee_local
         if not with_transform:  # the impedance laws: no basis to carry
             return None if kernel(*arguments, J_local, False) == kernels.NON_FINITE else self.work.tau
-        if self._work_seeded:  # the usual cycle: the carried basis, one call and no closure (run_kernel inlined)
-            try:
-                status = kernel(*arguments, J_local, True)
-            except np.linalg.LinAlgError:
-                status = kernels.SINGULAR
-            if status == kernels.OK:
-                return self.work.tau
-            if status != kernels.NEEDS_SEED:
-                return self._check_status(status)
-            self._work_seeded = False  # the carried basis drifted (left unchanged): run_kernel seeds a new one
-        return self.run_kernel(lambda seeded: kernel(*arguments, J_local, seeded))
+        return self.run_kernel(kernel, (*arguments, J_local))
 
-    def run_kernel(self, call) -> np.ndarray | None:
-        """``call(seeded)``, a transform kernel, with the null-space basis carried (seeded=True) or seeded anew
-        where it must be; the torque (None when not finite). Raises LinAlgError for a singular transformation."""
+    def run_kernel(self, kernel, arguments: tuple) -> np.ndarray | None:
+        """``kernel(*arguments, seeded)``, a transform kernel, with the null-space basis carried (seeded=True) or
+        seeded anew where it must be; the torque (None when not finite). Raises LinAlgError for a singular
+        transformation. (The kernel and its arguments rather than a closure: no function object per cycle.)"""
         try:
-            status = call(True) if self._work_seeded else kernels.NEEDS_SEED
+            status = kernel(*arguments, True) if self._work_seeded else kernels.NEEDS_SEED
             if status == kernels.NEEDS_SEED:
                 self._seed_work_basis()
-                status = call(False)
+                status = kernel(*arguments, False)
         except np.linalg.LinAlgError:
             status = kernels.SINGULAR
         return self._check_status(status)

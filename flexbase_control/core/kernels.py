@@ -450,30 +450,16 @@ def transform(mats, nulls, vecs, c, M, C, Ag, dAg, com, base_t, dq, nb, seeded):
 
 # ---------------------------------------------------------------------------------------------- the laws
 @njit(**_JIT)
-def _gravity(vecs, c, Jc):
-    """g(q) = -(m J_c)^T g_vec into vecs[G_SLOT]."""
+def _gravity(vecs, c, rows, scale):
+    """g(q) = -(m J_c)^T g_vec into vecs[G_SLOT], from ``rows`` = J_c (scale 1) or from the centroidal map Ag,
+    whose linear rows are m J_c (scale 1/m: the transformation's cycles, for which pinocchio computes Ag)."""
     g = vecs[G_SLOT]
-    nv = Jc.shape[1]
+    nv = rows.shape[1]
     for j in range(nv):
         s = 0.0
         for i in range(3):
-            s += c[C_MINUS_WEIGHT + i] * Jc[i, j]
-        g[j] = s
-    return g
-
-
-@njit(**_JIT)
-def _gravity_from_centroidal(vecs, c, Ag):
-    """g(q) = -(m J_c)^T g_vec into vecs[G_SLOT], with m J_c the linear rows of the centroidal map Ag (the
-    transformation's cycles, for which pinocchio computes Ag rather than J_c)."""
-    g = vecs[G_SLOT]
-    nv = Ag.shape[1]
-    inv_m = c[C_INV_M]
-    for j in range(nv):
-        s = 0.0
-        for i in range(3):
-            s += c[C_MINUS_WEIGHT + i] * Ag[i, j]
-        g[j] = s * inv_m
+            s += c[C_MINUS_WEIGHT + i] * rows[i, j]
+        g[j] = s * scale
     return g
 
 
@@ -512,7 +498,7 @@ def _task(mats, vecs, c, base_t, ee_t, ee_R, J_local, q_m, elbow, nb):
 def _impedance(mats, vecs, c, Jc, base_t, ee_t, ee_R, J_local, q, dq, elbow, nb):
     """tau_imp of (23): g_m - J_x^T (K_x e + D_x J_x q_dot_m)."""
     q_m, dq_m = q[nb:], dq[nb:]
-    g = _gravity(vecs, c, Jc)
+    g = _gravity(vecs, c, Jc, 1.0)
     e, J = _task(mats, vecs, c, base_t, ee_t, ee_R, J_local, q_m, elbow, nb)
     v = matvec(J, dq_m)
     wrench = np.empty(7)
@@ -616,7 +602,7 @@ def lvd_torque(mats, nulls, vecs, c, M, C, Ag, base_t, ee_t, ee_R, J_local, q, e
     xi = vecs[XI_SLOT]
     r = vecs[R_SLOT]
     b = q[:nb]
-    _gravity_from_centroidal(vecs, c, Ag)
+    _gravity(vecs, c, Ag, c[C_INV_M])
     lu, swaps, lam = _factor_transform(mats, vecs, M, nb)
     dT = mats[DT_SLOT]
     k_r, d_r, k_b, d_v = c[C_GAIN_1], c[C_GAIN_2], c[C_GAIN_3], c[C_GAIN_4]
@@ -640,7 +626,7 @@ def pa_torque(mats, nulls, vecs, c, M, C, Ag, base_t, ee_t, ee_R, J_local, q, mo
     p, dp, ddp = momentum[0], momentum[1], momentum[2]
     xi = vecs[XI_SLOT]
     r = vecs[R_SLOT]
-    _gravity_from_centroidal(vecs, c, Ag)
+    _gravity(vecs, c, Ag, c[C_INV_M])
     lu, swaps, lam = _factor_transform(mats, vecs, M, nb)
     dT = mats[DT_SLOT]
     k_r, d_r, d_v, k_p = c[C_GAIN_1], c[C_GAIN_2], c[C_GAIN_3], c[C_GAIN_4]

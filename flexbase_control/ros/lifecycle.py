@@ -323,6 +323,10 @@ class LifecycleError(RuntimeError):
     """A node that does not answer, or a transition it does not know; the message says which."""
 
 
+class NoAnswer(LifecycleError):
+    """A node whose service is there but did not answer a call in time."""
+
+
 #: /rosout as nodes publish it (reliable, transient local with a depth of 1000 in Jazzy)
 _QOS_ROSOUT = QoSProfile(depth=100, history=HistoryPolicy.KEEP_LAST, reliability=ReliabilityPolicy.RELIABLE,
                          durability=DurabilityPolicy.VOLATILE)
@@ -381,7 +385,7 @@ class LifecycleClient:
         future = client.call_async(request)
         while not future.done():
             if time.monotonic() > deadline:
-                raise LifecycleError(f"{self.full_name(node_name)}/{service}: no answer within {timeout_s:g} s")
+                raise NoAnswer(f"{self.full_name(node_name)}/{service}: no answer within {timeout_s:g} s")
             self._executor.spin_once(timeout_sec=0.05)
         return future.result()
 
@@ -402,12 +406,9 @@ class LifecycleClient:
                 return self._call(node_name, service, srv_type, request,
                                   timeout_s=max(min(QUERY_RETRY_S, deadline - time.monotonic()), 0.05),
                                   ready_timeout_s=ready_left)
-            except LifecycleError as exc:
-                if "no answer" not in str(exc):
-                    raise  # no such service: asking again cannot help
+            except NoAnswer:  # (no such service at all is another LifecycleError: asking again cannot help)
                 if time.monotonic() >= deadline:
-                    raise LifecycleError(f"{self.full_name(node_name)}/{service}: no answer within {timeout_s:g} s") \
-                        from None
+                    raise NoAnswer(f"{self.full_name(node_name)}/{service}: no answer within {timeout_s:g} s") from None
                 ready_deadline = max(ready_deadline, time.monotonic())  # the service was there: it still is
 
     def wait_for(self, node_name: str, timeout_s: float) -> None:

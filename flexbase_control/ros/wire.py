@@ -142,8 +142,8 @@ class PoseStampedInput:
     """One geometry_msgs/PoseStamped from its bytes, as the estimator takes its markers: the stamp (ns and s),
     the frame and the pose as plain floats; or, for bytes that are not one, ``error`` (the stamp then -1).
 
-    A third of the cost of having rclpy build the message object (2 against 16 us here), which is most of
-    what taking a marker costs.
+    An eighth of the cost of having rclpy build the message object (2 against 16 us on the Intel Xeon of
+    docs/performance.md), which was most of what taking a marker cost.
     """
 
     __slots__ = ("error", "frame_id", "orientation", "position", "stamp_ns", "stamp_s")

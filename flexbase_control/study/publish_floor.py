@@ -58,7 +58,8 @@ def reader_main(seconds: float) -> int:
     end, last = now + seconds, None
     while sub.get_publisher_count() < 1 and time.monotonic() < end:
         time.sleep(0.01)
-    print("ready", flush=True)  # the writer starts once every reader has matched it on its side too
+    # the writer starts once every reader has matched it on its side too (a reader that never did says so)
+    print("ready" if sub.get_publisher_count() >= 1 else "unmatched", flush=True)
     while now < end:
         waiter.wait(0.05)
         before = taken
@@ -81,6 +82,8 @@ def _publish_times(node, procs: list[subprocess.Popen], duration_s: float) -> tu
     from rclpy.serialization import serialize_message
     from std_msgs.msg import Float64MultiArray
 
+    from flexbase_control.core.realtime import RateStats, run_at_rate
+
     publisher = node.create_publisher(Float64MultiArray, TOPIC, _qos())
     try:
         deadline = time.monotonic() + MATCH_WAIT_S
@@ -92,19 +95,17 @@ def _publish_times(node, procs: list[subprocess.Popen], duration_s: float) -> tu
             if not ready or proc.stdout.readline().strip() != "ready":
                 raise RuntimeError(f"publish floor: a reader did not match the writer within {MATCH_WAIT_S:g} s")
         raw = bytes(serialize_message(Float64MultiArray(data=[0.1] * 7)))
-        period = 1.0 / RATE_HZ
         clock = time.perf_counter_ns
-        samples = []
-        due = time.monotonic()
-        end = due + duration_s
-        while due < end:
-            due += period
-            delay = due - time.monotonic()
-            if delay > 0:
-                time.sleep(delay)
+        samples: list[int] = []
+        count = round(duration_s * RATE_HZ)
+
+        def publish_one() -> None:
             start = clock()
             publisher.publish(raw)
             samples.append(clock() - start)
+
+        # the controller's own deadline loop, so the publishes come as its commands do
+        run_at_rate(1.0 / RATE_HZ, publish_one, lambda: len(samples) < count, RateStats(1.0 / RATE_HZ))
         return np.array(samples) / 1e3, matched
     finally:
         node.destroy_publisher(publisher)
