@@ -443,7 +443,6 @@ def test_bad_commands_never_reach_the_plant_and_are_counted(tmp_path):
     inf_command = [0.0] * 6 + [float("inf")]
     domain = fresh_domain_id()
     sent = dict.fromkeys(bad, 0)
-    busy_before = machine_busy()
     with probe_on(domain) as probe, bridge(tmp_path, domain, {"command_timeout_s": 0.05}) as proc:
         assert wait_for(lambda: probe.take("/joint_states"), 30.0)
         states = []
@@ -468,16 +467,26 @@ def test_bad_commands_never_reach_the_plant_and_are_counted(tmp_path):
     assert len(efforts) > 1000 and np.all(np.isfinite(efforts))
     ok = np.all(efforts == good, axis=1) | np.all(efforts == 0.0, axis=1)
     assert ok.all(), f"efforts other than the good command or zero: {efforts[~ok][:3]}"
-    # the good commands between the bad ones keep the torque on (but for a bridge stalled beyond the timeout)
-    assert np.all(efforts == good, axis=1).mean() > 0.8
     last = probe.diagnostics[-1]
+    # the good commands between the bad ones keep the torque on: every change from the good command to
+    # zero torque is a timeout the bridge counted (a bridge or a sender stalled beyond 50 ms on a busy
+    # machine), and such timeouts need 50 ms each without a fresh command, so there can be at most one
+    # per 50 ms sent; a bad command that put the brakes on would make one every 4 ms
+    is_good = np.all(efforts == good, axis=1)
+    braked = int(np.count_nonzero(is_good[:-1] & ~is_good[1:]))
+    timeouts = int(last["command_timeouts"])
+    assert braked <= timeouts <= 1.5 / 0.05 + 2, f"{braked} changes to zero torque, {timeouts} timeouts counted"
+    assert is_good.any()
     counted = {kind: int(last.get(FAULT_KEY + kind, 0)) for kind in sent}
     print("sent", sent, "counted", counted)
-    # keep-last(1): a command overwritten before the bridge's next step is never seen, so not all
-    # need to be counted on a busy machine; none may be counted twice
-    share = 0.2 if busy_before else 0.8
+    # keep-last(1): a command overwritten before the bridge's next step is never seen, so not all need
+    # be counted on a busy machine; none may be counted twice. Good and bad commands alternate 2 ms
+    # apart, so the share of the good ones the bridge held measures that loss in this very run.
+    held = int(last["commands_received"])
+    assert 0 < held <= k
     for kind, n in sent.items():
-        assert share * n <= counted[kind] <= n, f"{kind}: {counted[kind]} counted of {n} sent"
+        assert 0 < counted[kind] <= n, f"{kind}: {counted[kind]} counted of {n} sent"
+    assert sum(counted.values()) >= 0.5 * held / k * sum(sent.values()), f"{counted} of {sent}; {held} of {k} held"
     assert int(last["commands_refused"]) == sum(counted.values())
     log = (tmp_path / "bridge.log").read_text()
     assert f"{COMMANDS}: refused input (wrong_length)" in log
