@@ -34,6 +34,7 @@ from flexbase_control.core.estimation import (
     discretise,
     inverse_1x1,
 )
+from flexbase_control.core.estimation_jumps import ImmJump
 from flexbase_control.core.stiffness import CubicStiffness, LinearStiffness, Stiffness
 
 M_B, M_R = 10.2, 8.2
@@ -395,6 +396,15 @@ class _OpaqueLinearSpring(Stiffness):
 
 
 _K3 = np.array([[2260.0, 100.0, 0.0], [100.0, 2000.0, 50.0], [0.0, 50.0, 2500.0]])
+
+
+@pytest.mark.parametrize(("jump_model", "filter_name"), [
+    ("imm", "IMMEstimator of 2 KalmanFilter"), ("adaptive", "KalmanFilter"), ("none", "KalmanFilter")])
+def test_the_filter_name_says_which_filterpy_filters_run(jump_model, filter_name):
+    # the node's diagnostics report it: under the IMM the single KalmanFilter only holds the mixture
+    est = _estimator(jump_model=jump_model)
+    assert est.filter_name == filter_name
+    assert (est.filter_name.startswith("IMMEstimator")) == isinstance(est._jump, ImmJump)
 
 
 @pytest.mark.parametrize(("kind", "nb", "spring", "filter_name"), [

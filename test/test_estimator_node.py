@@ -555,7 +555,8 @@ def test_tracks_an_oscillating_base_at_the_marker_rate(running):
             f"{after['latency_p99_ms']} ms; update p50/p99 {after['update_p50_us']}/{after['update_p99_us']} us, "
             f"cycle p50/p99 {after['cycle_p50_us']}/{after['cycle_p99_us']} us")
     assert proc.poll() is None
-    assert after["health"] == "ok" and after["kind"] == "model" and after["filter"] == "KalmanFilter"
+    assert after["health"] == "ok" and after["kind"] == "model" and after["filter"] == "IMMEstimator of 2 KalmanFilter"
+    assert after["jump_model"] == "imm"
     delta = _deltas(before, after)
     # every marker that arrived reached the filter and was accepted, none gated; where the machine held
     # the node up for longer than the filter's timeouts, a few were used late (at their own stamps)

@@ -658,7 +658,10 @@ class BaseEstimator:
 
     @property
     def filter_name(self) -> str:
-        """The filterpy class in use: KalmanFilter (linear model) or ExtendedKalmanFilter."""
+        """The filterpy classes in use: KalmanFilter (linear model), ExtendedKalmanFilter, or under
+        ``jump_model: imm`` "IMMEstimator of 2 KalmanFilter" (the single filter then only holds the mixture)."""
+        if self._imm:
+            return f"IMMEstimator of {len(self._jump.filters)} KalmanFilter"
         return type(self._kf).__name__
 
     @property

@@ -903,7 +903,7 @@ class EstimatorNode(ManagedNode):
             est = self._last_estimate
             values: dict[str, Any] = {
                 "health": health, "lifecycle_state": self.lifecycle_state, "kind": self.config.kind,
-                "filter": self.estimator.filter_name,
+                "filter": self.estimator.filter_name, "jump_model": self.config.jump_model,
                 "publish_rate_hz": (self.published - last_published) / elapsed if elapsed > 0 else 0.0,
                 "marker_rate_hz": (self.markers_received - last_markers) / elapsed if elapsed > 0 else 0.0,
                 "markers_received": self.markers_received, "joint_states_used": self.joint_states_used,
