@@ -518,7 +518,9 @@ def test_cubic_spring_uses_the_ekf():
                                      ("model_free", "model_free", None)):
         est = _estimator(kind, stiffness=model_spring)
         if name == "model (EKF)":
-            assert est.filter_name == "ExtendedKalmanFilter"
+            # the IMM (the default) steps both models with the spring relinearised, as the EKF does
+            assert est.filter_name == "IMMEstimator of 2 KalmanFilter (EKF prediction)"
+            assert _estimator(kind, stiffness=model_spring, jump_model="none").filter_name == "ExtendedKalmanFilter"
         if model_spring is linearised:
             # its own weight balance sits at the true rest point: same b_d, wrong curvature
             est = BaseEstimator(est.config, nb=1, m_b=M_B, m_r=M_R,

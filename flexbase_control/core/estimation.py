@@ -658,10 +658,13 @@ class BaseEstimator:
 
     @property
     def filter_name(self) -> str:
-        """The filterpy classes in use: KalmanFilter (linear model), ExtendedKalmanFilter, or under
-        ``jump_model: imm`` "IMMEstimator of 2 KalmanFilter" (the single filter then only holds the mixture)."""
+        """The filterpy classes in use: KalmanFilter (linear model), ExtendedKalmanFilter (nonlinear spring), or
+        under ``jump_model: imm`` "IMMEstimator of 2 KalmanFilter", with " (EKF prediction)" for a nonlinear
+        spring (both models step with the spring relinearised at the mixture; the single filter then only holds
+        the mixture)."""
         if self._imm:
-            return f"IMMEstimator of {len(self._jump.filters)} KalmanFilter"
+            extended = "" if self._model.linear else " (EKF prediction)"
+            return f"IMMEstimator of {len(self._jump.filters)} KalmanFilter{extended}"
         return type(self._kf).__name__
 
     @property
