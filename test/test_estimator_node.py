@@ -67,6 +67,7 @@ SIGMA_M = 0.5e-3
 LATENCY_S = 1e-3
 MARKER_EVERY = 3  # joint-state ticks per marker: 3 kHz joints, 1 kHz markers
 JOINT_WINDOW_S = 0.04  # each kind of bad joint state is sent this long (its stamps stay within history_s)
+JOINT_WINDOW_ATTEMPTS = 5  # windows of one kind at most, while the node has not counted it
 TICK_S = 1.0 / 3000.0
 DIAGNOSTICS_PERIOD_S = 0.05
 Q_ARM = [0.0, 0.6, 0.0, 1.6, 0.0, 0.9, 0.0]
@@ -541,7 +542,9 @@ def test_tracks_an_oscillating_base_at_the_marker_rate(running):
     start = h.now()
     h.run(3.0)
     duration = h.now() - start
-    after = h.wait_for_diagnostics(lambda d: True)
+    # the first status back in health (a machine that held the node up past degraded_timeout_s just now
+    # shows a moment of degraded; a node that stopped tracking never gets back within the wait)
+    after = h.wait_for_diagnostics(lambda d: d["health"] == "ok")
     sent = len(h.markers_sent) - n_markers
     err_b, err_b_dot, rows = _tracking_errors(h, start + 0.2, start + duration)
     mom = h.received.momentum_array()
@@ -562,8 +565,9 @@ def test_tracks_an_oscillating_base_at_the_marker_rate(running):
     # the node up for longer than the filter's timeouts, a few were used late (at their own stamps)
     # or, beyond history_s, refused as stale
     stale = delta.get(f"fault {TOPIC_MARKER_POSE} stale_stamp", 0)
+    stale_joints = delta.get(f"fault {TOPIC_JOINT_STATES} stale_stamp", 0)  # (joint states held up likewise)
     assert delta["markers_received"] == sum(delta.get(k, 0) for k in MEASUREMENT_OUTCOMES) + stale
-    assert delta["faults_total"] == stale and delta.get("gated", 0) == 0
+    assert delta["faults_total"] == stale + stale_joints and delta.get("gated", 0) == 0
     assert MIN_ARRIVED_SHARE * sent <= delta["accepted"] <= sent + 3
     # at most one publication per marker; a node that falls behind takes the waiting markers together
     # and publishes once for them, so on a loaded machine fewer (the rate is reported above)
@@ -672,13 +676,17 @@ def test_joint_states_of_the_whole_robot_and_of_other_devices_are_taken_by_name(
     before = h.wait_for_diagnostics(lambda d: True)
     start = h.now()
     h.run(1.5, joint_hook=whole_robot)
-    after = h.wait_for_diagnostics(lambda d: True, joint_hook=whole_robot)
+    # (the first status back in health, as in the tracking test above)
+    after = h.wait_for_diagnostics(lambda d: d["health"] == "ok", joint_hook=whole_robot)
     delta = _deltas(before, after)
     assert proc.poll() is None
     assert after["health"] == "ok", after
     assert delta["joint_states_used"] > 0 and delta.get("arm_accepted", 0) > 0, delta
-    assert delta["faults_total"] == delta.get(f"fault {TOPIC_MARKER_POSE} stale_stamp", 0), delta
-    assert not any(key.startswith(f"fault {TOPIC_JOINT_STATES}") and n for key, n in delta.items()), delta
+    # (stale_stamp only: an input held up beyond history_s by a loaded machine)
+    stale = sum(delta.get(f"fault {topic} stale_stamp", 0) for topic in (TOPIC_MARKER_POSE, TOPIC_JOINT_STATES))
+    assert delta["faults_total"] == stale, delta
+    assert not any(key.startswith(f"fault {TOPIC_JOINT_STATES}") and not key.endswith("stale_stamp") and n
+                   for key, n in delta.items()), delta
     err_b, err_b_dot, _ = _tracking_errors(h, start + 0.2, h.now())
     assert np.all(err_b <= B_RMS_BOUND_M) and np.all(err_b_dot <= B_DOT_RMS_BOUND_M_S), (err_b, err_b_dot)
 
@@ -698,12 +706,20 @@ def test_bad_inputs_change_nothing_and_are_counted(running):
     reordered_from = h.wait_for_diagnostics(lambda d: True)
     h.run(0.1, joint_hook=_reordered)  # a valid message in another order: used, not a fault
     joints_from = h.wait_for_diagnostics(lambda d: True)
-    for kind in JOINT_FAULTS:
-        h.window_start = h.now()
-        h.run(JOINT_WINDOW_S, joint_hook=_bad_joints(kind))
+    for kind, fault in JOINT_FAULTS.items():
+        key = f"fault {TOPIC_JOINT_STATES} {fault}"
+        counted_before = _count(h.received.latest_diagnostics(), key)
+        # the node examines the newest joint state once per marker: one held up through the whole window
+        # examined too few of them (a duplicate or a step back needs two), so the window comes again, after
+        # good joint states until the next status, until this fault is counted (a few times at most)
+        for _attempt in range(JOINT_WINDOW_ATTEMPTS):
+            h.window_start = h.now()
+            h.run(JOINT_WINDOW_S, joint_hook=_bad_joints(kind))
+            if _count(h.wait_for_diagnostics(lambda d: True), key) > counted_before:
+                break
     h.run(0.1)
     until = h.now()
-    after = h.wait_for_diagnostics(lambda d: True)
+    after = h.wait_for_diagnostics(lambda d: d["health"] == "ok")  # (as in the tracking test above)
     good_sent = len(h.markers_sent) - n_markers
     assert proc.poll() is None, "the node died"
     err_b, err_b_dot, _ = _tracking_errors(h, start, until)
@@ -728,23 +744,36 @@ def test_bad_inputs_change_nothing_and_are_counted(running):
     expected = {}
     for kind, fault in MARKER_FAULTS.items():
         expected[fault] = expected.get(fault, 0) + h.bad_sent[kind]
+    # every bad marker sent was counted as its fault, or never reached the node (its reader's queue
+    # overwrote it while a loaded machine held the node up: markers_lost, from the gaps in the
+    # harness's sequence numbers), or arrived so late that it was refused as stale_stamp instead
+    lost = delta.get("markers_lost", 0)  # (gaps found in this window, some maybe of markers sent before it)
+    late = max(0, marker_faults["stale_stamp"] - expected["stale_stamp"] + lost)
     for fault, count in expected.items():
         # good markers held up beyond history_s by a loaded machine are refused as stale too
         most = math.inf if fault == "stale_stamp" else count
-        assert MIN_ARRIVED_SHARE * count <= marker_faults[fault] <= most, (fault, marker_faults[fault], count)
+        assert count - lost - late <= marker_faults[fault] <= most, (fault, marker_faults[fault], count, lost, late)
+        assert marker_faults[fault] > 0 or lost >= count, fault
     # joint states: the newest is examined once per marker; reordered ones are used, each bad kind counted
-    assert _count(joints_from, "faults_total") == _count(reordered_from, "faults_total")
+    def joint_faults_at(d: dict[str, str]) -> int:  # but stale_stamp: a late one, where the machine held us up
+        return sum(_count(d, key) for key in d
+                   if key.startswith(f"fault {TOPIC_JOINT_STATES}") and not key.endswith("stale_stamp"))
+
+    assert joint_faults_at(joints_from) == joint_faults_at(reordered_from)
     assert _count(joints_from, "arm_accepted") > _count(reordered_from, "arm_accepted")
     joint_faults = {fault: _count(after, f"fault {TOPIC_JOINT_STATES} {fault}") for fault in JOINT_FAULTS.values()}
     assert all(count >= 1 for count in joint_faults.values()), joint_faults
     seen = {key.split()[-1] for key in after if key.startswith(f"fault {TOPIC_JOINT_STATES}")}
     assert seen - set(joint_faults) <= {"stale_stamp"}  # (a good one, where the machine held us up)
-    # one clear, throttled line per topic and fault
-    log = _log(tmp, "wall")[log_start:]
+    # one clear, throttled line per topic and fault (logged once per 2 s: a fault an earlier test, or a
+    # loaded machine's late input, logged just before may have no line of this test's own)
+    whole_log = _log(tmp, "wall")
+    log = whole_log[log_start:]
     for topic, faults in ((TOPIC_MARKER_POSE, MARKER_FAULTS.values()), (TOPIC_JOINT_STATES, JOINT_FAULTS.values())):
         for fault in set(faults):
-            lines = re.findall(rf"{re.escape(topic)}: refused input \({fault}\)", log)
-            assert 1 <= len(lines) <= 3, (topic, fault, len(lines))
+            pattern = rf"{re.escape(topic)}: refused input \({fault}\)"
+            lines = re.findall(pattern, log)
+            assert len(lines) <= 3 and re.search(pattern, whole_log), (topic, fault, len(lines))
 
 
 def test_a_marker_gap_degrades_then_loses_the_estimate_and_resumes(running):

@@ -232,12 +232,42 @@ class MessageWaiter:
         wait_set.wait(max(0, int(timeout_s * 1e9)))
 
 
-def take_all_raw(subscription, msg_type) -> list[bytes]:
-    """The bytes of every message waiting on a raw ``subscription``, oldest first."""
+class SequenceGaps:
+    """Messages of one writer that never reached its reader, from gaps in the writer's publication sequence numbers.
+
+    A best-effort keep-last reader that falls behind by more than its depth overwrites the oldest
+    messages before they are taken, and DDS reports no loss for that; the sequence numbers the take
+    returns show it. Counted for a single writer of the topic: a number at or below the last one seen
+    (another writer, or one restarted) starts the count again from it, counted in ``restarts``.
+    """
+
+    def __init__(self) -> None:
+        self.lost = 0
+        self.restarts = 0
+        self._last: int | None = None
+
+    def see(self, sequence_number: int | None) -> None:
+        """One message taken, with the writer's sequence number (None where the middleware gives none)."""
+        if sequence_number is None:
+            return
+        last = self._last
+        if last is not None:
+            if sequence_number > last:
+                self.lost += sequence_number - last - 1
+            else:
+                self.restarts += 1
+        self._last = sequence_number
+
+
+def take_all_raw(subscription, msg_type, gaps: SequenceGaps | None = None) -> list[bytes]:
+    """The bytes of every message waiting on a raw ``subscription``, oldest first; ``gaps`` sees their
+    publication sequence numbers."""
     taken = []
     take = subscription.handle.take_message
     while (item := take(msg_type, True)) is not None:
         taken.append(item[0])
+        if gaps is not None:
+            gaps.see(item[1].get("publication_sequence_number"))
     return taken
 
 

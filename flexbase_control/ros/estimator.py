@@ -152,6 +152,7 @@ from flexbase_control.ros.common import (
     MessageWaiter,
     NodeStartError,
     ParamSpec,
+    SequenceGaps,
     WaitingNotice,
     diagnostic_array,
     drop_clock_subscription,
@@ -466,6 +467,7 @@ class EstimatorNode(ManagedNode):
         self.clock_resets = 0
         self.internal_errors = 0
         self.markers_received = 0
+        self.marker_gaps = SequenceGaps()  # markers the reader's queue overwrote while the loop was held up
         self.joint_states_used = 0
         self.published = 0
         self.published_idle = 0
@@ -570,7 +572,8 @@ class EstimatorNode(ManagedNode):
         while not self._stop.is_set() and self.context.ok():
             try:
                 waiter.wait(next_idle - time.monotonic())
-                markers = [PoseStampedInput(raw) for raw in take_all_raw(self.sub_marker, PoseStamped)]
+                taken = take_all_raw(self.sub_marker, PoseStamped, self.marker_gaps)
+                markers = [PoseStampedInput(raw) for raw in taken]
                 woke = time.monotonic()
             except Exception as exc:
                 if not self.context.ok() or self._stop.is_set():
@@ -688,7 +691,7 @@ class EstimatorNode(ManagedNode):
             if tag[1] == newest:
                 return markers, latest
             if tag[1] > newest:  # a marker sent with it is still on its way
-                more = [PoseStampedInput(raw) for raw in take_all_raw(self.sub_marker, PoseStamped)]
+                more = [PoseStampedInput(raw) for raw in take_all_raw(self.sub_marker, PoseStamped, self.marker_gaps)]
                 if more:
                     markers = markers + more
                     newest = max(newest, *(m.stamp_ns for m in more))
@@ -906,7 +909,8 @@ class EstimatorNode(ManagedNode):
                 "filter": self.estimator.filter_name, "jump_model": self.config.jump_model,
                 "publish_rate_hz": (self.published - last_published) / elapsed if elapsed > 0 else 0.0,
                 "marker_rate_hz": (self.markers_received - last_markers) / elapsed if elapsed > 0 else 0.0,
-                "markers_received": self.markers_received, "joint_states_used": self.joint_states_used,
+                "markers_received": self.markers_received, "markers_lost": self.marker_gaps.lost,
+                "marker_writer_restarts": self.marker_gaps.restarts, "joint_states_used": self.joint_states_used,
                 "published": self.published, "published_idle": self.published_idle,
                 "last_accepted_age_s": now - (self.estimator.last_accepted_s or -math.inf),
                 "joint_state_age_s": now - self._last_joint_stamp,
