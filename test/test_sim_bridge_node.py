@@ -299,8 +299,14 @@ def test_realtime_rates_clock_base_truth_and_marker(tmp_path):
     clock = np.array([stamp_s(m) for m, _ in got["/clock"]])
     markers = [m for m, _ in got["/base_marker/pose"]]
     truth = [m for m, _ in got["/flexbase/sim/base_truth"]]
+    def published(topic: str) -> int:
+        """How many the bridge published from the first to the last one taken here: its publication sequence
+        numbers, so that messages this probe's reader lost while the machine held the probe up still count."""
+        numbers = [info.get("publication_sequence_number") for _msg, info in got[topic]]
+        return len(numbers) if None in numbers else numbers[-1] - numbers[0] + 1
+
     js_sent = sent_at("/joint_states")
-    rates = {topic: (len(got[topic]) - 1) / np.ptp(sent_at(topic)) for topic in got if topic != "/diagnostics"}
+    rates = {topic: (published(topic) - 1) / np.ptp(sent_at(topic)) for topic in got if topic != "/diagnostics"}
     rtf = np.ptp(js) / np.ptp(js_sent)
     jitter = np.abs(np.diff(js_sent) - DT)
     print(f"published rates {({k: round(v) for k, v in rates.items()})} Hz over {wall:.1f} s, real-time factor "
@@ -311,8 +317,7 @@ def test_realtime_rates_clock_base_truth_and_marker(tmp_path):
     assert np.mean(np.abs(steps - DT) < 1e-8) > 0.99, "consecutive joint states are not 1/3000 s apart"
     assert rtf < 1.01 and rates["/joint_states"] < 1.01 * 3000 and rates["/clock"] < 1.01 * 3000
     assert rates["/base_marker/pose"] < 1.01 * 1000 and rates["/flexbase/sim/base_truth"] < 1.01 * 1000
-    # keeping up needs the CPU: with other work filling the two cores only a warning (the rates are
-    # counts, so a burst lost by a CPU-starved DDS receiver lowers them too)
+    # keeping up needs the CPU: with other work filling the two cores only a warning
     in_time = (rtf > 0.9 and rates["/joint_states"] > 0.8 * 3000 and rates["/clock"] > 0.8 * 3000
                and rates["/base_marker/pose"] > 0.8 * 1000 and rates["/flexbase/sim/base_truth"] > 0.8 * 1000)
     if busy_before:
