@@ -122,6 +122,18 @@ class Probe:
                         self.diagnostics.append({kv.key: kv.value for kv in st.values})
         return out
 
+    def status_from(self, sim_s: float, timeout_s: float = 10.0) -> dict[str, str]:
+        """The bridge's newest /diagnostics status, once one that reports simulated time sim_s or later has come.
+
+        /diagnostics is reliable, and a reliable sample lost on the way is sent again only after its writer's
+        next heartbeat, seconds later: on a busy machine a status can come long after it was published."""
+        def arrived() -> bool:
+            self.take("/diagnostics")
+            return any(float(d["sim_time_s"]) >= sim_s for d in self.diagnostics)
+
+        assert wait_for(arrived, timeout_s, poll_s=0.01), f"no /diagnostics from sim_bridge from t = {sim_s:.3f} s on"
+        return self.diagnostics[-1]
+
     def command(self, values: Any) -> None:
         """Publish one effort command (bytes are sent as they are: a broken message)."""
         if isinstance(values, bytes):
@@ -288,6 +300,8 @@ def test_realtime_rates_clock_base_truth_and_marker(tmp_path):
             time.sleep(0.002)
         wall = time.monotonic() - t0
         assert proc.poll() is None
+        # a status from after the window: it reports a real-time factor over a whole diagnostics period
+        last = probe.status_from(stamp_s(got["/joint_states"][-1][0]))
         code = stop(proc, sig=15)  # SIGTERM ends it cleanly too
     assert code == 0
 
@@ -356,9 +370,6 @@ def test_realtime_rates_clock_base_truth_and_marker(tmp_path):
     assert len(residuals) > 1000
     assert np.abs(residuals.mean(axis=0)).max() < 4 * noise / math.sqrt(len(residuals))
     np.testing.assert_allclose(residuals.std(axis=0), noise, rtol=0.15)
-    diagnostics = probe.diagnostics
-    assert diagnostics, "no /diagnostics from sim_bridge"
-    last = diagnostics[-1]
     assert last["pacing"] == "realtime" and 0.0 < float(last["real_time_factor"]) < 1.05
     print("bridge diagnostics:", {k: last[k] for k in ("rate_hz", "period_jitter_p99_us", "compute_p50_us",
                                                        "compute_p99_us", "deadline_misses", "resyncs")})
@@ -394,9 +405,8 @@ def test_holds_the_last_command_and_brakes_within_5_ms_of_the_timeout(tmp_path):
             time.sleep(0.0002)
         time.sleep(0.1)
         after = probe.take("/joint_states")
-        probe.take("/diagnostics")
-        time.sleep(1.2)
-        probe.take("/diagnostics")
+        assert after, "no joint states after the commands stopped"
+        last = probe.status_from(stamp_s(after[-1][0]))
         assert proc.poll() is None
     efforts = np.array([m.effort for m in states])
     running = np.array([stamp_s(m) for m in states]) > 0.05
@@ -430,7 +440,6 @@ def test_holds_the_last_command_and_brakes_within_5_ms_of_the_timeout(tmp_path):
                       stacklevel=1)
     else:
         assert delay_s <= 0.005 + 0.005
-    last = probe.diagnostics[-1]
     assert last["brakes_on"] == "True" and int(last["command_timeouts"]) >= 1
     assert 100 < int(last["commands_received"]) <= sent
 
@@ -463,16 +472,16 @@ def test_bad_commands_never_reach_the_plant_and_are_counted(tmp_path):
             states.extend(msg for msg, _ in probe.take("/joint_states"))
             k += 1
         states.extend(msg for msg, _ in probe.take("/joint_states"))
-        time.sleep(1.2)
-        probe.take("/diagnostics")
+        time.sleep(0.2)
         assert proc.poll() is None, "the bridge died"
-        # still stepping after the bad input
-        assert wait_for(lambda: probe.take("/joint_states"), 1.0)
+        # still stepping after the bad input; a status from after that step has counted every command sent
+        later = []
+        assert wait_for(lambda: later.extend(probe.take("/joint_states")) or later, 1.0)
+        last = probe.status_from(stamp_s(later[-1][0]))
     efforts = np.array([m.effort for m in states if stamp_s(m) > 0])
     assert len(efforts) > 1000 and np.all(np.isfinite(efforts))
     ok = np.all(efforts == good, axis=1) | np.all(efforts == 0.0, axis=1)
     assert ok.all(), f"efforts other than the good command or zero: {efforts[~ok][:3]}"
-    last = probe.diagnostics[-1]
     # the good commands between the bad ones keep the torque on: every change from the good command to
     # zero torque is a timeout the bridge counted (a bridge or a sender stalled beyond 50 ms on a busy
     # machine), and such timeouts need 50 ms each without a fresh command, so there can be at most one
