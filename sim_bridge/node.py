@@ -34,7 +34,8 @@ Pacing. ``realtime``: a dedicated thread steps the plant against absolute wall-c
 deadline it publishes the state of step k, takes the latest command (Subscription.handle.take_message,
 no executor in the loop) and steps the physics; the command that acts over [t_k, t_k+1] is thus the
 latest that arrived by t_k, one period of delay as on hardware. A loop more than MAX_CATCH_UP_S late
-resynchronises its deadlines instead of bursting (counted as ``resyncs``). An executor in the main
+resynchronises its deadlines instead of bursting (counted as ``resyncs``; the steps it skipped count as
+missed deadlines). An executor in the main
 thread serves only the parameter services.
 
 ``lockstep`` protocol (each step waits for its answers, so a run repeats bit for bit and may run faster
@@ -417,6 +418,7 @@ class SimBridge(ManagedNode):
             # lockstep waits for the controller's answer while it answers; realtime (or a lockstep bridge
             # whose controller went quiet) steps on the wall clock's deadlines
             in_lockstep = self.lockstep and waits.controller_present
+            skipped = deadlines.skipped
             if in_lockstep:
                 start = time.monotonic()
             else:
@@ -440,7 +442,8 @@ class SimBridge(ManagedNode):
             end = time.monotonic()
             if in_lockstep:
                 deadlines.restart()
-            self.stats.record(start, end - start, missed=not in_lockstep and deadlines.finish(end))
+            self.stats.record(start, end - start, missed=not in_lockstep and deadlines.finish(end),
+                              skipped=deadlines.skipped - skipped)
             if end >= self._next_diag_s:
                 self._publish_diagnostics(end)
 

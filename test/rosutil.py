@@ -27,6 +27,11 @@ _next_domain = [0]
 FRESH_DOMAINS = range(101, 231)
 
 
+def machine_busy() -> bool:
+    """Whether other work already fills the cores (1-minute load average): timing bounds then only warn."""
+    return os.getloadavg()[0] > (os.cpu_count() or 1) - 0.5
+
+
 def fresh_domain_id() -> int:
     """A ROS_DOMAIN_ID of this test process's own, not used before in this process while the range lasts.
 

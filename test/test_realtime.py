@@ -63,11 +63,43 @@ def test_a_late_cycle_is_missed_and_the_schedule_catches_up_on_the_same_grid():
 
 def test_a_long_stall_restarts_the_schedule_instead_of_bursting():
     stall = 20
-    starts, stats = run_cycles(lambda k: (STALL_PERIODS + 5) * PERIOD if k == stall else 0.1 * PERIOD, 100)
-    assert stats.misses == 1
-    restart = starts[stall] + (STALL_PERIODS + 5) * PERIOD
+    length = STALL_PERIODS + 5
+    starts, stats = run_cycles(lambda k: length * PERIOD if k == stall else 0.1 * PERIOD, 100)
+    # every deadline within the stall is missed, as a catching-up schedule would count them: the stalled
+    # cycle's own, and those of the length - 1 cycles that never ran (not run, they are not cycles)
+    assert stats.misses == length and stats.skipped == length - 1 and stats.total_cycles == 100
+    assert stats.run_summary()["missed_ratio_run"] == pytest.approx(length / (100 + length - 1))
+    restart = starts[stall] + length * PERIOD
     assert starts[stall + 1] == pytest.approx(restart)  # the next cycle starts at once ...
     np.testing.assert_allclose(np.diff(starts[stall + 1:]), PERIOD, atol=1e-9)  # ... then one per period again
+
+
+def test_a_stall_shows_as_missed_deadlines_in_the_window_it_lowers_the_rate_of():
+    """A loop held up (a sleep that wakes long after its deadline) runs fewer cycles in that diagnostics
+    window: the deadlines it skipped are missed ones, so a lower rate never shows without a miss."""
+    clock = VirtualClock()
+    stats = RateStats(PERIOD)
+    cycles = [0]
+    late = 40  # periods: far beyond the stall limit
+
+    def held_up_sleep(seconds: float) -> None:
+        clock.sleep(seconds + (late * PERIOD if cycles[0] == 1500 else 0.0))
+
+    def cycle():
+        cycles[0] += 1
+        clock.now += 0.1 * PERIOD
+        if cycles[0] in (1000, 2000):
+            windows.append(stats.summary(clock.now))
+
+    windows: list[dict] = []
+    stats.summary(clock.now)
+    run_at_rate(PERIOD, cycle, lambda: cycles[0] < 2000, stats, clock=clock, sleep=held_up_sleep)
+    quiet, stalled = windows
+    assert quiet["deadline_misses"] == 0 and quiet["rate_hz"] == pytest.approx(3000.0, rel=2e-3)
+    # the window with the stall ran 1000 cycles in 1000 + late periods, and every one of those missed
+    assert stalled["rate_hz"] == pytest.approx(1000 / ((1000 + late) * PERIOD), rel=2e-3)
+    assert stalled["deadline_misses"] == late
+    assert stats.run_summary()["missed_ratio_run"] == pytest.approx(late / (2000 + late))
 
 
 def test_run_statistics_match_a_direct_computation():

@@ -165,11 +165,6 @@ def stamp_s(msg: Any) -> float:
     return stamp.sec + 1e-9 * stamp.nanosec
 
 
-def machine_busy() -> bool:
-    """Whether other work already fills the cores (1-minute load average): timing bounds then only warn."""
-    return os.getloadavg()[0] > (os.cpu_count() or 1) - 0.5
-
-
 def wait_for(condition, timeout_s: float, poll_s: float = 0.001) -> bool:
     """Poll ``condition`` until it holds or timeout_s passes."""
     deadline = time.monotonic() + timeout_s
@@ -282,7 +277,7 @@ def test_the_node_module_imports_no_control_law_coordinates_or_estimator():
 
 @pytest.mark.ros
 def test_realtime_rates_clock_base_truth_and_marker(tmp_path):
-    from rosutil import fresh_domain_id, stop
+    from rosutil import fresh_domain_id, machine_busy, stop
 
     domain = fresh_domain_id()
     noise = 0.0005  # camera.noise_std_m of the preset
@@ -377,7 +372,7 @@ def test_realtime_rates_clock_base_truth_and_marker(tmp_path):
 
 @pytest.mark.ros
 def test_holds_the_last_command_and_brakes_within_5_ms_of_the_timeout(tmp_path):
-    from rosutil import fresh_domain_id
+    from rosutil import fresh_domain_id, machine_busy
 
     names, limits = model_limits("miro_flexbase_3d.xml")
     joints = names[::-1]  # commands and joint states in a non-default order
@@ -394,46 +389,49 @@ def test_holds_the_last_command_and_brakes_within_5_ms_of_the_timeout(tmp_path):
         held = [msg for msg, _ in probe.take("/joint_states")]
         assert held and all(stamp_s(m) == 0.0 for m in held), "the run should stand at t = 0 before a command"
         assert list(held[-1].name) == joints and not np.any(held[-1].effort)
-        states, sent_until = [], time.monotonic() + 1.0
+        taken, sent_until = [], time.monotonic() + 1.0
         last_sent, sent = 0.0, 0
         while time.monotonic() < sent_until:
             if time.monotonic() - last_sent > 0.0005:
                 probe.command(command)
                 last_sent, sent = time.monotonic(), sent + 1
                 last_sent_ns = time.time_ns()
-            states.extend(msg for msg, _ in probe.take("/joint_states"))
+            taken.extend(probe.take("/joint_states"))
             time.sleep(0.0002)
         time.sleep(0.1)
-        after = probe.take("/joint_states")
-        assert after, "no joint states after the commands stopped"
-        last = probe.status_from(stamp_s(after[-1][0]))
+        taken.extend(probe.take("/joint_states"))
+        last = probe.status_from(stamp_s(taken[-1][0]))
         assert proc.poll() is None
+    states = [msg for msg, _ in taken]
     efforts = np.array([m.effort for m in states])
     running = np.array([stamp_s(m) for m in states]) > 0.05
     assert running.sum() > 1000
-    matches = np.all(np.abs(efforts[running] - expected) < 1e-12, axis=1)
-    print(f"effort = command in {matches.mean():.4f} of {running.sum()} joint states")
-    brakes = np.all(efforts[running] == 0.0, axis=1)  # a command late by 5 ms on a loaded machine
-    assert np.all(matches | brakes), "a torque other than the command or zero reached the joints"
+    matches = np.all(np.abs(efforts - expected) < 1e-12, axis=1)
+    print(f"effort = command in {matches[running].mean():.4f} of {running.sum()} joint states")
+    brakes = np.all(efforts == 0.0, axis=1)  # a command late by 5 ms on a loaded machine
+    assert np.all((matches | brakes)[running]), "a torque other than the command or zero reached the joints"
     # how many depends on how often this Python probe itself falls 5 ms behind (a loaded machine: a quarter of
     # the second was seen braked); a tenth of the second's joint states carrying the command shows it held
-    assert matches.sum() >= 300, "the held command is not what the joints get"
+    assert matches[running].sum() >= 300, "the held command is not what the joints get"
     # in realtime pacing the timeout runs on the wall clock: compare when the bridge published
-    # (DDS source timestamps) with when the last command left the probe (same system clock)
-    published_ns = np.array([info["source_timestamp"] for _m, info in after])
-    after_effort = np.array([m.effort for m, _info in after])
-    zero = ~np.any(after_effort, axis=1) & (published_ns > last_sent_ns)
+    # (DDS source timestamps) with when the last command left the probe (same system clock). The joint states
+    # that carry the command after it was sent are the last command's (a probe held up before its last send
+    # can find the brakes on already, from the command before: those zeros come first, and end with it).
+    published_ns = np.array([info["source_timestamp"] for _m, info in taken])
+    tail = published_ns > last_sent_ns
+    assert np.any(matches & tail), "the last command never reached the joints"
+    last_held = np.flatnonzero(matches & tail)[-1]
+    zero = brakes & (np.arange(len(taken)) > last_held)
     assert zero.any(), "the torque was not zeroed after the commands stopped"
     first_zero = np.argmax(zero)
     delay_s = (published_ns[first_zero] - last_sent_ns) * 1e-9
     print(f"zero torque published {1e3 * delay_s:.2f} ms (wall) after the last command was sent")
     # held until the 5 ms timeout (one lost command allowed), zero within 5 ms after it; brakes stay on
-    assert np.all(np.abs(after_effort[:first_zero] - expected) < 1e-12)
     assert 0.005 - 0.001 <= delay_s
-    assert zero[first_zero:].all()
+    assert brakes[first_zero:].all()
     # the bridge's own steps show a stall: a gap of more than 10 ms between its joint states after the last
     # command (it publishes one every 0.33 ms) means it was starved of CPU, and reacted late like any watchdog
-    window = published_ns[(published_ns > last_sent_ns) & (published_ns <= published_ns[first_zero])]
+    window = published_ns[tail & (published_ns <= published_ns[first_zero])]
     stalled = np.diff(np.concatenate([[last_sent_ns], window])).max() > 10e6
     if delay_s > 0.005 + 0.005 and (busy_before or stalled):
         warnings.warn(f"zero torque only {1e3 * delay_s:.1f} ms after the last command on a busy machine",

@@ -58,7 +58,9 @@ class Deadlines:
 
     :meth:`sleep_until_due` sleeps to the current deadline and returns the cycle's start; a loop
     later than ``stall_s`` there starts its schedule afresh from now (counted in ``resyncs``)
-    rather than running the missed cycles back to back. :meth:`finish` moves to the next deadline
+    rather than running the missed cycles back to back. The deadlines that passed meanwhile with
+    no cycle are counted in ``skipped``: a stall is missed deadlines, not a quietly lower rate.
+    :meth:`finish` moves to the next deadline
     and tells whether the cycle ended after it (a missed deadline). :meth:`restart` anchors the
     schedule at now (a loop paced by something else for a while). ``clock`` and ``sleep``
     (monotonic seconds) are replaceable so the schedule can be tested on a virtual clock.
@@ -72,6 +74,7 @@ class Deadlines:
         self._sleep = sleep
         self.deadline = clock()
         self.resyncs = 0
+        self.skipped = 0
 
     def sleep_until_due(self) -> float:
         """Sleep to the current deadline; the time the cycle starts."""
@@ -80,6 +83,8 @@ class Deadlines:
             self._sleep(delay)
         start = self._clock()
         if start - self.deadline > self.stall_s:
+            # the cycle due now would end after deadline + period; those up to start have all passed
+            self.skipped += int((start - self.deadline) / self.period_s + 1e-6)  # (a whole number of periods late)
             self.deadline = start
             self.resyncs += 1
         return start
@@ -107,10 +112,11 @@ def run_at_rate(period_s: float, cycle: Callable[[], None], keep_going: Callable
     """
     deadlines = Deadlines(period_s, STALL_PERIODS * period_s, clock=clock, sleep=sleep)
     while keep_going():
+        skipped = deadlines.skipped
         start = deadlines.sleep_until_due()
         cycle()
         end = clock()
-        stats.record(start, end - start, deadlines.finish(end))
+        stats.record(start, end - start, deadlines.finish(end), skipped=deadlines.skipped - skipped)
 
 
 class RateStats:
@@ -130,6 +136,7 @@ class RateStats:
         self.period_us = np.zeros(window)
         self.count = 0
         self.misses = 0
+        self.skipped = 0
         self.total_cycles = 0
         self._last_start: float | None = None
         self._first_start: float | None = None
@@ -138,8 +145,9 @@ class RateStats:
         self._jitter_histogram = np.zeros(self._HISTOGRAM_BINS + 1, dtype=np.int64)
         self._period_us_nominal = period_s * 1e6
 
-    def record(self, start_s: float, compute_s: float, missed: bool) -> None:
-        """One cycle that started at start_s (monotonic) and computed for compute_s."""
+    def record(self, start_s: float, compute_s: float, missed: bool, skipped: int = 0) -> None:
+        """One cycle that started at start_s (monotonic) and computed for compute_s; whether it ended after its
+        deadline, and how many deadlines passed with no cycle before it (a schedule restarted after a stall)."""
         i = self.count % self.window
         self.compute_us[i] = compute_s * 1e6
         if self._last_start is None:
@@ -155,7 +163,8 @@ class RateStats:
         self.count += 1
         self.total_cycles += 1
         self._window_cycles += 1
-        self.misses += int(missed)
+        self.misses += int(missed) + skipped
+        self.skipped += skipped
 
     def summary(self, now_s: float) -> dict[str, float]:
         """Rate since the last summary and compute-time/jitter percentiles over the window; resets the rate.
@@ -179,13 +188,14 @@ class RateStats:
         return out
 
     def run_summary(self) -> dict[str, float]:
-        """Whole-run figures: mean rate, period-error p99 (us, 1 us resolution) and the missed fraction."""
+        """Whole-run figures: mean rate, period-error p99 (us, 1 us resolution) and the missed fraction (of
+        every deadline, those a stall skipped included)."""
         out: dict[str, float] = {}
         if self.total_cycles > 1 and self._last_start is not None and self._first_start is not None:
             span = self._last_start - self._first_start
             out["rate_hz_run"] = (self.total_cycles - 1) / span if span > 0 else 0.0
             cumulative = np.cumsum(self._jitter_histogram)
             out["period_jitter_p99_us_run"] = float(np.searchsorted(cumulative, 0.99 * cumulative[-1]))
-            out["missed_ratio_run"] = self.misses / self.total_cycles
+            out["missed_ratio_run"] = self.misses / (self.total_cycles + self.skipped)
         return out
 
