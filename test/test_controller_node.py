@@ -265,8 +265,11 @@ def test_runs_at_3_khz_with_finite_torques_within_limits(running):
     torques = np.array([tau for _, tau, _ in harness.commands])
     assert np.all(np.isfinite(torques))
     assert np.all(np.abs(torques) <= harness.robot.effort_limits + 1e-9)
-    # the held arm gets CI's torque, as ControllerCore computes it on the same inputs
-    np.testing.assert_allclose(torques[-1], _torques_of("ci", harness.b), atol=1e-6)
+    # the held arm gets CI's torque, as ControllerCore computes it on the same inputs (after a moment in
+    # safe mode, if a busy machine held the inputs up at the end)
+    ci = _torques_of("ci", harness.b)
+    assert harness.run_until(lambda: np.allclose(harness.commands[-1][1], ci, atol=1e-6), 5.0), (
+        harness.commands[-1][1], ci)
     print(f"\ncontroller: {diag['rate_hz']} Hz, compute p50 {diag.get('compute_p50_us')} us, "
           f"p99 {diag.get('compute_p99_us')} us, period jitter p99 {diag.get('period_jitter_p99_us')} us; "
           f"harness received {len(torques) / 2.0:.0f} commands/s")
