@@ -29,6 +29,7 @@ import re
 import signal
 import sys
 import time
+import warnings
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -84,6 +85,8 @@ MARKER_NOISE_M = 2e-4
 JOINT_TIMEOUT_S = 0.02
 #: the environment of a node process that talks over UDP only (no Fast DDS shared memory)
 UDP_ONLY = {"FASTDDS_BUILTIN_TRANSPORTS": "UDPv4"}
+#: bridges started after the SIGKILLed one: a second when the middleware never matches the first (docs/safety.md)
+RESTART_ATTEMPTS = 2
 BASE_TIMEOUT_S = 0.15
 LOST_TIMEOUT_S = EstimatorConfig().lost_timeout_s
 DIAGNOSTICS_PERIOD_S = 0.05
@@ -477,29 +480,37 @@ def test_the_sim_bridge_killed_and_restarted_puts_the_controller_in_safe_mode_an
         mode_without_bridge = statuses[statuses.index(SAFE):] if SAFE in statuses else statuses
         safe_window = listener.first_window(SAFE, killed)
         safe_lines = log_times(log, "SAFE MODE", after=killed)
-        restarted = time.time()
         # (over UDP too: Fast DDS's shared memory may deliver nothing between a participant started after another
         # was SIGKILLed and the others, as for the restarted estimator below)
-        bridge_log = tmp_path / "bridge2.log"
-        with node_process(PYTHON, bridge_args, domain, bridge_log, **UDP_ONLY) as bridge:
-            deadline = time.monotonic() + 60
-            # Until discovery has matched the bridge's command subscription, the bridge holds t = 0 and repeats its
-            # state every 0.1 s: the controller holds for the 20 ms after each and is in safe mode in between.
-            # Judged from the first hold after the bridge has taken a command (it steps from then on).
-            while not (log_times(bridge_log, "/effort_controller/commands: commands flowing")
-                       and log_times(log, hold_text, after=restarted)) and time.monotonic() < deadline:
-                assert controller.poll() is None and bridge.poll() is None, log.read_text()
-                listener.listen(0.1)
-            held_again = log_times(log, hold_text, after=restarted)
-            stepping = log_times(bridge_log, "/effort_controller/commands: commands flowing")
-            assert stepping, f"the new bridge took no command:\n{bridge_log.read_text()[-3000:]}"
-            while not log_times(log, hold_text, after=stepping[0]) and time.monotonic() < deadline:
-                listener.listen(0.1)
-            listener.listen(0.2)
-            first_status = listener.latest()
-            listener.listen(2.0)
-            last_status = listener.latest()
-            assert controller.poll() is None and bridge.poll() is None
+        for attempt in range(1, RESTART_ATTEMPTS + 1):
+            restarted = time.time()
+            bridge_log = tmp_path / f"bridge{1 + attempt}.log"
+            with node_process(PYTHON, bridge_args, domain, bridge_log, **UDP_ONLY) as bridge:
+                deadline = time.monotonic() + 30
+                # Until discovery has matched the bridge's command subscription, the bridge holds t = 0 and repeats
+                # its state every 0.1 s: the controller holds for the 20 ms after each and is in safe mode in
+                # between. Judged from the first hold after the bridge has taken a command (it steps from then on).
+                while not (log_times(bridge_log, "/effort_controller/commands: commands flowing")
+                           and log_times(log, hold_text, after=restarted)) and time.monotonic() < deadline:
+                    assert controller.poll() is None and bridge.poll() is None, log.read_text()
+                    listener.listen(0.1)
+                held_again = log_times(log, hold_text, after=restarted)
+                stepping = log_times(bridge_log, "/effort_controller/commands: commands flowing")
+                if not stepping and attempt < RESTART_ATTEMPTS:
+                    # the controller got the new bridge's joint states, the bridge none of its commands in 30 s:
+                    # the middleware did not match a participant started after a SIGKILLed one (docs/safety.md)
+                    warnings.warn(f"restarted bridge {attempt} got no command in 30 s over UDP (Fast DDS did not "
+                                  "match it): starting another", stacklevel=1)
+                    continue
+                assert stepping, f"the new bridge took no command:\n{bridge_log.read_text()[-3000:]}"
+                while not log_times(log, hold_text, after=stepping[0]) and time.monotonic() < deadline:
+                    listener.listen(0.1)
+                listener.listen(0.2)
+                first_status = listener.latest()
+                listener.listen(2.0)
+                last_status = listener.latest()
+                assert controller.poll() is None and bridge.poll() is None
+                break
         listener.node.destroy_node()
     assert_clean(log)
     seq, _, tau = listener.commands.since(0)

@@ -35,6 +35,7 @@ invalid values of test/test_parameters.py.
 from __future__ import annotations
 
 import argparse
+import copy
 import difflib
 import functools
 import importlib.resources
@@ -591,10 +592,23 @@ def parse(tree: Mapping[str, Any], source: str = "<schema>") -> NodeSchema:
     return schema
 
 
-def load_resource(package: str, resource: str) -> NodeSchema:
-    """The schema shipped as package data ``resource`` of ``package`` (installed with it, colcon too)."""
+#: libyaml's parser where PyYAML has it (its wheels do): the same documents, several times faster to read
+SAFE_LOADER = getattr(yaml, "CSafeLoader", yaml.SafeLoader)
+
+
+@functools.cache
+def _schema_tree(package: str, resource: str) -> Any:
     path = importlib.resources.files(package).joinpath(resource)
-    return parse(yaml.safe_load(path.read_text(encoding="utf-8")), f"{package.replace('.', '/')}/{resource}")
+    return yaml.load(path.read_text(encoding="utf-8"), Loader=SAFE_LOADER)
+
+
+def load_resource(package: str, resource: str) -> NodeSchema:
+    """The schema shipped as package data ``resource`` of ``package`` (installed with it, colcon too).
+
+    The file is read once per process (an offline run reads every node's schema several times); each call
+    builds its own schema from a copy, so no caller shares a default's list with another."""
+    tree = copy.deepcopy(_schema_tree(package, resource))
+    return parse(tree, f"{package.replace('.', '/')}/{resource}")
 
 
 def load(node: str) -> NodeSchema:

@@ -33,8 +33,9 @@ PROVENANCE = "tune"
 EXPERIMENT_SCHEMA = schema.load_resource("flexbase_control.study", "schemas/experiment.yaml")
 
 
-class _Loader(yaml.SafeLoader):
-    """PyYAML's safe loader, reading ``1e-3`` as a number as rcl does (YAML 1.1 wants ``1.0e-3``)."""
+class _Loader(schema.SAFE_LOADER):
+    """PyYAML's safe loader (libyaml's parser where there is one), reading ``1e-3`` as a number as rcl does
+    (YAML 1.1 wants ``1.0e-3``)."""
 
 
 _Loader.add_implicit_resolver("tag:yaml.org,2002:float",
