@@ -120,10 +120,11 @@ class Run:
     seed: int
 
 
-def record(tmp_path: Path, sig: int, *params: str) -> Run:
-    """Start the recorder, publish, send ``sig`` at a random moment 0.8..2 s after it subscribed."""
+def record(tmp_path: Path, sig: int, *params: str, delay_s: float | None = None) -> Run:
+    """Start the recorder, publish, send ``sig`` at a random moment 0.8..2 s after it subscribed (or delay_s)."""
     seed = int.from_bytes(os.urandom(4), "little")
-    delay_s = random.Random(seed).uniform(0.8, 2.0)
+    if delay_s is None:
+        delay_s = random.Random(seed).uniform(0.8, 2.0)
     domain = fresh_domain_id()
     bag = tmp_path / "bag"
     log_path = tmp_path / "recorder.log"
@@ -183,6 +184,8 @@ def diagnostics_values(bag: Path) -> list[dict[str, str]]:
     out = []
     with AnyReader([bag]) as reader:
         conns = [c for c in reader.connections if c.topic == "/diagnostics"]
+        if not conns:
+            return out  # (messages(connections=[]) would be every topic's)
         for conn, _, raw in reader.messages(connections=conns):
             for st in reader.deserialize(raw, conn.msgtype).status:
                 if st.name == "recorder: bag":
@@ -250,6 +253,23 @@ def test_a_stop_signal_leaves_a_bag_with_every_message_up_to_the_signal(tmp_path
     assert 0 < int(last[f"{TOPIC_JOINT_STATES} messages"]) <= js.size
     assert int(last["write_failures"]) == 0
     print("recorder process CPU per message (us, per 1 s window):", [s["process_cpu_per_message_us"] for s in statuses])
+
+
+@pytest.mark.ros
+def test_a_bag_stopped_at_once_ends_with_the_recorders_last_status(tmp_path):
+    """Stopped 0.2 s after it subscribed, before its first 1 Hz status: the bag still holds its own last
+    status, published after the signal, with the counts of everything recorded up to the signal."""
+    run = record(tmp_path, signal.SIGINT, delay_s=0.2)
+    assert run.returncode == 0, run.log
+    js = sequence(read_bag(run.bag)[TOPIC_JOINT_STATES], "position", 0)
+    statuses = diagnostics_values(run.bag)
+    assert statuses, "no status of the recorder in its bag"
+    last = statuses[-1]
+    recorded_by_signal = (run.js_at_signal - 1) - js[0] + 1
+    counted = int(last[f"{TOPIC_JOINT_STATES} messages"])
+    # (the same 100 ms in flight as the stop test allows)
+    assert recorded_by_signal - 0.1 * JS_RATE_HZ <= counted <= js.size, (counted, recorded_by_signal, js.size)
+    assert last["path"] == str(run.bag) and int(last["write_failures"]) == 0
 
 
 def _log_time(log: str, text: str) -> float | None:

@@ -309,10 +309,27 @@ class Recorder(ManagedNode):
             self._discover()
 
     def deactivate(self) -> None:
-        """Write every message received until now, then close the bag."""
+        """Write every message received until now and a last status, then close the bag."""
         if self._recording:
             self._drain_until_idle(self.stop_drain_s)
+            self.record_final_status()
         self._close_bag()
+
+    def record_final_status(self, limit_s: float = 0.2) -> None:
+        """Publish a last /diagnostics status with the bag's counts and write it into the bag as it comes back.
+
+        The recorder records /diagnostics too; without this a bag stopped within a second of its start (before
+        the first 1 Hz status) would hold none of its own statuses, and every bag would miss its last second."""
+        if not self._recording or not self.context.ok():
+            return
+        topic = self._topics.get(TOPIC_DIAGNOSTICS)
+        self._publish_diagnostics()
+        if topic is None or topic.subscription is None:
+            return
+        before, deadline = topic.messages, time.monotonic() + limit_s
+        while topic.messages == before and time.monotonic() < deadline:
+            self.drain()
+            time.sleep(0.001)
 
     def release(self) -> None:
         """Close the bag if one is open (the base class destroys the subscriptions and timers)."""
@@ -641,6 +658,7 @@ def spin_recorder(node: Recorder) -> None:
                 executor.spin_once(timeout_sec=0.002)
                 if node.message_count() != count:
                     count, last_change = node.message_count(), time.monotonic()
+            node.record_final_status()
             node.get_logger().info(f"{node.stop_requested}: stopping")
     finally:
         executor.remove_node(node)
