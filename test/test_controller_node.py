@@ -163,20 +163,23 @@ class Harness:
     def latest_diagnostics(self) -> dict[str, str]:
         return self.diagnostics[-1][1] if self.diagnostics else {}
 
-    def status_from(self, published_after: float, limit_s: float = 10.0, **run_kwargs) -> dict[str, str]:
-        """The first status the controller published at or after ``published_after`` (time.time()), running
-        the inputs (``run_kwargs``) until it comes.
+    def status_from(self, published_after: float, until=None, limit_s: float = 10.0, **run_kwargs) -> dict[str, str]:
+        """The first status the controller published at or after ``published_after`` (time.time()) for which
+        ``until(values)`` holds (any, without it), running the inputs (``run_kwargs``) until it comes.
 
         /diagnostics is reliable, and a reliable reader hands on nothing after a lost sample until the writer's
         next heartbeat resends it, seconds later: on a busy machine the newest status taken can be old."""
-        seen = 0
+        seen, last = 0, None
         deadline = time.monotonic() + limit_s
         while True:
             for _now, values, sent in self.diagnostics[seen:]:
                 if sent >= published_after:
-                    return values
+                    last = values
+                    if until is None or until(values):
+                        return values
             seen = len(self.diagnostics)
-            assert time.monotonic() < deadline, f"no status published after {published_after:.3f} in {limit_s} s"
+            assert time.monotonic() < deadline, (f"no status published after {published_after:.3f} that holds in "
+                                                 f"{limit_s} s; the last: {last}")
             self.run(0.02, **run_kwargs)
 
 
@@ -305,7 +308,12 @@ def test_law_switch_takes_effect_at_the_next_cycle_and_bad_values_are_refused(ru
 def test_watchdog_enters_safe_mode_when_joint_states_stop_and_leaves_it_when_they_return(running):
     harness, proc, tmp = running
     harness.run(0.3)
-    assert harness.status_from(time.time())["mode"] == "run"
+    # (back in run within the wait: a busy machine may hold a joint state up into a moment of safe mode)
+    harness.status_from(time.time(), until=lambda d: d["mode"] == "run")
+    # and its torque steady (no longer rate-limited back from such a moment) before the joint states stop
+    steady = lambda: len(harness.commands) >= 30 and all(  # noqa: E731
+        np.abs(tau - harness.commands[-1][1]).max() <= 1e-6 for _, tau, _ in harness.commands[-30:])
+    assert harness.run_until(steady, 5.0), "no steady torque with the joint states flowing"
     before = harness.commands[-1][1]
     harness.commands.clear()
     last = harness.last_joint_stamp
@@ -333,7 +341,7 @@ def test_watchdog_enters_safe_mode_when_joint_states_stop_and_leaves_it_when_the
     assert harness.status_from(max([first_safe, *old_after]), joints=False)["mode"] == "safe"
     assert "SAFE MODE" in (tmp / "controller.log").read_text()
     harness.run(0.3)
-    assert harness.status_from(time.time())["mode"] == "run"
+    harness.status_from(time.time(), until=lambda d: d["mode"] == "run")
     assert proc.poll() is None
 
 
