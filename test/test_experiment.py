@@ -7,6 +7,7 @@ import gc
 import json
 import math
 import os
+import subprocess
 import sys
 
 import matplotlib.image
@@ -113,6 +114,27 @@ def test_workers_fork_only_without_ros_middleware_in_the_process(monkeypatch):
     assert executor.worker_start_method() == "spawn"
     monkeypatch.delitem(sys.modules, "rclpy")
     assert executor.worker_start_method() == ("fork" if sys.platform.startswith("linux") else "spawn")
+
+
+@pytest.mark.skipif(not sys.platform.startswith("linux"), reason="workers fork only on Linux")
+def test_the_offline_commands_load_no_ros_middleware_so_their_workers_fork():
+    """The offline tools read the nodes' parameter schemas; doing so must not import rclpy, or every worker
+    of --jobs is spawned and imports the package afresh (1.3 s each, a 1 s run's worth)."""
+    code = ("import sys, importlib\n"
+            "for name in sys.argv[1:]:\n"
+            "    importlib.import_module(name)\n"
+            "from flexbase_control.study.config import check_files\n"
+            "check_files([])\n"
+            "from flexbase_control.study.experiment import Scenario\n"
+            "Scenario.load('release')\n"
+            "from flexbase_control.study.executor import worker_start_method\n"
+            "print(sorted(m for m in sys.modules if m.split('.')[0] in ('rclpy', 'rcl_interfaces')))\n"
+            "print(worker_start_method())\n")
+    modules = [f"flexbase_control.cli.{name}" for name in ("experiment", "sweep", "tune", "reproduce", "analyze")]
+    done = subprocess.run([sys.executable, "-c", code, *modules], capture_output=True, text=True, check=True)
+    loaded, method = done.stdout.strip().splitlines()
+    assert loaded == "[]"
+    assert method == "fork"
 
 
 @pytest.mark.parametrize("joint_speed, base_offset, reason", [

@@ -10,7 +10,6 @@ import math
 import sys
 import time
 from collections.abc import Callable, Iterable, Mapping, Sequence
-from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
@@ -27,6 +26,10 @@ from rclpy.impl.implementation_singleton import rclpy_implementation as _rclpy
 from rclpy.node import Node
 from rclpy.qos import DurabilityPolicy, HistoryPolicy, QoSProfile, ReliabilityPolicy
 
+from flexbase_control.ros.declarations import NodeStartError, ParamSpec
+
+__all__ = ["NodeStartError", "ParamSpec"]  # re-exported: the nodes take them from here
+
 #: high-rate topics: the latest sample is all that matters (README.md, "Topics")
 QOS_HIGH_RATE = QoSProfile(depth=1, history=HistoryPolicy.KEEP_LAST, reliability=ReliabilityPolicy.BEST_EFFORT,
                            durability=DurabilityPolicy.VOLATILE)
@@ -37,10 +40,6 @@ TOPIC_DIAGNOSTICS = "/diagnostics"
 TOPIC_CLOCK = "/clock"
 
 OK, WARN, ERROR = DiagnosticStatus.OK, DiagnosticStatus.WARN, DiagnosticStatus.ERROR
-
-
-class NodeStartError(RuntimeError):
-    """A node that cannot start (bad parameter, missing file); the message names the cause."""
 
 
 def stamp_to_s(stamp: TimeMsg) -> float:
@@ -60,19 +59,6 @@ def s_to_stamp(t_s: float) -> TimeMsg:
 def now_s(node: Node) -> float:
     """The node's clock (simulation time when use_sim_time is set) in seconds."""
     return node.get_clock().now().nanoseconds * 1e-9
-
-
-@dataclass(frozen=True)
-class ParamSpec:
-    """One declared parameter: dotted name, default (its type is the parameter's type) and meaning."""
-
-    name: str
-    default: Any
-    description: str
-    read_only: bool = False
-    #: accept any type at the ROS level and let the node validate it (so that an integer gain such as
-    #: ``ros2 param set /controller pa.kr_n_per_m 12000`` is taken, and a wrong type is refused by name)
-    dynamic_typing: bool = False
 
 
 def declare(node: Node, specs: Sequence[ParamSpec], also_known: Iterable[str] = (),

@@ -45,19 +45,22 @@ import sys
 from collections.abc import Iterable, Mapping, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 import yaml
-from rclpy.node import Node
-from rclpy.parameter import Parameter
 
-from flexbase_control.ros.common import NodeStartError, ParamSpec, declare, launch_params_files
+from flexbase_control.ros.declarations import NodeStartError, ParamSpec
 
-T = Parameter.Type
-#: the schema's type names and the ROS parameter types they declare
-TYPES: dict[str, T] = {
-    "bool": T.BOOL, "int": T.INTEGER, "double": T.DOUBLE, "string": T.STRING, "bool_array": T.BOOL_ARRAY,
-    "int_array": T.INTEGER_ARRAY, "double_array": T.DOUBLE_ARRAY, "string_array": T.STRING_ARRAY,
+if TYPE_CHECKING:
+    from rclpy.node import Node
+    from rclpy.parameter import Parameter
+
+# rclpy is imported only where a node is at hand: the offline tools read these schemas in processes that
+# must not load ROS (flexbase_control/ros/declarations.py says why)
+#: the schema's type names and the names of the ROS parameter types (rclpy's Parameter.Type) they declare
+TYPES: dict[str, str] = {
+    "bool": "BOOL", "int": "INTEGER", "double": "DOUBLE", "string": "STRING", "bool_array": "BOOL_ARRAY",
+    "int_array": "INTEGER_ARRAY", "double_array": "DOUBLE_ARRAY", "string_array": "STRING_ARRAY",
 }
 #: validator name: number of arguments
 VALIDATORS: dict[str, int] = {
@@ -142,9 +145,11 @@ class ParameterSchema:
     constraints: str = ""
 
     @property
-    def ros_type(self) -> T:
+    def ros_type(self) -> Parameter.Type:
         """The ROS parameter type (a dynamically typed parameter takes others too)."""
-        return TYPES[self.type]
+        from rclpy.parameter import Parameter
+
+        return Parameter.Type[TYPES[self.type]]
 
     @property
     def is_array(self) -> bool:
@@ -395,6 +400,8 @@ class NodeSchema:
         A parameter the files or overrides give the node that no schema knows is refused
         (:func:`check_unknown_parameters`), a warning with ``allow_unknown_parameters: true``.
         """
+        from flexbase_control.ros.common import declare
+
         values = declare(node, self.specs(), also_known=self.names(), log_ignored=False)
         check_unknown_parameters(node, self, allow=bool(values.get(ALLOW_UNKNOWN, False)))
         self.validate(values)
@@ -402,6 +409,8 @@ class NodeSchema:
 
     def declare_deferred(self, node: Node, name: str, default: Any) -> Any:
         """Declare a parameter whose default comes from the model (``default_from``), validated; its value."""
+        from flexbase_control.ros.common import declare
+
         spec = self[name].spec(default)
         value = declare(node, [spec], also_known=self.names(), log_ignored=False)[name]
         self.validate({name: value})
@@ -493,6 +502,7 @@ def _wildcard_names(node: Node) -> set[str]:
     wildcard ones. It is destroyed at once and has no publisher of its own.
     """
     from rclpy.impl.implementation_singleton import rclpy_implementation as rcl
+    from rclpy.parameter import Parameter
 
     context = node.context
     with context.handle:
@@ -514,6 +524,8 @@ def check_unknown_parameters(node: Node, schema: NodeSchema, allow: bool = False
     ``allow_unknown_parameters``) each problem is logged as a warning instead. Called by
     :meth:`NodeSchema.declare`; a node that declares in stages calls it once all are declared.
     """
+    from flexbase_control.ros.common import launch_params_files
+
     overrides = set(getattr(node, "_parameter_overrides", {}))
     unknown = {name for name in overrides if name not in schema and not is_ros_parameter(name)}
     problems: list[str] = []
