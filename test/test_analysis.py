@@ -13,7 +13,7 @@ from matplotlib.image import imread
 from scipy.integrate import quad
 from scipy.optimize import brentq
 
-from flexbase_control.bag import BagWriter
+from flexbase_control.bag import DDS_LOST_KEY, BagWriter
 from flexbase_control.cli.analyze import main
 from flexbase_control.core.model import RobotModel
 from flexbase_control.study.analysis import (
@@ -318,6 +318,23 @@ def test_signal_helpers_edge_cases():
     assert settling_time(t, ramp, 0.5, 0.2, min_dwell_s=0.6) is None
     overdamped = log_decrement(t, np.exp(-5 * t))
     assert overdamped["zeta"] is None and overdamped["peak_count"] == 0
+
+
+def test_a_bag_whose_recorder_lost_messages_says_so_in_its_metrics(tmp_path):
+    """The recorder node keeps the losses DDS reported in custom_data; metrics of such a bag describe the messages
+    kept, not the run, and must say so."""
+    whole = compute_metrics(release_bag(tmp_path / "whole", duration_s=1.0))
+    assert whole["messages_lost"] == 0 and not any("lost" in w for w in whole["warnings"])
+    lost = {"/joint_states": 12, "/flexbase/sim/base_truth": 4, "/diagnostics": 0}
+    lossy = release_bag(tmp_path / "lossy", duration_s=1.0, custom={**facts(), DDS_LOST_KEY: json.dumps(lost)})
+    m = compute_metrics(lossy)
+    assert m["messages_lost"] == 16
+    warning = next(w for w in m["warnings"] if "lost" in w)
+    assert "16 messages" in warning and "incomplete bag" in warning
+    assert "/joint_states" in warning and "/diagnostics" not in warning  # topics that lost none are not named
+    garbled = release_bag(tmp_path / "garbled", duration_s=1.0, custom={**facts(), DDS_LOST_KEY: "some"})
+    with pytest.raises(AnalysisError, match=DDS_LOST_KEY):
+        compute_metrics(garbled)
 
 
 def test_bad_facts_and_options_are_refused(tmp_path):

@@ -9,6 +9,7 @@ the type recorded in the bag.
 
 from __future__ import annotations
 
+import json
 from collections.abc import Iterable, Mapping, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -336,6 +337,27 @@ def bag_custom_data(path: str | Path) -> dict[str, str]:
     if not isinstance(custom, Mapping):
         raise BagError(f"{meta_path}: custom_data is not a mapping")
     return {str(k): str(v) for k, v in custom.items()}
+
+
+#: custom_data key where the recorder node keeps the losses the DDS layer reported: JSON {topic: count}
+DDS_LOST_KEY = "recorder.dds_lost"
+
+
+def recorder_losses(custom: Mapping[str, str]) -> dict[str, int]:
+    """{topic: messages lost before they reached the recorder} from a bag's custom_data ({} if none reported).
+
+    A value that is not a JSON mapping of counts is a BagError: a bag must not pass as complete on a
+    key nobody could read.
+    """
+    text = custom.get(DDS_LOST_KEY)
+    if not text:
+        return {}
+    try:
+        value = json.loads(text)
+        lost = {str(topic): int(count) for topic, count in value.items()}
+    except (ValueError, TypeError, AttributeError):
+        raise BagError(f"custom_data {DDS_LOST_KEY}: expected JSON {{topic: count}}, got {text!r}") from None
+    return {topic: count for topic, count in lost.items() if count}
 
 
 def update_custom_data(path: str | Path, values: Mapping[str, str]) -> None:

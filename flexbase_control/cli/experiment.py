@@ -113,6 +113,9 @@ def _main(argv: list[str]) -> int:
     print(f"metrics: {out / 'metrics.json'}")
     for law, m in metrics.items():
         print(f"  {law:4s} {metrics_line(m)}")
+    for law, m in metrics.items():
+        for warning in m.get("warnings") or ():  # an incomplete bag, say: its figures are not the run's
+            print(f"{PROG}: warning: [{law}] {warning}", file=sys.stderr, flush=True)
     if not args.no_report:
         bags = [done[law] for law in done] + [r.bag for r in results]
         for path in write_report(out, bags, scenario=args.scenario):

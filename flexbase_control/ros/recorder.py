@@ -103,7 +103,7 @@ from rosbags.interfaces import (
 )
 from rosbags.rosbag2 import WriterError
 
-from flexbase_control.bag import jazzy_typestore, qos_profile
+from flexbase_control.bag import DDS_LOST_KEY, jazzy_typestore, qos_profile
 from flexbase_control.bag.live import LiveBag
 from flexbase_control.bag.messages import FLOAT64_MULTI_ARRAY, JOINT_STATE, ODOMETRY, POSE_STAMPED
 from flexbase_control.ros import schema
@@ -149,8 +149,6 @@ KNOWN_TOPIC_TYPES: dict[str, str] = {**CONTRACT_TOPIC_TYPES, "/clock": "rosgraph
 #: every parameter: names, types, defaults, units, valid values (flexbase_control/ros/schemas/recorder.yaml)
 SCHEMA = schema.load("recorder")
 
-#: custom_data key where the recorder keeps the DDS-reported losses
-DDS_LOST_KEY = "recorder.dds_lost"
 
 _log = logging.getLogger(__name__)
 _NS_PER_S = 1_000_000_000

@@ -48,6 +48,9 @@ Definitions (after ``t_start_s`` unless stated otherwise):
   zeta = delta / sqrt(4 pi^2 + delta^2); null with fewer than two peaks of one sign. The
   noise floor is max(1e-5 m, 5 sigma), sigma estimated from the second differences of
   d_j (MAD / sqrt(6)), unless given as ``noise_floor_m``;
+- ``messages_lost``: how many messages the recorder node reported lost before they reached it
+  (custom_data ``recorder.dds_lost``; 0 for a bag without it), with a warning when not 0: the
+  metrics then come from an incomplete bag;
 - ``estimator_errors`` (``flexbase-analyze`` only): the estimate against the truth per phase,
   defined in :mod:`flexbase_control.study.estimator_errors`; null for a bag without both.
 """
@@ -63,7 +66,7 @@ from typing import Any
 
 import numpy as np
 
-from flexbase_control.bag import BagError, TopicData, bag_custom_data, read_bag
+from flexbase_control.bag import DDS_LOST_KEY, BagError, TopicData, bag_custom_data, read_bag, recorder_losses
 from flexbase_control.core.model import RobotModel
 from flexbase_control.core.stiffness import StiffnessError, stiffness_from_config
 from flexbase_control.study.signals import AnalysisError, log_decrement, rms, settling_time
@@ -224,6 +227,8 @@ class RunData:
     effort_joint_names: list[str] = field(default_factory=list)
     noise_floor_m: float | None = None
     warnings: list[str] = field(default_factory=list)
+    #: {topic: count} the recorder reported lost before the messages reached it (bag custom_data)
+    messages_lost: dict[str, int] = field(default_factory=dict)
 
     @property
     def source_topic(self) -> str:
@@ -269,6 +274,15 @@ def load_run(bag_path: str | Path, overrides: Mapping[str, Any] | None = None) -
         raise AnalysisError(str(exc)) from None
     facts = resolve_facts(custom, overrides)
     warnings: list[str] = []
+    try:
+        lost = recorder_losses(custom)
+    except BagError as exc:
+        raise AnalysisError(str(exc)) from None
+    if lost:
+        # a recorder that fell behind: its metrics describe the messages kept, not the run
+        warnings.append(f"the recorder lost {sum(lost.values())} messages before they reached it "
+                        f"({DDS_LOST_KEY}: {json.dumps(lost, sort_keys=True)}): the metrics come from an "
+                        "incomplete bag; run it again on a less busy machine")
     if facts.missing_from_bag:
         given = [k for k in facts.missing_from_bag if facts.source.get(k) == "option"]
         if "t_start_s" in facts.missing_from_bag and overrides.get("t_start_after_first_s") is not None:
@@ -361,7 +375,7 @@ def load_run(bag_path: str | Path, overrides: Mapping[str, Any] | None = None) -
                             f"[{t_base[0]}, {t_base[-1]}] s")
 
     run = RunData(bag_path=path, name=facts.law, facts=facts, base_topic=base_topic, base_t_s=t_base,
-                  base_b_m=b, deflection_m=deflection, robot=robot, warnings=warnings,
+                  base_b_m=b, deflection_m=deflection, robot=robot, warnings=warnings, messages_lost=lost,
                   base_axis_names=(list(robot.base_joint_names) if robot is not None
                                    else [f"axis {j}" for j in range(nb)]))
     if overrides.get("noise_floor_m") is not None:
@@ -489,6 +503,7 @@ def metrics_from_run(run: RunData) -> dict[str, Any]:
     metrics["facts"] = _json_facts(facts)
     metrics["facts_source"] = dict(facts.source)
     metrics["facts_missing_from_bag"] = list(facts.missing_from_bag)
+    metrics["messages_lost"] = sum(run.messages_lost.values())
     metrics["warnings"] = list(run.warnings)
     return metrics
 
