@@ -94,6 +94,35 @@ def test_a_known_latency_is_added_back():
     np.testing.assert_allclose(times[10:], 100.0 + np.arange(10, len(times)) / 1000.0, atol=1e-9)
 
 
+def test_a_node_held_up_does_not_measure_its_delay_as_an_offset():
+    """Messages received promptly but taken 2-5 ms late, in bursts every 5-40 ms (a node short of CPU, woken
+    late): judged by when they were taken, the offset (the largest stamp - arrival of a block) comes out
+    late by at least the shortest delay, and every capture time with it (2 ms is 1 mm of a base moving at
+    0.5 m/s); judged by their reception, it is the clock's, and so are the capture times."""
+    rng = np.random.default_rng(4)
+    offset_s, latency_s = 0.03, 200e-6
+    by_reception, by_take = ArrivalGuard(0.1), ArrivalGuard(0.1)
+    captured, times = [], []
+    received = 100.0 + latency_s + np.arange(2000) / 1000.0
+    wake, k = 100.0, 0
+    while k < received.size:
+        wake += rng.uniform(0.005, 0.04)
+        taken = wake + rng.uniform(0.002, 0.005)  # the node gets the CPU late; it reads its clock after taking
+        while k < received.size and received[k] <= wake:
+            capture = received[k] - latency_s
+            captured.append(capture)
+            times.append(by_reception.check_taken(capture + offset_s, taken, taken - 90.0, received[k]))
+            by_take.check_taken(capture + offset_s, taken, taken - 90.0)  # the middleware says nothing
+            k += 1
+    assert by_reception.offset_s == pytest.approx(offset_s - latency_s, abs=1e-9)
+    assert by_take.offset_s < offset_s - latency_s - 2e-3  # what the same messages give without receptions
+    np.testing.assert_allclose(times[200:], np.array(captured[200:]) + latency_s, atol=1e-9)
+    # a reception after the take (clocks that disagree) or none at all: the take is the arrival
+    guard = ArrivalGuard(0.1)
+    assert guard.check_taken(10.0, 10.001, 5.0, 10.5) == pytest.approx(10.001)
+    assert guard.offset_s == pytest.approx(-0.001)
+
+
 def test_stamps_beyond_the_tolerance_are_refused_and_not_measured():
     guard = ArrivalGuard(0.1)
     with pytest.raises(InputFault) as fault:

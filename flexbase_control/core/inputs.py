@@ -244,6 +244,16 @@ class ArrivalGuard:
         self._last_local = local
         return local
 
+    def check_taken(self, stamp_s: float, taken_s: float, steady_s: float, received_s: float = math.nan) -> float:
+        """:meth:`check` of a message the node took at ``taken_s`` (its wall clock; ``steady_s`` its monotonic
+        clock then) and the middleware received at ``received_s`` (NaN: not known): its capture time here.
+
+        The arrival is the reception. A node held up takes its messages late, and arrivals read when they
+        are taken would make the measured offset late by that delay, and every capture time with it.
+        """
+        arrival = received_s if received_s <= taken_s else taken_s  # (NaN compares False: taken_s)
+        return self.check(stamp_s, arrival, steady_s - (taken_s - arrival))
+
     def reset(self) -> None:
         """Forget the last stamp and the offset."""
         self.order.reset()

@@ -245,15 +245,20 @@ class SequenceGaps:
         self._last = sequence_number
 
 
-def take_all_raw(subscription, msg_type, gaps: SequenceGaps | None = None) -> list[bytes]:
+def take_all_raw(subscription, msg_type, gaps: SequenceGaps | None = None,
+                 received: list[float] | None = None) -> list[bytes]:
     """The bytes of every message waiting on a raw ``subscription``, oldest first; ``gaps`` sees their
-    publication sequence numbers."""
+    publication sequence numbers, and ``received`` gets, per message, when the middleware received it
+    (the system clock, s; NaN where the middleware does not say)."""
     taken = []
     take = subscription.handle.take_message
     while (item := take(msg_type, True)) is not None:
         taken.append(item[0])
         if gaps is not None:
             gaps.see(item[1].get("publication_sequence_number"))
+        if received is not None:
+            ns = item[1].get("received_timestamp") or 0
+            received.append(ns * 1e-9 if ns > 0 else math.nan)
     return taken
 
 

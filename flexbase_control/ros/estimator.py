@@ -80,11 +80,12 @@ negative interval; it is counted (``clock_resets``) and logged.
 Clocks: under ``use_sim_time`` the stamps are the capture times. Under the wall clock the camera
 and the robot stamp with clocks of their own: each stamp is checked against its arrival (within
 ``inputs.max_clock_offset_s``, and for order), each topic's clock offset is measured from arrival
-times (core.inputs.ArrivalGuard, shown on /diagnostics), and with ``inputs.clock_offset: measured``
-the filter takes a message at its capture time in this node's clock, the stamp less the offset
-(``inputs.marker_latency_s``, the camera's own latency, which arrivals cannot tell from an offset,
-added back), so that the latency compensation predicts from the capture; with ``zero`` the stamps
-are the capture times (synchronised clocks).
+times (core.inputs.ArrivalGuard, shown on /diagnostics; the arrival is when the middleware received
+the message, so that a node held up does not measure its own delay as an offset), and with
+``inputs.clock_offset: measured`` the filter takes a message at its capture time in this node's
+clock, the stamp less the offset (``inputs.marker_latency_s``, the camera's own latency, which
+arrivals cannot tell from an offset, added back), so that the latency compensation predicts from
+the capture; with ``zero`` the stamps are the capture times (synchronised clocks).
 """
 
 from __future__ import annotations
@@ -555,9 +556,11 @@ class EstimatorNode(ManagedNode):
         One naming no joint at all is not another device's but a broken message: the reader counts it, as it
         counts bytes that are no JointState (malformed).
         """
-        for raw in reversed(take_all_raw(self.sub_joints, JointState)):
+        received: list[float] = []
+        taken = take_all_raw(self.sub_joints, JointState, received=received)
+        for raw, received_s in zip(reversed(taken), reversed(received), strict=True):
             try:
-                msg = JointStateInput(self._joint_wire, raw)
+                msg = JointStateInput(self._joint_wire, raw, received_s)
             except WireError as exc:
                 self.faults.report(TOPIC_JOINT_STATES, "malformed", str(exc))
                 continue
@@ -572,8 +575,9 @@ class EstimatorNode(ManagedNode):
         while not self._stop.is_set() and self.context.ok():
             try:
                 waiter.wait(next_idle - time.monotonic())
-                taken = take_all_raw(self.sub_marker, PoseStamped, self.marker_gaps)
-                markers = [PoseStampedInput(raw) for raw in taken]
+                received: list[float] = []
+                taken = take_all_raw(self.sub_marker, PoseStamped, self.marker_gaps, received)
+                markers = [PoseStampedInput(raw, t) for raw, t in zip(taken, received, strict=True)]
                 woke = time.monotonic()
             except Exception as exc:
                 if not self.context.ok() or self._stop.is_set():
@@ -691,7 +695,9 @@ class EstimatorNode(ManagedNode):
             if tag[1] == newest:
                 return markers, latest
             if tag[1] > newest:  # a marker sent with it is still on its way
-                more = [PoseStampedInput(raw) for raw in take_all_raw(self.sub_marker, PoseStamped, self.marker_gaps)]
+                received: list[float] = []
+                taken = take_all_raw(self.sub_marker, PoseStamped, self.marker_gaps, received)
+                more = [PoseStampedInput(raw, t) for raw, t in zip(taken, received, strict=True)]
                 if more:
                     markers = markers + more
                     newest = max(newest, *(m.stamp_ns for m in more))
@@ -799,21 +805,23 @@ class EstimatorNode(ManagedNode):
             position = check_vector((x, y, z), HUGE_DISTANCE_M, "the marker position")
         if not (isfinite(ox) and isfinite(oy) and isfinite(oz) and isfinite(ow)):
             raise InputFault("non_finite", "NaN or Inf in the marker orientation")
-        stamp = self._checked_time(msg.stamp_s, now, self.marker_stamps, self.marker_arrivals)
+        stamp = self._checked_time(msg.stamp_s, now, self.marker_stamps, self.marker_arrivals, msg.received_s)
         return stamp, self._S_T @ (position - self.marker_origin)
 
-    def _checked_time(self, stamp: float, now: float, guard: StampGuard, arrivals: ArrivalGuard | None) -> float:
+    def _checked_time(self, stamp: float, now: float, guard: StampGuard, arrivals: ArrivalGuard | None,
+                      received_s: float = math.nan) -> float:
         """The time of a message stamped ``stamp`` in the filter's clock, its stamp checked (InputFault).
 
         Simulation time: the stamp, checked against now (the guard, last: it remembers what it accepts).
-        Wall clock: checked against the arrival (now), then the capture time in this node's clock (the
-        stamp with inputs.clock_offset zero), which must lie within history_s.
+        Wall clock: checked against its arrival (when the middleware received it, ``received_s``, else
+        now: ArrivalGuard.check_taken), then the capture time in this node's clock (the stamp with
+        inputs.clock_offset zero), which must lie within history_s of now.
         """
         if arrivals is None:
             self._check_age(stamp, now)
             guard.check(stamp, now)
             return stamp
-        local = arrivals.check(stamp, now, self._steady_s)
+        local = arrivals.check_taken(stamp, now, self._steady_s, received_s)
         if not self.offset_measured:
             local = stamp
         self._check_age(local, now)
@@ -825,7 +833,7 @@ class EstimatorNode(ManagedNode):
             if read is None:
                 return  # another device's joints only
             q_m, dq_m = read
-            stamp = self._checked_time(msg.stamp_s, now, self.joint_stamps, self.joint_arrivals)
+            stamp = self._checked_time(msg.stamp_s, now, self.joint_stamps, self.joint_arrivals, msg.received_s)
         except InputFault as fault:
             self.faults.report(TOPIC_JOINT_STATES, fault.kind, fault.detail)
             return

@@ -146,9 +146,11 @@ class PoseStampedInput:
     docs/performance.md), which was most of what taking a marker cost.
     """
 
-    __slots__ = ("error", "frame_id", "orientation", "position", "stamp_ns", "stamp_s")
+    __slots__ = ("error", "frame_id", "orientation", "position", "received_s", "stamp_ns", "stamp_s")
 
-    def __init__(self, raw: bytes):
+    def __init__(self, raw: bytes, received_s: float = math.nan):
+        #: when the middleware received it (system clock, s; NaN: not known)
+        self.received_s = received_s
         try:
             buf = _check(raw)
             sec, nanosec = _STAMP.unpack_from(buf, 4)
@@ -173,11 +175,13 @@ class JointStateInput:
     """One sensor_msgs/JointState from its bytes (read by a :class:`JointStateWire`): stamp, frame (a lockstep
     bridge's tag), names, positions and velocities, kept after the wire reads the next message."""
 
-    __slots__ = ("frame_id", "name", "position", "stamp_s", "velocity")
+    __slots__ = ("frame_id", "name", "position", "received_s", "stamp_s", "velocity")
 
-    def __init__(self, wire: JointStateWire, raw: bytes):
+    def __init__(self, wire: JointStateWire, raw: bytes, received_s: float = math.nan):
         self.stamp_s, self.name, self.position, self.velocity, _ = wire.read(raw)
         self.frame_id = wire.frame_id
+        #: when the middleware received it (system clock, s; NaN: not known)
+        self.received_s = received_s
 
 
 def read_clock(raw: bytes) -> float:
