@@ -393,9 +393,11 @@ def test_holds_the_last_command_and_brakes_within_5_ms_of_the_timeout(tmp_path):
         last_sent, sent = 0.0, 0
         while time.monotonic() < sent_until:
             if time.monotonic() - last_sent > 0.0005:
+                sending_ns = time.time_ns()
                 probe.command(command)
                 last_sent, sent = time.monotonic(), sent + 1
-                last_sent_ns = time.time_ns()
+                # the last send lies between the two: a probe held up right after it returns from the send
+                last_sending_ns, last_sent_ns = sending_ns, time.time_ns()
             taken.extend(probe.take("/joint_states"))
             time.sleep(0.0002)
         time.sleep(0.1)
@@ -414,25 +416,29 @@ def test_holds_the_last_command_and_brakes_within_5_ms_of_the_timeout(tmp_path):
     # the second was seen braked); a tenth of the second's joint states carrying the command shows it held
     assert matches[running].sum() >= 300, "the held command is not what the joints get"
     # in realtime pacing the timeout runs on the wall clock: compare when the bridge published
-    # (DDS source timestamps) with when the last command left the probe (same system clock). The joint states
-    # that carry the command after it was sent are the last command's (a probe held up before its last send
-    # can find the brakes on already, from the command before: those zeros come first, and end with it).
+    # (DDS source timestamps) with when the last command left the probe (same system clock), which lies between
+    # last_sending_ns and last_sent_ns. The joint states that carry the command from then on are the last
+    # command's (a probe held up before its last send can find the brakes on already, from the command before:
+    # those zeros come first, and end with it; one held up after it finds the command's joint states published
+    # before it read the clock again).
     published_ns = np.array([info["source_timestamp"] for _m, info in taken])
-    tail = published_ns > last_sent_ns
+    tail = published_ns > last_sending_ns
     assert np.any(matches & tail), "the last command never reached the joints"
     last_held = np.flatnonzero(matches & tail)[-1]
     zero = brakes & (np.arange(len(taken)) > last_held)
     assert zero.any(), "the torque was not zeroed after the commands stopped"
     first_zero = np.argmax(zero)
-    delay_s = (published_ns[first_zero] - last_sent_ns) * 1e-9
-    print(f"zero torque published {1e3 * delay_s:.2f} ms (wall) after the last command was sent")
+    delay_s = (published_ns[first_zero] - last_sent_ns) * 1e-9  # at most the delay after the last send
+    delay_from_sending_s = (published_ns[first_zero] - last_sending_ns) * 1e-9  # at least that delay
+    print(f"zero torque published {1e3 * delay_s:.2f}-{1e3 * delay_from_sending_s:.2f} ms (wall) after the last "
+          "command was sent")
     # held until the 5 ms timeout (one lost command allowed), zero within 5 ms after it; brakes stay on
-    assert 0.005 - 0.001 <= delay_s
+    assert 0.005 - 0.001 <= delay_from_sending_s
     assert brakes[first_zero:].all()
     # the bridge's own steps show a stall: a gap of more than 10 ms between its joint states after the last
     # command (it publishes one every 0.33 ms) means it was starved of CPU, and reacted late like any watchdog
     window = published_ns[tail & (published_ns <= published_ns[first_zero])]
-    stalled = np.diff(np.concatenate([[last_sent_ns], window])).max() > 10e6
+    stalled = np.diff(np.concatenate([[last_sending_ns], window])).max() > 10e6
     if delay_s > 0.005 + 0.005 and (busy_before or stalled):
         warnings.warn(f"zero torque only {1e3 * delay_s:.1f} ms after the last command on a busy machine",
                       stacklevel=1)
