@@ -568,6 +568,12 @@ class EstimatorNode(ManagedNode):
                 return msg
         return None
 
+    def _take_markers(self) -> list[PoseStampedInput]:
+        """Every waiting marker, read from its bytes, with when the middleware received it."""
+        received: list[float] = []
+        taken = take_all_raw(self.sub_marker, PoseStamped, self.marker_gaps, received)
+        return [PoseStampedInput(raw, t) for raw, t in zip(taken, received, strict=True)]
+
     # ------------------------------------------------------------------ loop
     def _run(self) -> None:
         waiter = MessageWaiter(self.sub_marker, self.context)  # no executor in the 1 kHz path
@@ -575,9 +581,7 @@ class EstimatorNode(ManagedNode):
         while not self._stop.is_set() and self.context.ok():
             try:
                 waiter.wait(next_idle - time.monotonic())
-                received: list[float] = []
-                taken = take_all_raw(self.sub_marker, PoseStamped, self.marker_gaps, received)
-                markers = [PoseStampedInput(raw, t) for raw, t in zip(taken, received, strict=True)]
+                markers = self._take_markers()
                 woke = time.monotonic()
             except Exception as exc:
                 if not self.context.ok() or self._stop.is_set():
@@ -695,9 +699,7 @@ class EstimatorNode(ManagedNode):
             if tag[1] == newest:
                 return markers, latest
             if tag[1] > newest:  # a marker sent with it is still on its way
-                received: list[float] = []
-                taken = take_all_raw(self.sub_marker, PoseStamped, self.marker_gaps, received)
-                more = [PoseStampedInput(raw, t) for raw, t in zip(taken, received, strict=True)]
+                more = self._take_markers()
                 if more:
                     markers = markers + more
                     newest = max(newest, *(m.stamp_ns for m in more))
