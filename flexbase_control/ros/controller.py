@@ -624,7 +624,8 @@ class ControllerNode(ManagedNode):
         tau = self.core.step(now, self.q_m, self.dq_m, self.base if self.have_base else None, joint_age, base_age)
         self.pub_command.publish(self.command.write(tau[self._command_order]))
         self.cycles_published += 1
-        if self._handover_left:
+        # only a cycle stepped in the handover counts: one stepped just before deactivate() set it may publish after
+        if self._handover_left and self.core.mode == MODE_HANDOVER:
             self._handover_left -= 1
             if not self._handover_left:
                 self._handover_done.set()
