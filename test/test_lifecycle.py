@@ -30,6 +30,7 @@ from flexbase_control.core.coordinates import Coordinates
 from flexbase_control.core.model import RobotModel
 from flexbase_control.core.stiffness import LinearStiffness
 from flexbase_control.paths import config_dir
+from flexbase_control.ros import lifecycle
 from flexbase_control.ros.lifecycle import LifecycleClient
 
 pytestmark = pytest.mark.ros
@@ -363,3 +364,37 @@ def test_a_query_whose_answer_is_lost_is_asked_again(monkeypatch):
             thread.join(timeout=5.0)
             node.destroy_node()
             server.destroy_node()
+
+
+def test_activating_freezes_what_start_up_made_out_of_the_collectors_passes():
+    """A full pass of the cyclic collector walks every object of the process and stops every thread meanwhile: what
+    configure made (a cycle here, as a model or message types hold them) is frozen out of its passes once the node
+    is activated, what the running node makes later is not, and a cleanup hands the frozen objects back."""
+    import gc
+
+    from flexbase_control.ros.lifecycle import ManagedNode
+
+    class Probe(ManagedNode):
+        def configure(self) -> None:
+            self.start_up = {"cycle": []}
+            self.start_up["cycle"].append(self.start_up)
+
+    def walked(obj: object) -> bool:
+        return any(o is obj for o in gc.get_objects())
+
+    with ros_context(fresh_domain_id()) as context:
+        node = Probe("freeze_probe", context=context, enable_rosout=False, start_parameter_services=False)
+        try:
+            assert node.trigger_configure() == lifecycle.SUCCESS
+            assert walked(node.start_up)
+            assert node.trigger_activate() == lifecycle.SUCCESS
+            later = {"cycle": []}
+            later["cycle"].append(later)
+            assert not walked(node.start_up) and gc.get_freeze_count() > 0
+            assert walked(later)
+            assert node.trigger_deactivate() == lifecycle.SUCCESS
+            assert node.trigger_cleanup() == lifecycle.SUCCESS
+            assert gc.get_freeze_count() == 0 and walked(node.start_up)
+        finally:
+            gc.unfreeze()
+            node.destroy_node()

@@ -26,6 +26,7 @@ PyPI): get a node's state, list its available transitions, trigger one, list the
 
 from __future__ import annotations
 
+import gc
 import time
 import traceback
 from collections.abc import Iterable, Sequence
@@ -51,6 +52,19 @@ FINALIZED_LINGER_S = 0.5
 TRANSITION_TIMEOUT_S = 180.0
 #: how the log levels of /rosout are numbered (rcl_interfaces/msg/Log)
 _LOG_WARN = Log.WARN
+
+
+def freeze_start_up_objects() -> None:
+    """Collect once, then leave every object alive now out of the cyclic garbage collector's later passes.
+
+    A node's start-up leaves some 150,000 objects that live as long as it does (modules, the model, the
+    compiled kernels, message types). A full pass of the collector walks them all, about 60 ms on an AMD
+    EPYC, and stops every thread of the process meanwhile: once the loops run, the first such pass came
+    in the controller's 3 kHz loop (docs/performance.md). Frozen, they are not walked again; what the
+    loops allocate later is collected as before.
+    """
+    gc.collect()
+    gc.freeze()
 
 
 def autostart_override(node: Any, default: bool = True) -> bool:
@@ -197,6 +211,7 @@ class ManagedNode(LifecycleNode):
     def on_activate(self, state: Any) -> TransitionCallbackReturn:
         """activate(), then the lifecycle publishers are enabled."""
         self.lifecycle_failure = ""
+        freeze_start_up_objects()
         try:
             self.activate()
         except Exception as exc:
@@ -220,6 +235,7 @@ class ManagedNode(LifecycleNode):
         """Release everything configure made; the node is unconfigured and can be configured again."""
         self.lifecycle_failure = ""
         self._release_all()
+        gc.unfreeze()  # what configure made and release let go of may hold reference cycles: collectable again
         self.get_logger().info("cleaned up (unconfigured)")
         return super().on_cleanup(state)
 
