@@ -10,11 +10,12 @@ from __future__ import annotations
 
 import math
 import time
+import warnings
 
 import numpy as np
 import pytest
 from rclpy.serialization import serialize_message
-from rosutil import fresh_domain_id, node_process
+from rosutil import fresh_domain_id, machine_busy, node_process
 from rosutil import test_context as ros_context
 from sensor_msgs.msg import JointState
 from test_controller_node import Q_HELD, Harness, _torques_of
@@ -99,7 +100,16 @@ controller:
             assert h.run_until(lambda: int(h.latest_diagnostics()["cycles_in_run"]) > int(before["cycles_in_run"]),
                                10.0)
             after = h.latest_diagnostics()
-            assert after["mode"] == "run" and int(after["faults_total"]) == 0, after
+            faults = {key: int(count) for key, count in after.items() if key.startswith("fault ")}
+            assert sum(faults.values()) == int(after["faults_total"]), after
+            # a message held up on its way for longer than a clock may be off (0.1 s) is refused as stale, as it
+            # should be: a machine busy with other work held one up for 0.33 s once (beside stress-ng, every input
+            # of the same moment alike); no other devices' message is a fault of any kind
+            late = {key: count for key, count in faults.items() if key.endswith(" stale_stamp")}
+            assert after["mode"] == "run" and not set(faults) - set(late), after
+            if late:
+                assert machine_busy(), late
+                warnings.warn(f"inputs delivered late on a busy machine, refused as stale: {late}", stacklevel=1)
             assert h.gripper_sent > 1000
             np.testing.assert_allclose(h.commands[-1][1], expected, atol=1e-6)
         finally:
