@@ -57,7 +57,7 @@ _LOG_WARN = Log.WARN
 def freeze_start_up_objects() -> None:
     """Collect once, then leave every object alive now out of the cyclic garbage collector's later passes.
 
-    A node's start-up leaves some 150,000 objects that live as long as it does (modules, the model, the
+    A node's start-up leaves 100,000 to 200,000 objects that live as long as it does (modules, the model, the
     compiled kernels, message types). A full pass of the collector walks them all, about 60 ms on an AMD
     EPYC, and stops every thread of the process meanwhile: once the loops run, the first such pass came
     in the controller's 3 kHz loop (docs/performance.md). Frozen, they are not walked again; what the

@@ -70,7 +70,6 @@ core on this 2-core machine (flexbase-bench); with an executor callback per mess
 from __future__ import annotations
 
 import contextlib
-import gc
 import importlib
 import json
 import logging
@@ -121,7 +120,7 @@ from flexbase_control.ros.common import (
     run_node,
     status,
 )
-from flexbase_control.ros.lifecycle import ManagedNode
+from flexbase_control.ros.lifecycle import ManagedNode, freeze_start_up_objects
 from flexbase_control.topics import (
     TOPIC_BASE_STATE,
     TOPIC_BASE_TRUTH,
@@ -631,10 +630,9 @@ def spin_recorder(node: Recorder) -> None:
     rclpy.signals.uninstall_signal_handlers()
     for sig in (signal.SIGINT, signal.SIGTERM):
         signal.signal(sig, on_signal)
-    # the start-up objects (message definitions above all) never die: keeping them out of the
-    # collector's scans avoids full-collection pauses of tens of ms while recording
-    gc.collect()
-    gc.freeze()
+    # as at activation (ManagedNode): an autostarted recorder opened its bag after that freeze, and the bag's
+    # writer and message definitions never die either
+    freeze_start_up_objects()
     try:
         next_spin = 0.0
         while node.context.ok() and not node.stop_requested and not node.failed and not node.finalized:
