@@ -86,8 +86,11 @@ MARKER_NOISE_M = 2e-4
 JOINT_TIMEOUT_S = 0.02
 #: the environment of a node process that talks over UDP only (no Fast DDS shared memory)
 UDP_ONLY = {"FASTDDS_BUILTIN_TRANSPORTS": "UDPv4"}
-#: bridges started after the SIGKILLed one: a second when the middleware never matches the first (docs/safety.md)
+#: bridges or estimators started after the SIGKILLed one: a second when the middleware never matches the first
+#: (docs/safety.md)
 RESTART_ATTEMPTS = 2
+#: how long a restarted node may take to be matched before another is started (seconds; start-up included)
+RESTART_WAIT_S = 60.0
 BASE_TIMEOUT_S = 0.15
 LOST_TIMEOUT_S = EstimatorConfig().lost_timeout_s
 DIAGNOSTICS_PERIOD_S = 0.05
@@ -688,17 +691,33 @@ def test_the_estimator_killed_falls_back_to_ci_and_a_new_one_resumes(system):
         h.run(0.05)
     held = h.commands_in_mode(FALLBACK, settle, killed, time.time())
     assert len(held) > 0 and np.abs(held - system.torque[FALLBACK](Q_HELD)).max() <= ATOL_NM
-    started = time.time()
     # the new estimator talks over UDP: Fast DDS's shared-memory transport may deliver nothing to a participant
     # started after another was SIGKILLed (eProsima/Fast-DDS#5053, #5469; seen once here: the new estimator
-    # received no marker for 60 s), a fault of the middleware, not of the fallback and resume checked here
-    with estimator_process(system.tmp, system.domain, sim_time=False, log_name="estimator2",
-                           **UDP_ONLY) as new_estimator:
-        system.estimators.append(new_estimator)
-        _wait_running(h, "pa", 180.0)
-        resumed = log_times(log, "running pa", after=started)
-        h.run(0.3)
-        assert new_estimator.poll() is None
+    # received no marker for 60 s), a fault of the middleware, not of the fallback and resume checked here.
+    # Over UDP, beside stress-ng in a full run, a new estimator once received no marker for 180 s either, as a
+    # new bridge once got no command (docs/safety.md): then one more is started, as the bridge test does.
+    for attempt in range(1, RESTART_ATTEMPTS + 1):
+        started = time.time()
+        name = f"estimator{1 + attempt}"
+        with estimator_process(system.tmp, system.domain, sim_time=False, log_name=name,
+                               **UDP_ONLY) as new_estimator:
+            system.estimators.append(new_estimator)
+            try:
+                _wait_running(h, "pa", RESTART_WAIT_S if attempt < RESTART_ATTEMPTS else 180.0)
+            except AssertionError:
+                if attempt == RESTART_ATTEMPTS:
+                    raise
+                took_markers = log_times(system.tmp / f"{name}.log", "base estimate ok")
+                warnings.warn(f"restarted estimator {attempt}: the controller not running pa on it in "
+                              f"{RESTART_WAIT_S:g} s over UDP ("
+                              + ("it took markers, its estimates did not reach the controller" if took_markers
+                                 else "it received no marker")
+                              + ": Fast DDS did not match it): starting another", stacklevel=1)
+                continue
+            resumed = log_times(log, "running pa", after=started)
+            h.run(0.3)
+            assert new_estimator.poll() is None
+            break
     seq, _, tau = h.commands.since(first)
     largest = check_commands(seq, tau, system.limits)
     assert system.controller.poll() is None
