@@ -86,9 +86,9 @@ MARKER_NOISE_M = 2e-4
 JOINT_TIMEOUT_S = 0.02
 #: the environment of a node process that talks over UDP only (no Fast DDS shared memory)
 UDP_ONLY = {"FASTDDS_BUILTIN_TRANSPORTS": "UDPv4"}
-#: bridges or estimators started after the SIGKILLed one: a second when the middleware never matches the first
+#: bridges or estimators started after the SIGKILLed one: another each time the middleware does not match one
 #: (docs/safety.md)
-RESTART_ATTEMPTS = 2
+RESTART_ATTEMPTS = 3
 #: how long a restarted node may take to be matched before another is started (seconds; start-up included)
 RESTART_WAIT_S = 60.0
 BASE_TIMEOUT_S = 0.15
