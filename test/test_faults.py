@@ -675,7 +675,19 @@ def test_the_estimator_killed_falls_back_to_ci_and_a_new_one_resumes(system):
     # SAFE MODE line that followed held the FALLBACK line back by the log throttle (entered looked 1 s late)
     h.run(1.0)
     estimator.wait(10)
-    h.wait_for(lambda d: d.get("mode") == FALLBACK, 20.0)
+    try:
+        h.wait_for(lambda d: d.get("mode") == FALLBACK, 20.0)
+    except AssertionError:
+        # Beside stress-ng in a full run, the controller once received none of this harness's joint states for
+        # the 20 s after the SIGKILL, and rightly stayed in the safe mode (no fault counted: nothing arrived).
+        # Fast DDS drops a killed participant when its lease (20 s by default) runs out; the cause is not
+        # established (docs/safety.md). Only that case waits longer; the fallback is still required.
+        modes = {v["mode"] for _, stamp, v in h.controller if stamp > killed + 1.0}
+        if modes != {SAFE}:
+            raise
+        warnings.warn("no joint state reached the controller in the 20 s after the estimator's SIGKILL (safe "
+                      "mode throughout): waiting up to 60 s more for the fallback", stacklevel=1)
+        h.wait_for(lambda d: d.get("mode") == FALLBACK, 60.0)
     fallbacks = log_times(log, "FALLBACK to CI", after=killed)
     assert fallbacks, "no FALLBACK line after the estimator was killed"
     # when it fell back: from the controller's cycle counters and when it sent those commands (its log line is
