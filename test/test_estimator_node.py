@@ -568,7 +568,11 @@ def test_tracks_an_oscillating_base_at_the_marker_rate(running):
     stale_joints = delta.get(f"fault {TOPIC_JOINT_STATES} stale_stamp", 0)  # (joint states held up likewise)
     assert delta["markers_received"] == sum(delta.get(k, 0) for k in MEASUREMENT_OUTCOMES) + stale
     assert delta["faults_total"] == stale + stale_joints and delta.get("gated", 0) == 0
-    assert MIN_ARRIVED_SHARE * sent <= delta["accepted"] <= sent + 3
+    assert delta["accepted"] >= MIN_ARRIVED_SHARE * sent
+    # none accepted twice: counted over the node's whole life, against every good marker this harness sent
+    # (a window's count is no bound: beside stress-ng a node 20 ms behind took 23 markers sent before it
+    # began after the status that opened it)
+    assert _count(after, "accepted") <= len(h.markers_sent) + 3, (_count(after, "accepted"), len(h.markers_sent))
     # at most one publication per marker; a node that falls behind takes the waiting markers together
     # and publishes once for them, so on a loaded machine fewer (the rate is reported above)
     published_for_markers = delta["published"] - delta["published_idle"]
@@ -735,7 +739,8 @@ def test_bad_inputs_change_nothing_and_are_counted(running):
     for key in ("gated", "duplicate", "future", "non_finite", "bad_shape", "reinitialised", "internal_errors",
                 "clock_resets", "arm_out_of_order", "arm_non_finite", "arm_bad_shape"):
         assert delta.get(key, 0) == 0, key
-    assert MIN_ARRIVED_SHARE * good_sent <= delta["accepted"] <= good_sent + 3
+    assert delta["accepted"] >= MIN_ARRIVED_SHARE * good_sent
+    assert _count(after, "accepted") <= len(h.markers_sent) + 3, (_count(after, "accepted"), len(h.markers_sent))
     assert after["health"] == "ok"
     # a refused marker publishes nothing: one publication per accepted marker at most
     assert delta["published"] - delta["published_idle"] <= delta["accepted"] + 3
