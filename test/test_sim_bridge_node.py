@@ -386,7 +386,11 @@ def test_holds_the_last_command_and_brakes_within_5_ms_of_the_timeout(tmp_path):
         # start_on_command: the run stands at t = 0 until the first command
         assert wait_for(lambda: probe.take("/joint_states"), 30.0)
         time.sleep(0.3)
-        held = [msg for msg, _ in probe.take("/joint_states")]
+        # the state at t = 0 is repeated every 0.1 s; beside stress-ng none came within 0.3 s once, so a
+        # held-up bridge is given up to 10 s for the next (what is checked is its stamp, not its timing)
+        held, deadline = [], time.monotonic() + 10.0
+        while not (held := held + [msg for msg, _ in probe.take("/joint_states")]) and time.monotonic() < deadline:
+            time.sleep(0.01)
         assert held and all(stamp_s(m) == 0.0 for m in held), "the run should stand at t = 0 before a command"
         assert list(held[-1].name) == joints and not np.any(held[-1].effort)
         taken, sent_until = [], time.monotonic() + 1.0
