@@ -77,10 +77,12 @@ NODE = ["-m", "flexbase_control.ros.estimator", "--ros-args"]
 B_RMS_BOUND_M = 0.4e-3
 B_DOT_RMS_BOUND_M_S = 12e-3
 #: load-tolerant floors, against a node that stops using or publishing markers, not performance targets
-#: (near 1 on an idle machine, 0.4-0.9 for publications on the shared 2-core one; -s prints them):
-#: markers that must arrive through best-effort DDS, and markers that must get a publication of their own
+#: (-s prints the figures): the share of the markers sent that must arrive through best-effort DDS (near 1),
+#: and the estimates per second published for markers. A node held up takes the markers waiting together
+#: and publishes once for them: near 1000/s on an idle machine, 400-900/s on the shared 2-core one, and
+#: 38/s once with two test runs beside it (about 24 markers per publication)
 MIN_ARRIVED_SHARE = 0.5
-MIN_PUBLISHED_SHARE = 0.1
+MIN_PUBLISHED_RATE_HZ = 10.0
 _CONFIG = EstimatorConfig()
 
 
@@ -505,7 +507,7 @@ def test_a_sim_clock_jumping_back_resets_the_filter(tmp_path):
         assert np.all(err_b <= B_RMS_BOUND_M) and np.all(err_b_dot <= B_DOT_RMS_BOUND_M_S)
         assert len(rows) >= 50, len(rows)
         delta = _deltas(before, after)
-        assert delta["published"] - delta["published_idle"] >= MIN_PUBLISHED_SHARE * delta["accepted"], delta
+        assert delta["published"] - delta["published_idle"] >= MIN_PUBLISHED_RATE_HZ * (h.now() - t_jump), delta
         # what arrived after the jump is stamped on the new timeline, increasing again
         later = h.received.base_array()
         later = later[(later[:, 0] >= t_jump + 0.05) & (later[:, 0] < t_jump + 10.0)]
@@ -576,8 +578,8 @@ def test_tracks_an_oscillating_base_at_the_marker_rate(running):
     # at most one publication per marker; a node that falls behind takes the waiting markers together
     # and publishes once for them, so on a loaded machine fewer (the rate is reported above)
     published_for_markers = delta["published"] - delta["published_idle"]
-    assert MIN_PUBLISHED_SHARE * delta["accepted"] <= published_for_markers <= delta["accepted"] + 3
-    assert len(rows) >= MIN_PUBLISHED_SHARE * len([t for t in h.markers_sent if start + 0.2 <= t < start + duration])
+    assert MIN_PUBLISHED_RATE_HZ * duration <= published_for_markers <= delta["accepted"] + 3
+    assert len(rows) >= MIN_PUBLISHED_RATE_HZ * (duration - 0.2)
     assert np.all(err_b <= B_RMS_BOUND_M) and np.all(err_b_dot <= B_DOT_RMS_BOUND_M_S)
     # stamped with the node's time when publishing (up to the query grid ahead): increasing, never
     # later than their arrival here, and later than the markers' capture by the camera's latency
@@ -771,14 +773,17 @@ def test_bad_inputs_change_nothing_and_are_counted(running):
     seen = {key.split()[-1] for key in after if key.startswith(f"fault {TOPIC_JOINT_STATES}")}
     assert seen - set(joint_faults) <= {"stale_stamp"}  # (a good one, where the machine held us up)
     # one clear, throttled line per topic and fault (logged once per 2 s: a fault an earlier test, or a
-    # loaded machine's late input, logged just before may have no line of this test's own)
+    # loaded machine's late input, logged just before may have no line of this test's own); a fault the
+    # node ever counted was logged at least once (its first is never throttled). One it never counted is
+    # not required: beside stress-ng every bad marker of a kind was once lost in the reader's queue
     whole_log = _log(tmp, "wall")
     log = whole_log[log_start:]
     for topic, faults in ((TOPIC_MARKER_POSE, MARKER_FAULTS.values()), (TOPIC_JOINT_STATES, JOINT_FAULTS.values())):
         for fault in set(faults):
             pattern = rf"{re.escape(topic)}: refused input \({fault}\)"
             lines = re.findall(pattern, log)
-            assert len(lines) <= 3 and re.search(pattern, whole_log), (topic, fault, len(lines))
+            counted = _count(after, f"fault {topic} {fault}")
+            assert len(lines) <= 3 and (counted == 0 or re.search(pattern, whole_log)), (topic, fault, len(lines))
 
 
 def test_a_marker_gap_degrades_then_loses_the_estimate_and_resumes(running):

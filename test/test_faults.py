@@ -707,7 +707,8 @@ def test_the_estimator_killed_falls_back_to_ci_and_a_new_one_resumes(system):
     # started after another was SIGKILLed (eProsima/Fast-DDS#5053, #5469; seen once here: the new estimator
     # received no marker for 60 s), a fault of the middleware, not of the fallback and resume checked here.
     # Over UDP, beside stress-ng in a full run, a new estimator once received no marker for 180 s either, as a
-    # new bridge once got no command (docs/safety.md): then one more is started, as the bridge test does.
+    # new bridge once got no command (docs/safety.md): then another is started, up to RESTART_ATTEMPTS in all,
+    # as the bridge test does.
     for attempt in range(1, RESTART_ATTEMPTS + 1):
         started = time.time()
         name = f"estimator{1 + attempt}"
@@ -728,7 +729,7 @@ def test_the_estimator_killed_falls_back_to_ci_and_a_new_one_resumes(system):
                     assert statuses and all(v["mode"] in (FALLBACK, SAFE) for v in statuses), statuses[-1:]
                     warnings.warn(f"none of the {RESTART_ATTEMPTS} estimators started after the SIGKILL received a "
                                   "marker (Fast DDS did not match them): the resume is not checked in this run; "
-                                  "the controller stayed in fallback, as it must", stacklevel=1)
+                                  "the controller stayed off PA (fallback or safe mode), as it must", stacklevel=1)
                     resumed = None
                     break
                 warnings.warn(f"restarted estimator {attempt}: the controller not running pa on it in "

@@ -339,9 +339,23 @@ def test_realtime_rates_clock_base_truth_and_marker(tmp_path):
     assert np.all(np.diff(clock) > 0) and np.mean(np.abs(np.diff(clock) - DT) < 1e-8) > 0.99
     on_grid = lambda t: np.abs(t * 3000 - np.round(t * 3000)).max() < 1e-5  # noqa: E731
     assert on_grid(js) and on_grid(clock)
-    common = js[(js >= clock[0]) & (js <= clock[-1])]
-    # (a stamp off by a step would match nothing; DDS losses of either topic lower the share a little)
-    assert len(common) > 1000 and np.isin(np.round(common * 1e9), np.round(clock * 1e9)).mean() > 0.8
+    # each joint state carries the stamp of the /clock published just before it in the same step. Pairs are
+    # found by the bridge's publication order (source times and sequence numbers), not by the stamps, so
+    # that /clock messages this probe's reader lost (a busy machine) leave joint states unpaired, not
+    # mismatched, and a stamp off by a step cannot pass
+    clock_seq = [info.get("publication_sequence_number") for _msg, info in got["/clock"]]
+    if None in clock_seq:  # an rmw without sequence numbers: the stamps must at least coincide
+        common = js[(js >= clock[0]) & (js <= clock[-1])]
+        assert len(common) > 1000 and np.isin(np.round(common * 1e9), np.round(clock * 1e9)).mean() > 0.5
+    else:
+        clock_sent, clock_seq = sent_at("/clock"), np.array(clock_seq)
+        before = np.searchsorted(clock_sent, js_sent, side="right") - 1  # the newest /clock sent before each
+        paired = (before >= 0) & (before + 1 < len(clock))
+        nxt = np.minimum(before + 1, len(clock) - 1)
+        # ... whose successor was taken too and was sent after the joint state: it is the same step's /clock
+        paired &= (clock_seq[nxt] == clock_seq[before] + 1) & (clock_sent[nxt] >= js_sent)
+        assert paired.sum() > 1000, f"only {paired.sum()} joint states paired with their step's /clock"
+        assert np.array_equal(np.round(js[paired] * 1e9), np.round(clock[before[paired]] * 1e9))
     # camera and truth at 1 kHz of simulated time
     marker_t = np.array([stamp_s(m) for m in markers])
     truth_t = np.array([stamp_s(m) for m in truth])
@@ -388,9 +402,8 @@ def test_holds_the_last_command_and_brakes_within_5_ms_of_the_timeout(tmp_path):
         time.sleep(0.3)
         # the state at t = 0 is repeated every 0.1 s; beside stress-ng none came within 0.3 s once, so a
         # held-up bridge is given up to 10 s for the next (what is checked is its stamp, not its timing)
-        held, deadline = [], time.monotonic() + 10.0
-        while not (held := held + [msg for msg, _ in probe.take("/joint_states")]) and time.monotonic() < deadline:
-            time.sleep(0.01)
+        held: list = []
+        wait_for(lambda: held.extend(msg for msg, _ in probe.take("/joint_states")) or held, 10.0, 0.01)
         assert held and all(stamp_s(m) == 0.0 for m in held), "the run should stand at t = 0 before a command"
         assert list(held[-1].name) == joints and not np.any(held[-1].effort)
         taken, sent_until = [], time.monotonic() + 1.0
