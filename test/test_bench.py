@@ -45,6 +45,18 @@ def test_the_loop_floor_runs_the_deadline_loop():
     assert 0.0 <= floor["missed_ratio"] <= 1.0 and floor["period_jitter_p99_us"] >= 0
 
 
+def test_the_offline_step_parts_are_disjoint_shares_of_real_steps():
+    figures = bench.offline_step_parts(0.1)
+    parts = figures["parts_us_per_step"]
+    assert figures["steps"] == 300 and set(parts) == {*bench.OFFLINE_STEP_PARTS, "rest"}
+    # every part ran in every step (the estimator on the markers' steps), and the timed parts are
+    # disjoint intervals inside the step: what is left of the step's time cannot be negative
+    assert all(parts[part] > 0 for part in bench.OFFLINE_STEP_PARTS), parts
+    assert parts["rest"] >= 0 and sum(parts.values()) == pytest.approx(figures["step_us"])
+    assert figures["with_bag_us_per_step"] > 0 and 0.0 <= figures["bag_share"] < 1.0
+    json.dumps(figures)
+
+
 def test_render_shows_every_figure():
     laws = {law: {"p50_us": 10.0, "p99_us": 20.0, "max_us": 30.0, "ratio_to_floor": 2.0} for law in LAW_NAMES}
     figures = {"kernel_floor_us": 10.0, "laws": laws, "estimator": {"p50_us": 1.0, "p99_us": 2.0},

@@ -26,7 +26,8 @@ Figures (all from this run, on this machine; the JSON has exactly these keys):
 
 ``--compare-loops`` runs only the loop figure, once per loop mode; ``--loop-floor`` runs the
 controller's deadline loop with an empty cycle and nothing beside it: what the machine itself
-allows any 3 kHz loop.
+allows any 3 kHz loop; ``--offline-parts`` only where one step of the offline loop goes
+(``offline_step_parts``).
 
 Shared machines are noisy: compare ratios and percentiles from one run, not absolute
 numbers across runs.
@@ -159,6 +160,68 @@ def offline_rtf(duration_s: float) -> float:
             results = workers.map(run_offline_task, [("release", (), law, Path(tmp), duration_s, "estimated")
                                                   for law in LAW_NAMES])
         return sum(r.simulated_s for r in results) / (time.perf_counter() - wall0)
+
+
+#: what offline_step_parts times: each part's calls on the loop's own objects (attribute paths from the loop)
+OFFLINE_STEP_PARTS = {
+    "estimator": ("estimator.add_measurement", "estimator.estimate"),
+    "plant": ("plant.set_torque", "plant.step"),
+    "controller": ("core.step",),
+    "arm CoM to the estimator": ("arm_com", "estimator.set_arm_com"),
+    "camera": ("camera.observe",),
+    "divergence check": ("diverged",),
+}
+
+
+def offline_step_parts(duration_s: float, law: str = "pa") -> dict[str, Any]:
+    """Where one step of the offline loop goes: the release scenario, estimated state, one process.
+
+    A first run drives the loop (experiment.drive) with each part of OFFLINE_STEP_PARTS wrapped in a
+    timer (time.perf_counter, well under a microsecond per call) and nothing recorded: µs per step of
+    each part, of the step's own code beside them ("rest": reading the plant's state, the records),
+    and of the whole step. A second run of the same length writes the bag as flexbase-experiment does
+    (experiment.run_offline, nothing wrapped): µs per step with the bag, and the bag's share of it.
+    """
+    from collections import Counter
+
+    from flexbase_control.core.controller import compile_kernels
+    from flexbase_control.study.experiment import OfflineLoop, Scenario, drive, frozen_collector, run_offline
+
+    compile_kernels()
+    scenario = Scenario.load("release")
+    loop = OfflineLoop(scenario, law, state_source="estimated")
+    spent: Counter[str] = Counter()
+
+    def timed(part: str, call):
+        def wrapper(*args, **kwargs):
+            start = time.perf_counter()
+            try:
+                return call(*args, **kwargs)
+            finally:
+                spent[part] += time.perf_counter() - start
+        return wrapper
+
+    for part, paths in OFFLINE_STEP_PARTS.items():
+        for path in paths:
+            *owners, name = path.split(".")
+            owner = loop
+            for attribute in owners:
+                owner = getattr(owner, attribute)
+            setattr(owner, name, timed(part, getattr(owner, name)))
+    with frozen_collector():
+        start = time.perf_counter()
+        drive(loop, duration_s, lambda _k, _record: None)
+        wall = time.perf_counter() - start
+    steps = max(1, round(loop.plant.time_s * loop.rate_hz))
+    with tempfile.TemporaryDirectory() as tmp:
+        with_bag = run_offline(Scenario.load("release"), law, Path(tmp), duration_s=duration_s)
+    with_bag_us = with_bag.wall_s / max(1, round(with_bag.simulated_s * loop.rate_hz)) * 1e6
+    parts = {part: spent[part] / steps * 1e6 for part in OFFLINE_STEP_PARTS}
+    step_us = wall / steps * 1e6
+    parts["rest"] = step_us - sum(parts.values())
+    return {"law": law, "steps": steps, "parts_us_per_step": parts, "step_us": step_us,
+            "with_bag_us_per_step": with_bag_us, "bag_share": max(0.0, 1.0 - step_us / with_bag_us),
+            "machine": machine_figures()}
 
 
 def offline_rtf_fresh(duration_s: float) -> float:
