@@ -16,6 +16,7 @@ import rclpy
 from rclpy.executors import SingleThreadedExecutor
 
 from flexbase_control.core.realtime import Deadlines
+from flexbase_control.paths import config_dir
 from flexbase_control.study.processes import stop_process
 
 BIN = Path(sys.executable).parent
@@ -25,6 +26,14 @@ _next_domain = [0]
 #: the domains handed out, above those the fixed-domain runs use (conftest's ros_env, study.processes: 1..100);
 #: Linux allows up to 232 with the default port base for a handful of participants per domain
 FRESH_DOMAINS = range(101, 231)
+
+
+#: the environment of a node process that talks over UDP on the loopback only, no Fast DDS shared memory
+#: (config/fastdds_udp_localhost.xml). FASTDDS_BUILTIN_TRANSPORTS=UDPv4 alone does nothing under the
+#: LOCALHOST discovery range the tests use: rmw_fastrtps then installs shared memory and UDP itself
+#: (test_transports.py checks both)
+UDP_ONLY = {"ROS_AUTOMATIC_DISCOVERY_RANGE": "SYSTEM_DEFAULT",
+            "FASTRTPS_DEFAULT_PROFILES_FILE": str(config_dir() / "fastdds_udp_localhost.xml")}
 
 
 def machine_busy() -> bool:

@@ -27,7 +27,7 @@ from diagnostic_msgs.msg import DiagnosticArray
 from geometry_msgs.msg import PoseStamped
 from nav_msgs.msg import Odometry
 from rclpy.serialization import deserialize_message, serialize_message
-from rosutil import fresh_domain_id, node_process, paced_ticks, run_until
+from rosutil import UDP_ONLY, fresh_domain_id, node_process, paced_ticks, run_until
 from rosutil import test_context as ros_context
 from sensor_msgs.msg import JointState
 from test_controller_node import Q_HELD, Q_TASK
@@ -53,7 +53,6 @@ BASE_TIMEOUT_S = 0.04
 OFFSET_TOLERANCE_MS = 5.0
 B_RMS_BOUND_M = 1e-3
 REMAPPED = "/camera_computer"
-UDP = {"FASTDDS_BUILTIN_TRANSPORTS": "UDPv4"}
 
 
 class Probe:
@@ -185,8 +184,8 @@ def test_the_law_runs_and_the_base_is_tracked_with_other_machines_clocks(tmp_pat
     robot = RobotModel(MODEL)
     controller_args, estimator_args = _arguments(tmp_path)
     logs = {name: tmp_path / f"{name}.log" for name in ("controller", "estimator")}
-    with node_process("estimator", estimator_args, domain, logs["estimator"], **UDP) as estimator, \
-            node_process("controller", controller_args, domain, logs["controller"], **UDP) as controller, \
+    with node_process("estimator", estimator_args, domain, logs["estimator"], **UDP_ONLY) as estimator, \
+            node_process("controller", controller_args, domain, logs["controller"], **UDP_ONLY) as controller, \
             ros_context(domain) as context:
         probe = Probe(context, robot, offset_s)
 

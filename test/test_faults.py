@@ -43,7 +43,7 @@ from rcl_interfaces.msg import Parameter as ParameterMsg
 from rcl_interfaces.msg import ParameterType, ParameterValue
 from rcl_interfaces.srv import SetParameters
 from rosgraph_msgs.msg import Clock
-from rosutil import fresh_domain_id, machine_busy, node_process
+from rosutil import UDP_ONLY, fresh_domain_id, machine_busy, node_process
 from rosutil import test_context as ros_context
 from sensor_msgs.msg import JointState
 from std_msgs.msg import Float64MultiArray
@@ -84,8 +84,6 @@ MARKER_NOISE_M = 2e-4
 #: estimate's: an estimator held up by a CPU hog for 50 ms made a merely degraded estimate look stale; it stays
 #: below lost_timeout_s, so only the estimator's health decides the fallback in a dropout)
 JOINT_TIMEOUT_S = 0.02
-#: the environment of a node process that talks over UDP only (no Fast DDS shared memory)
-UDP_ONLY = {"FASTDDS_BUILTIN_TRANSPORTS": "UDPv4"}
 #: bridges or estimators started after the SIGKILLed one: another each time the middleware does not match one
 #: (docs/safety.md)
 RESTART_ATTEMPTS = 3
@@ -441,12 +439,10 @@ def test_a_simulation_clock_jumping_back_resets_the_timers_and_filter(tmp_path):
 # ---------------------------------------------------------------------------- (b) the sim bridge dies
 
 
-def test_the_sim_bridge_killed_and_restarted_puts_the_controller_in_safe_mode_and_back(tmp_path, monkeypatch):
+def test_the_sim_bridge_killed_and_restarted_puts_the_controller_in_safe_mode_and_back(tmp_path):
     domain = fresh_domain_id()
-    # this process listens over UDP too: beside stress-ng in the full suite the controller once logged its SAFE
-    # MODE line 2.0 s after the kill with both bridges on UDP, its only shared-memory reader being this process
-    # (a writer blocks on a shared-memory port whose reader falls behind: docs/safety.md)
-    monkeypatch.setenv("FASTDDS_BUILTIN_TRANSPORTS", "UDPv4")
+    # this process keeps the default transports (shared memory and UDP): its Fast DDS loaded its profiles with
+    # its first participant, so a context made now cannot take the UDP-only profile (docs/safety.md)
     presets = ["--params-file", str(config_dir() / "gains_table2.yaml"),
                "--params-file", str(config_dir() / "scenario_release.yaml")]
     controller_args = ["-m", "flexbase_control.ros.controller", "--ros-args", *presets,
@@ -459,8 +455,9 @@ def test_the_sim_bridge_killed_and_restarted_puts_the_controller_in_safe_mode_an
     hold_text = "holding the pose with CI"
     with node_process(PYTHON, controller_args, domain, log) as controller, ros_context(domain) as context:
         listener = Harness(context, RobotModel(MODEL), 0.0)  # it only listens here
-        # both bridges talk over UDP: a writer of Fast DDS's shared memory whose reader was SIGKILLed may block for
-        # its port's health check (1-2 s, docs/safety.md), which is the middleware's answer, not the controller's
+        # both bridges talk over UDP only (UDP_ONLY): a writer of Fast DDS's shared memory whose reader was
+        # SIGKILLed may block for its port's health check (1-2 s, docs/safety.md), the middleware's answer, not
+        # the controller's
         with node_process(PYTHON, bridge_args, domain, tmp_path / "bridge1.log", **UDP_ONLY) as bridge:
             deadline = time.monotonic() + 60
             # holding the pose, and this process discovered (it hears the commands and the diagnostics)
@@ -530,7 +527,7 @@ def test_the_sim_bridge_killed_and_restarted_puts_the_controller_in_safe_mode_an
     latency = min(safe_window[1], safe_lines[0]) - killed
     late = f"safe mode {latency:.3f} s after the bridge was killed ({safe_window}, {safe_lines})"
     if latency > 0.2 + 0.05 and machine_busy():
-        # beside stress-ng --cpu 1, everything over UDP, the controller once sent nothing for 1.0 s after the
+        # beside stress-ng --cpu 1 the controller once sent nothing for 1.0 s after the
         # SIGKILL and no status for 2.0 s after that (docs/safety.md): a stall of the process, not of its
         # watchdog, which a quiet machine still holds to the bound
         warnings.warn(f"{late}: the machine is busy (load {os.getloadavg()[0]:.1f})", stacklevel=1)

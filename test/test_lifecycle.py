@@ -22,7 +22,7 @@ import pytest
 import rclpy
 from diagnostic_msgs.msg import DiagnosticArray, DiagnosticStatus, KeyValue
 from rclpy.qos import HistoryPolicy, QoSProfile, ReliabilityPolicy
-from rosutil import fresh_domain_id, node_process, ros_env, run_until
+from rosutil import UDP_ONLY, fresh_domain_id, node_process, ros_env, run_until
 from rosutil import test_context as ros_context
 from test_controller_node import Q_HELD, Harness
 
@@ -51,10 +51,6 @@ REFUSED = {"unconfigured": ("activate", "deactivate", "cleanup"), "inactive": ("
 RATE_HZ = 3000.0
 MAX_RATE_NM_PER_S = 2000.0  # the schema's default of safety.max_effort_rate_nm_per_s
 
-#: the nodes talk over UDP: Fast DDS's shared-memory transport may deliver nothing to a participant started
-#: after another was SIGKILLed earlier in the run (eProsima/Fast-DDS#5053); this file checks the life cycle
-UDP = {"FASTDDS_BUILTIN_TRANSPORTS": "UDPv4"}
-
 
 @pytest.fixture()
 def client():
@@ -82,7 +78,8 @@ def test_every_transition_of_every_node_and_every_wrong_one_refused(client, tmp_
     """unconfigured -> inactive -> active -> inactive -> active -> inactive -> unconfigured -> inactive -> finalized,
     each wrong transition refused on the way (the state unchanged), and the process ends after shutdown."""
     lifecycle, domain, _ = client
-    with node_process(NODES[name][0], _node_args(name, tmp_path), domain, tmp_path / f"{name}.log", **UDP) as proc:
+    log = tmp_path / f"{name}.log"
+    with node_process(NODES[name][0], _node_args(name, tmp_path), domain, log, **UDP_ONLY) as proc:
         lifecycle.wait_for(name, 60.0)
         assert lifecycle.get_state(name) == "unconfigured"
         state = "unconfigured"
@@ -106,7 +103,7 @@ def test_a_configure_with_a_bad_parameter_fails_with_the_reason_and_stays_unconf
     """flexbase-lifecycle set controller configure: exit 1, the parameter named; the node stays unconfigured."""
     lifecycle, domain, _ = client
     args = ["--ros-args", "-p", "autostart:=false", "-p", "lifecycle.handover_s:=-1.0"]
-    with node_process("controller", args, domain, tmp_path / "controller.log", **UDP) as proc:
+    with node_process("controller", args, domain, tmp_path / "controller.log", **UDP_ONLY) as proc:
         lifecycle.wait_for("controller", 60.0)
         cli = subprocess.run([sys.executable, "-m", "flexbase_control.cli.lifecycle", "set", "controller",
                               "configure"], env=ros_env(domain), capture_output=True, text=True, timeout=120)
@@ -183,7 +180,7 @@ controller:
         assert future["result"].success, future["result"]
 
     try:
-        with node_process("controller", args, domain, tmp_path / "controller.log", **UDP):
+        with node_process("controller", args, domain, tmp_path / "controller.log", **UDP_ONLY):
             lifecycle.wait_for("controller", 60.0)
             transition("configure")
             h.run(0.3)
@@ -225,7 +222,7 @@ def test_the_recorders_bag_after_a_deactivate_holds_every_message_received_befor
     pub = node.create_publisher(DiagnosticArray, "/diagnostics", QoSProfile(
         depth=count, history=HistoryPolicy.KEEP_LAST, reliability=ReliabilityPolicy.RELIABLE))
     try:
-        with node_process("recorder", args, domain, tmp_path / "recorder.log", **UDP):
+        with node_process("recorder", args, domain, tmp_path / "recorder.log", **UDP_ONLY):
             lifecycle.wait_for("recorder", 60.0)
             assert lifecycle.change_state("recorder", "configure").success
             assert lifecycle.change_state("recorder", "activate").success

@@ -57,7 +57,7 @@ def test_share_directory_found_through_the_ament_index(colcon_install):
     assert {m.suffix for m in models} == {".xml", ".urdf"}
     for model in models:
         assert (share / "models" / model.name).is_file()
-    configs = sorted(p.name for p in (ROOT / "config").glob("*.yaml"))
+    configs = sorted(p.name for pattern in ("*.yaml", "*.xml") for p in (ROOT / "config").glob(pattern))
     assert configs, "the package ships configuration presets"
     for name in configs:
         assert (share / "config" / name).is_file()
