@@ -700,12 +700,11 @@ def test_the_estimator_killed_falls_back_to_ci_and_a_new_one_resumes(system):
         h.run(0.05)
     held = h.commands_in_mode(FALLBACK, settle, killed, time.time())
     assert len(held) > 0 and np.abs(held - system.torque[FALLBACK](Q_HELD)).max() <= ATOL_NM
-    # the new estimator talks over UDP: Fast DDS's shared-memory transport may deliver nothing to a participant
-    # started after another was SIGKILLed (eProsima/Fast-DDS#5053, #5469; seen once here: the new estimator
-    # received no marker for 60 s), a fault of the middleware, not of the fallback and resume checked here.
-    # Over UDP, beside stress-ng in a full run, a new estimator once received no marker for 180 s either, as a
-    # new bridge once got no command (docs/safety.md): then another is started, up to RESTART_ATTEMPTS in all,
-    # as the bridge test does.
+    # the new estimator talks over UDP only: Fast DDS's shared-memory transport may deliver nothing to a
+    # participant started after another was SIGKILLed (eProsima/Fast-DDS#5053, #5469), a fault of the
+    # middleware, not of the fallback and resume checked here. Before UDP_ONLY really left shared memory out
+    # (docs/safety.md), new estimators received no marker for 60 s, 180 s, and three in a row in one run, as a
+    # new bridge once got no command: so another is started, up to RESTART_ATTEMPTS in all, as the bridge test does.
     for attempt in range(1, RESTART_ATTEMPTS + 1):
         started = time.time()
         name = f"estimator{1 + attempt}"
