@@ -343,19 +343,15 @@ def test_realtime_rates_clock_base_truth_and_marker(tmp_path):
     # found by the bridge's publication order (source times and sequence numbers), not by the stamps, so
     # that /clock messages this probe's reader lost (a busy machine) leave joint states unpaired, not
     # mismatched, and a stamp off by a step cannot pass
-    clock_seq = [info.get("publication_sequence_number") for _msg, info in got["/clock"]]
-    if None in clock_seq:  # an rmw without sequence numbers: the stamps must at least coincide
-        common = js[(js >= clock[0]) & (js <= clock[-1])]
-        assert len(common) > 1000 and np.isin(np.round(common * 1e9), np.round(clock * 1e9)).mean() > 0.5
-    else:
-        clock_sent, clock_seq = sent_at("/clock"), np.array(clock_seq)
-        before = np.searchsorted(clock_sent, js_sent, side="right") - 1  # the newest /clock sent before each
-        paired = (before >= 0) & (before + 1 < len(clock))
-        nxt = np.minimum(before + 1, len(clock) - 1)
-        # ... whose successor was taken too and was sent after the joint state: it is the same step's /clock
-        paired &= (clock_seq[nxt] == clock_seq[before] + 1) & (clock_sent[nxt] >= js_sent)
-        assert paired.sum() > 1000, f"only {paired.sum()} joint states paired with their step's /clock"
-        assert np.array_equal(np.round(js[paired] * 1e9), np.round(clock[before[paired]] * 1e9))
+    clock_sent = sent_at("/clock")
+    clock_seq = np.array([info["publication_sequence_number"] for _msg, info in got["/clock"]])
+    before = np.searchsorted(clock_sent, js_sent, side="right") - 1  # the newest /clock sent before each
+    paired = (before >= 0) & (before + 1 < len(clock))
+    nxt = np.minimum(before + 1, len(clock) - 1)
+    # ... whose successor was taken too and was sent after the joint state: it is the same step's /clock
+    paired &= (clock_seq[nxt] == clock_seq[before] + 1) & (clock_sent[nxt] >= js_sent)
+    assert paired.sum() > 1000, f"only {paired.sum()} joint states paired with their step's /clock"
+    assert np.array_equal(np.round(js[paired] * 1e9), np.round(clock[before[paired]] * 1e9))
     # camera and truth at 1 kHz of simulated time
     marker_t = np.array([stamp_s(m) for m in markers])
     truth_t = np.array([stamp_s(m) for m in truth])
