@@ -35,6 +35,8 @@ def test_law_and_estimator_figures_are_percentiles_of_real_cycles(trajectory):
         assert 0 < figures["p50_us"] <= figures["p99_us"] <= figures["max_us"]
     estimator = bench.estimator_update_times(states, "release", origin)
     assert 0 < estimator["p50_us"] <= estimator["p99_us"]
+    compiled = bench.estimator_update_times(states, "release", origin, imm_backend="compiled")
+    assert 0 < compiled["p50_us"] <= compiled["p99_us"]
 
 
 def test_the_loop_floor_runs_the_deadline_loop():
@@ -60,12 +62,14 @@ def test_the_offline_step_parts_are_disjoint_shares_of_real_steps():
 def test_render_shows_every_figure():
     laws = {law: {"p50_us": 10.0, "p99_us": 20.0, "max_us": 30.0, "ratio_to_floor": 2.0} for law in LAW_NAMES}
     figures = {"kernel_floor_us": 10.0, "laws": laws, "estimator": {"p50_us": 1.0, "p99_us": 2.0},
+               "estimator_compiled_imm": {"p50_us": 0.5, "p99_us": 0.75},
                "loop": {"rate_hz": 2999.0, "period_jitter_p99_us": 50.0, "missed_ratio": 0.001,
                         "cpu_percent": {"controller": 40.0}},
                "loop_floor": {"rate_hz": 3000.0, "period_jitter_p99_us": 14.0, "missed_ratio": 0.0001},
                "lockstep_rtf": 0.5, "offline_rtf": 3.0, "machine": bench.machine_figures()}
     text = bench.render(figures)
-    for piece in ("PA cycle", "loop floor", "14 us", "lockstep real-time factor | 0.50", "2999.0 Hz"):
+    for piece in ("PA cycle", "loop floor", "14 us", "compiled`, p50 / p99 | 0.5 / 0.8 us",
+                  "lockstep real-time factor | 0.50", "2999.0 Hz"):
         assert piece in text, piece
 
 

@@ -34,6 +34,7 @@ from flexbase_control.core.estimation import (
     discretise,
     inverse_1x1,
 )
+from flexbase_control.core.estimation_imm import CompiledImmJump
 from flexbase_control.core.estimation_jumps import ImmJump
 from flexbase_control.core.stiffness import CubicStiffness, LinearStiffness, Stiffness
 
@@ -865,13 +866,20 @@ def _replay_all(estimator: BaseEstimator, truth, t_end: float, *, seed: int, dro
     return estimates, outcomes, dict(estimator.counters)
 
 
-@pytest.mark.parametrize(("nb", "jump_model"), [(1, "imm"), (1, "adaptive"), (1, "none"), (3, "imm")])
-def test_the_compiled_path_gives_the_reference_numbers(nb, jump_model):
-    """The numba kernels around filterpy (linear spring model) against the numpy path they replace, on a moving
-    arm with outliers, a lasting jump (re-initialisation), a gap long enough to lose the estimate, and late and
-    out-of-order markers: the same outcomes and counters, every output equal to round-off."""
+@pytest.mark.parametrize(("nb", "jump_model", "imm_backend", "cubic"), [
+    (1, "imm", "filterpy", False), (1, "adaptive", "filterpy", False), (1, "none", "filterpy", False),
+    (3, "imm", "filterpy", False), (1, "imm", "compiled", False), (3, "imm", "compiled", False),
+    (1, "imm", "compiled", True)], ids=["imm-1d", "adaptive-1d", "none-1d", "imm-3d", "compiled-imm-1d",
+                                        "compiled-imm-3d", "compiled-imm-ekf-1d"])
+def test_the_compiled_path_gives_the_reference_numbers(nb, jump_model, imm_backend, cubic):
+    """The numba kernels around filterpy (linear spring model), and the compiled IMM (imm_backend: compiled, also
+    over the EKF's prediction of a cubic spring), against the numpy path and filterpy's IMMEstimator they
+    replace, on a moving arm with outliers, a lasting jump (re-initialisation), a gap long enough to lose the
+    estimate, and late and out-of-order markers: the same outcomes and counters, every output equal to
+    round-off."""
     if nb == 1:
-        spring, weight = LinearStiffness(K_SPRING, nb=1), WEIGHT_1D
+        spring = CubicStiffness(K_SPRING, 2e4, nb=1) if cubic else LinearStiffness(K_SPRING, nb=1)
+        weight = WEIGHT_1D
         arm = Arm(np.array([0.1]), amplitudes_m=np.array([[0.05], [0.02]]), frequencies_hz=np.array([1.5, 4.0]))
         offset = np.array([-AMPLITUDE_M])
     else:
@@ -888,9 +896,10 @@ def test_the_compiled_path_gives_the_reference_numbers(nb, jump_model):
     dropped = range(900, 1300)  # 400 ms without markers: degraded, lost, re-initialised
     runs = {}
     for compiled in (True, False):
-        est = BaseEstimator(EstimatorConfig(jump_model=jump_model), nb=nb, m_b=M_B, m_r=M_R, weight=weight,
-                            stiffness=spring, compiled=compiled)
-        assert est.compiled is compiled
+        config = EstimatorConfig(jump_model=jump_model, imm_backend=imm_backend if compiled else "filterpy")
+        est = BaseEstimator(config, nb=nb, m_b=M_B, m_r=M_R, weight=weight, stiffness=spring, compiled=compiled)
+        assert est.compiled is (compiled and not cubic)
+        assert isinstance(est._jump, CompiledImmJump) is (compiled and imm_backend == "compiled")
         runs[compiled] = _replay_all(est, truth, 2.0, seed=91, dropped=dropped, corrupt=corrupt,
                                      arrival_delay=delays)
     (fast, fast_outcomes, fast_counters), (ref, ref_outcomes, ref_counters) = runs[True], runs[False]

@@ -313,7 +313,7 @@ def compile_kernels(model_files: tuple[str, ...] = ("miro_linear_guide.xml", "mi
     """
     import time
 
-    from flexbase_control.core import estimation_kernels
+    from flexbase_control.core import estimation_imm, estimation_kernels
     from flexbase_control.core.stiffness import LinearStiffness
 
     started = time.perf_counter()
@@ -321,4 +321,5 @@ def compile_kernels(model_files: tuple[str, ...] = ("miro_linear_guide.xml", "mi
         robot = RobotModel(name)
         ControllerCore(robot, LinearStiffness(2260.0, robot.nb))
     estimation_kernels.warm_up()
+    estimation_imm.warm_up()
     return time.perf_counter() - started

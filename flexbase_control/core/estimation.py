@@ -69,8 +69,17 @@ from filterpy.kalman import predict as kalman_predict
 from scipy.linalg import expm
 from scipy.stats import chi2
 
+from flexbase_control.core import estimation_imm
 from flexbase_control.core import estimation_kernels as kernels
-from flexbase_control.core.estimation_jumps import JUMP_MODELS, AdaptiveJump, ImmJump, at_rest, resting_covariance
+from flexbase_control.core.estimation_imm import IMM_BACKENDS, CompiledImmJump
+from flexbase_control.core.estimation_jumps import (
+    JUMP_MODELS,
+    AdaptiveJump,
+    ImmJump,
+    ImmSwitching,
+    at_rest,
+    resting_covariance,
+)
 from flexbase_control.core.stiffness import LinearStiffness, Stiffness
 
 KINDS = ("model", "model_free")
@@ -147,6 +156,7 @@ class EstimatorConfig:
     jump_false_alarm_probability: float = 1e-4
     jump_rate_hz: float = 0.001
     jump_dwell_s: float = 0.1
+    imm_backend: str = "filterpy"
     static_start_s: float = 0.02
 
     def __post_init__(self) -> None:
@@ -168,6 +178,8 @@ class EstimatorConfig:
                 raise EstimatorConfigError(f"{name}: must not be negative, got {value}")
         if self.jump_model not in JUMP_MODELS:
             raise EstimatorConfigError(f"jump_model: unknown {self.jump_model!r} (known: {', '.join(JUMP_MODELS)})")
+        if self.imm_backend not in IMM_BACKENDS:
+            raise EstimatorConfigError(f"imm_backend: unknown {self.imm_backend!r} (known: {', '.join(IMM_BACKENDS)})")
         if not (isinstance(self.jump_false_alarm_probability, int | float)
                 and 0.0 < self.jump_false_alarm_probability < 1.0):
             raise EstimatorConfigError(f"jump_false_alarm_probability: must lie strictly between 0 and 1, "
@@ -619,14 +631,18 @@ class BaseEstimator:
         self._h[:, :nb] = np.eye(nb)
         self._r_meas = config.measurement_std_m**2 * np.eye(nb)
         # how the third state block follows jumps (estimation_jumps): None, AdaptiveJump or ImmJump
-        self._jump: AdaptiveJump | ImmJump | None = None
+        self._jump: AdaptiveJump | ImmJump | CompiledImmJump | None = None
         if config.jump_model == "adaptive":
             self._jump = AdaptiveJump(nb, self._model.walk_steady, self._model.walk_jump, config.jump_window_s,
                                       config.jump_false_alarm_probability)
         elif config.jump_model == "imm":
-            self._jump = ImmJump(n, nb, self._h, self._r_meas, self._model.walk_steady, self._model.walk_jump,
-                                 config.jump_rate_hz, config.jump_dwell_s)
-        self._imm = isinstance(self._jump, ImmJump)
+            imm_class = ImmJump
+            if config.imm_backend == "compiled":
+                imm_class = CompiledImmJump
+                estimation_imm.warm_up()
+            self._jump = imm_class(n, nb, self._h, self._r_meas, self._model.walk_steady, self._model.walk_jump,
+                                   config.jump_rate_hz, config.jump_dwell_s)
+        self._imm = isinstance(self._jump, ImmSwitching)
         self._max_step_s = math.inf if self._model.linear else _MAX_NONLINEAR_STEP_S
         # a linear model's discretisation depends on the step length only
         self._dt_cache: dict[int, tuple[np.ndarray, np.ndarray, np.ndarray]] = {}
@@ -659,12 +675,13 @@ class BaseEstimator:
     @property
     def filter_name(self) -> str:
         """The filterpy classes in use: KalmanFilter (linear model), ExtendedKalmanFilter (nonlinear spring), or
-        under ``jump_model: imm`` "IMMEstimator of 2 KalmanFilter", with " (EKF prediction)" for a nonlinear
-        spring (both models step with the spring relinearised at the mixture; the single filter then only holds
-        the mixture)."""
+        under ``jump_model: imm`` "IMMEstimator of 2 KalmanFilter" ("compiled IMM of 2 KalmanFilter" with
+        ``imm_backend: compiled``), with " (EKF prediction)" for a nonlinear spring (both models step with the
+        spring relinearised at the mixture; the single filter then only holds the mixture)."""
         if self._imm:
             extended = "" if self._model.linear else " (EKF prediction)"
-            return f"IMMEstimator of {len(self._jump.filters)} KalmanFilter{extended}"
+            imm = "compiled IMM" if isinstance(self._jump, CompiledImmJump) else "IMMEstimator"
+            return f"{imm} of 2 KalmanFilter{extended}"
         return type(self._kf).__name__
 
     @property

@@ -141,8 +141,8 @@ def _inverse_1x1(s: np.ndarray) -> np.ndarray:
     return 1.0 / s
 
 
-class ImmJump:
-    """filterpy's IMMEstimator over a steady and a jump model of the third block (see the module docstring)."""
+class ImmSwitching:
+    """What both IMM implementations share: the settings, and the switching matrix and noises of a step."""
 
     def __init__(self, n: int, nb: int, h: np.ndarray, r: np.ndarray, q_steady: float, q_jump: float,
                  rate_hz: float, dwell_s: float):
@@ -150,41 +150,20 @@ class ImmJump:
         self._extra = (0.0, max(q_jump**2 - q_steady**2, 0.0))
         self._rate, self._dwell = rate_hz, dwell_s
         self._h, self._r = h, r
-        self.filters = []
-        for _ in range(2):
-            kf = _GaussianKF(dim_x=n, dim_z=nb)
-            kf.H, kf.R = h, r
-            if nb == 1:
-                kf.inv = _inverse_1x1  # no LAPACK call for a 1 x 1 innovation covariance
-            kf.x = np.zeros(n)
-            self.filters.append(kf)
-        self.imm = IMMEstimator(self.filters, [1.0 - IMM_INITIAL_JUMP_PROBABILITY, IMM_INITIAL_JUMP_PROBABILITY],
-                                np.eye(2))
         self.scale = 0.0  # the steady model's: estimate() predicts the mixture with the steady noise
         self._step_cache: dict[tuple[float, int], tuple] = {}
 
     @property
     def size(self) -> int:
-        """Length of :meth:`pack`."""
+        """Length of :meth:`pack`: the two probabilities, then each model's mean and covariance."""
         return 2 + 2 * (self.n + self.n * self.n)
 
-    def start(self, x: np.ndarray, cov: np.ndarray) -> None:
-        """Both models at (x, cov), the steady one the likelier."""
-        for kf in self.filters:
-            kf.x, kf.P = x.copy(), cov.copy()
-        self.imm.mu = np.array([1.0 - IMM_INITIAL_JUMP_PROBABILITY, IMM_INITIAL_JUMP_PROBABILITY])
-        self._mix()
-
     def reset(self) -> None:
-        """Nothing to forget beyond what :meth:`start` sets."""
+        """Nothing to forget beyond what ``start`` sets."""
 
-    def _mix(self) -> None:
-        # filterpy keeps these consistent after update(); after start() and a changed M they are set here
-        self.imm._compute_mixing_probabilities()
-        self.imm._compute_state_estimate()
-
-    def predict(self, phi: np.ndarray, qd: np.ndarray, qd_unit: np.ndarray, gamma_b, u, dt: float) -> None:
-        """One step of dt: the switching probabilities of dt, then the mixed prediction of each model."""
+    def _switching(self, qd: np.ndarray, qd_unit: np.ndarray, dt: float) -> tuple[np.ndarray, tuple]:
+        """(M, (Qd of the steady model, Qd of the jump model)) of one step of dt: switching steady -> jump at
+        the rate, back after the mean dwell."""
         # markers come at a steady rate: the switching matrix and the jump model's noise of one dt (and
         # the same discretisation arrays) are built once, not per marker
         key = (dt, id(qd))
@@ -196,10 +175,44 @@ class ImmJump:
             if len(self._step_cache) >= 16:
                 self._step_cache.clear()
             cached = self._step_cache[key] = (qd, np.array([[1.0 - on, on], [off, 1.0 - off]]), noises)
-        self.imm.M = cached[1]
+        return cached[1], cached[2]
+
+
+class ImmJump(ImmSwitching):
+    """filterpy's IMMEstimator over a steady and a jump model of the third block (see the module docstring)."""
+
+    def __init__(self, n: int, nb: int, h: np.ndarray, r: np.ndarray, q_steady: float, q_jump: float,
+                 rate_hz: float, dwell_s: float):
+        super().__init__(n, nb, h, r, q_steady, q_jump, rate_hz, dwell_s)
+        self.filters = []
+        for _ in range(2):
+            kf = _GaussianKF(dim_x=n, dim_z=nb)
+            kf.H, kf.R = h, r
+            if nb == 1:
+                kf.inv = _inverse_1x1  # no LAPACK call for a 1 x 1 innovation covariance
+            kf.x = np.zeros(n)
+            self.filters.append(kf)
+        self.imm = IMMEstimator(self.filters, [1.0 - IMM_INITIAL_JUMP_PROBABILITY, IMM_INITIAL_JUMP_PROBABILITY],
+                                np.eye(2))
+
+    def start(self, x: np.ndarray, cov: np.ndarray) -> None:
+        """Both models at (x, cov), the steady one the likelier."""
+        for kf in self.filters:
+            kf.x, kf.P = x.copy(), cov.copy()
+        self.imm.mu = np.array([1.0 - IMM_INITIAL_JUMP_PROBABILITY, IMM_INITIAL_JUMP_PROBABILITY])
+        self._mix()
+
+    def _mix(self) -> None:
+        # filterpy keeps these consistent after update(); after start() and a changed M they are set here
+        self.imm._compute_mixing_probabilities()
+        self.imm._compute_state_estimate()
+
+    def predict(self, phi: np.ndarray, qd: np.ndarray, qd_unit: np.ndarray, gamma_b, u, dt: float) -> None:
+        """One step of dt: the switching probabilities of dt, then the mixed prediction of each model."""
+        self.imm.M, noises = self._switching(qd, qd_unit, dt)
         self.imm._compute_mixing_probabilities()
         b_in = None if isinstance(gamma_b, float) else gamma_b
-        for kf, noise in zip(self.filters, cached[2], strict=True):
+        for kf, noise in zip(self.filters, noises, strict=True):
             kf.F = phi
             kf.Q = noise
             kf.B = b_in

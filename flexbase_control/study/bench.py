@@ -11,7 +11,8 @@ Figures (all from this run, on this machine; the JSON has exactly these keys):
   timed over >= 20,000 states of a real closed-loop trajectory (the release scenario, run
   first and replayed), p50 / p99 / max and the p99's ratio to the floor;
 - ``estimator``: one marker update (add_measurement + estimate) p50 / p99 on that trajectory, the arm's
-  CoM fed every cycle as in a run;
+  CoM fed every cycle as in a run; ``estimator_compiled_imm``: the same with the estimator's
+  ``imm_backend: compiled`` (the IMM's steps in numba instead of filterpy's IMMEstimator);
 - ``loop``: the controller node at 3 kHz for 30 s (10 s with --quick) beside the sim bridge
   (realtime pacing), the estimator and the recorder, all on this machine: achieved rate,
   p99 of |period - 333.3 us|, fraction of missed deadlines, CPU use of each process;
@@ -116,8 +117,10 @@ def law_cycle_times(states: list[tuple], scenario_name: str) -> dict[str, dict[s
     return out
 
 
-def estimator_update_times(states: list[tuple], scenario_name: str, marker_origin: np.ndarray) -> dict[str, float]:
-    """add_measurement + estimate per marker (us) on the trajectory's markers.
+def estimator_update_times(states: list[tuple], scenario_name: str, marker_origin: np.ndarray,
+                           imm_backend: str | None = None) -> dict[str, float]:
+    """add_measurement + estimate per marker (us) on the trajectory's markers (with the scenario's filter, or
+    its IMM run by ``imm_backend``).
 
     The arm's CoM is fed every cycle, untimed, as the offline loop and the estimator node feed it, so that
     the timed update interpolates a moving arm's input as it does in a run.
@@ -127,6 +130,8 @@ def estimator_update_times(states: list[tuple], scenario_name: str, marker_origi
     from flexbase_control.study.experiment import Scenario, build_estimator
 
     scenario = Scenario.load(scenario_name)
+    if imm_backend is not None:
+        scenario.estimator = {**scenario.estimator, "imm_backend": imm_backend}
     robot = scenario.robot_model()
     estimator = build_estimator(scenario, robot, stiffness_from_config(scenario.stiffness_config, robot.nb))
     arm_com = ArmCom(robot)
@@ -242,8 +247,10 @@ def _cpu_seconds(pid: int) -> float:
     return (int(fields[11]) + int(fields[12])) / os.sysconf("SC_CLK_TCK")
 
 
-def _ros_system(duration_s: float, pacing: str, out: Path, controller_params: dict | None = None) -> dict[str, Any]:
-    """Run the four nodes on the release scenario; the controller's whole-run loop figures and CPU use."""
+def _ros_system(duration_s: float, pacing: str, out: Path, controller_params: dict | None = None,
+                estimator_params: dict | None = None) -> dict[str, Any]:
+    """Run the four nodes on the release scenario (parameters of the controller and the estimator added); the
+    controller's whole-run loop figures and CPU use."""
     import yaml
 
     from flexbase_control.study.experiment import Scenario
@@ -252,6 +259,8 @@ def _ros_system(duration_s: float, pacing: str, out: Path, controller_params: di
     scenario = Scenario.load("release")
     run = run_parameters("pa", out / "bag", duration_s, pacing)
     run["controller"]["ros__parameters"].update({"diagnostics_period_s": 0.5, **(controller_params or {})})
+    if estimator_params:
+        run.setdefault("estimator", {}).setdefault("ros__parameters", {}).update(estimator_params)
     run_file = out / "run.yaml"
     run_file.write_text(yaml.safe_dump(run))
     env = ros_environment(None if "ROS_DOMAIN_ID" in os.environ else 150 - os.getpid() % 40)
@@ -292,13 +301,15 @@ def _last_cpu() -> int:
     return count - 1 if count > 1 else -1
 
 
-def loop_figures(duration_s: float, loop: dict[str, Any] | None = None) -> dict[str, Any]:
-    """The controller node at 3 kHz beside the realtime sim bridge, estimator and recorder."""
+def loop_figures(duration_s: float, loop: dict[str, Any] | None = None,
+                 estimator_params: dict | None = None) -> dict[str, Any]:
+    """The controller node at 3 kHz beside the realtime sim bridge, estimator (its parameters added) and
+    recorder."""
     settings = dict(loop or LOOP_SETTINGS)
     if settings.get("cpu") == -1 and settings.get("mode") == "thread":
         settings["cpu"] = _last_cpu()
     with tempfile.TemporaryDirectory() as tmp:
-        result = _ros_system(duration_s, "realtime", Path(tmp), {"loop": settings})
+        result = _ros_system(duration_s, "realtime", Path(tmp), {"loop": settings}, estimator_params)
     loop = status_named(result["diagnostics"], "control loop")
     if not loop:
         raise RuntimeError("no diagnostics from the controller's control loop")
@@ -361,6 +372,7 @@ def run(quick: bool = False) -> dict[str, Any]:
         "kernel_floor_us": floor,
         "laws": laws,
         "estimator": estimator_update_times(states, "release", marker_origin),
+        "estimator_compiled_imm": estimator_update_times(states, "release", marker_origin, "compiled"),
         "loop": loop_figures(duration),
         "loop_floor": loop_floor(duration),
         "lockstep_rtf": lockstep_rtf(3.0 if quick else 10.0),
@@ -400,6 +412,10 @@ def render(figures: dict[str, Any]) -> str:
                      f"{f['max_us']:.1f} us ({f['ratio_to_floor']:.1f} x floor at p99) |")
     e = figures["estimator"]
     lines.append(f"| estimator update p50 / p99 | {e['p50_us']:.1f} / {e['p99_us']:.1f} us |")
+    e = figures.get("estimator_compiled_imm")
+    if e is not None:
+        lines.append(f"| estimator update, `imm_backend: compiled`, p50 / p99 | {e['p50_us']:.1f} / "
+                     f"{e['p99_us']:.1f} us |")
     loop, floor = figures["loop"], figures["loop_floor"]
     cpu = ", ".join(f"{k} {v:.0f} %" for k, v in loop["cpu_percent"].items())
     lines += [f"| loop rate | {loop['rate_hz']:.1f} Hz |",

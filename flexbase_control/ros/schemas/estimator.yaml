@@ -251,6 +251,13 @@ estimator:
     description: "imm: mean time in the jump model"
     validation:
       gt<>: [0.0]
+  imm_backend:
+    type: string
+    default_value: filterpy
+    read_only: true
+    description: "imm: who runs the IMM: filterpy (its IMMEstimator over two KalmanFilter) | compiled (the same equations as numba kernels, flexbase_control/core/estimation_imm.py; about a fifth of the time per marker)"
+    validation:
+      one_of<>: [[filterpy, compiled]]
   static_start_s:
     type: double
     default_value: 0.02
