@@ -50,7 +50,9 @@ def _same_state(ref: ImmJump, fast: CompiledImmJump, what: str) -> None:
     _close(fast.x, ref.x, f"{what}: mixture mean")
     _close(fast.P, ref.P, f"{what}: mixture covariance")
     _close(fast.mu, ref.imm.mu, f"{what}: mode probabilities")
-    _close(fast.pack(), ref.pack(), f"{what}: packed state")
+    for k, kf in enumerate(ref.filters):
+        _close(fast.xs[k], kf.x, f"{what}: mean of model {k}")
+        _close(fast.covs[k], kf.P, f"{what}: covariance of model {k}")
     assert fast.jump_probability == pytest.approx(ref.jump_probability, rel=RTOL, abs=1e-300)
 
 
@@ -65,14 +67,12 @@ def test_random_steps_give_filterpys_numbers(nb):
         cov = _spd(rng, n, 1e-3)
         for imm in (ref, fast):
             imm.start(x, cov)
-        # different models and probabilities, as after a jump: restored through the packed state
-        packed = ref.pack()
+        # different models and probabilities, as after a jump: restored through each one's packed state
         mu = rng.dirichlet([1.0, 1.0])
-        packed[:2] = mu
-        packed[2 + n + n * n:2 + 2 * n + n * n] += rng.normal(scale=0.01, size=n)
-        packed[2 + 2 * n + n * n:] = _spd(rng, n, 1e-3).ravel()
-        for imm in (ref, fast):
-            imm.unpack(packed)
+        x_jump = x + rng.normal(scale=0.01, size=n)
+        cov_jump = _spd(rng, n, 1e-3)
+        ref.unpack(np.concatenate((mu, x, cov.ravel(), x_jump, cov_jump.ravel())))
+        fast.unpack(np.concatenate((mu, x, x_jump, cov.ravel(), cov_jump.ravel())))
         _same_state(ref, fast, f"case {case}, restored")
         dt = rng.uniform(2e-4, 5e-3)
         a = rng.normal(size=(n, n))

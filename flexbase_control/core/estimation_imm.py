@@ -172,10 +172,13 @@ class CompiledImmJump(ImmSwitching):
         if not np.array_equal(h, np.hstack([np.eye(nb), np.zeros((nb, n - nb))])):
             raise ValueError("CompiledImmJump: the measurement must be the first nb states (H = [I 0])")
         self._r = np.ascontiguousarray(r, dtype=float)
-        self.mu = np.array([1.0 - IMM_INITIAL_JUMP_PROBABILITY, IMM_INITIAL_JUMP_PROBABILITY])
+        # the whole state in one vector (pack's), the probabilities, means and covariances views of it
+        self._state = np.zeros(self.size)
+        self.mu = self._state[:2]
+        self.xs = self._state[2:2 + 2 * n].reshape(2, n)
+        self.covs = self._state[2 + 2 * n:].reshape(2, n, n)
+        self.mu[:] = (1.0 - IMM_INITIAL_JUMP_PROBABILITY, IMM_INITIAL_JUMP_PROBABILITY)
         self.switching = np.eye(2)  # filterpy's IMMEstimator is built with M = I too
-        self.xs = np.zeros((2, n))
-        self.covs = np.zeros((2, n, n))
         self._cbar = np.zeros(2)
         self._omega = np.zeros((2, 2))
         self._likelihood = np.zeros(2)
@@ -229,18 +232,13 @@ class CompiledImmJump(ImmSwitching):
         return float(self.mu[1])
 
     def pack(self) -> np.ndarray:
-        """The state of both models and their probabilities as a vector, in ImmJump.pack's layout."""
-        return np.concatenate((self.mu, self.xs[0], self.covs[0].ravel(), self.xs[1], self.covs[1].ravel()))
+        """The state of both models and their probabilities as a vector: mu, both means, both covariances (the
+        object's own array, changed by the next step: the replay history copies it)."""
+        return self._state
 
     def unpack(self, v: np.ndarray) -> None:
         """Restore :meth:`pack`'s state."""
-        n = self.n
-        self.mu[:] = v[:2]
-        i = 2
-        for k in range(2):
-            self.xs[k] = v[i:i + n]
-            self.covs[k] = v[i + n:i + n + n * n].reshape(n, n)
-            i += n + n * n
+        self._state[:] = v
         mix(self.mu, self.switching, self.xs, self.covs, self._cbar, self._omega, self._x, self._cov)
 
 
