@@ -469,6 +469,7 @@ def test_an_idle_wake_up_under_sim_time_keeps_the_joint_state_for_the_next_marke
 @pytest.mark.parametrize(("override", "name"), [
     ("measurement_std_m:=-0.001", "measurement_std_m"),
     ("kind:=particle", "kind"),
+    ("imm_backend:=numba", "imm_backend"),
     ("marker_origin_m:=[0.0, 0.6]", "marker_origin_m"),
 ])
 def test_a_bad_parameter_refuses_to_start_naming_it(override, name):
@@ -518,6 +519,28 @@ def test_a_sim_clock_jumping_back_resets_the_filter(tmp_path):
         assert _count(after, "accepted") > _count(before, "accepted")
         h.node.destroy_node()
     assert "the clock jumped back from" in _log(tmp_path, "sim")
+
+
+def test_the_compiled_imm_tracks_as_filterpys_does(tmp_path):
+    """imm_backend: compiled in the node: the diagnostics name it, and it tracks within the same bounds."""
+    domain = fresh_domain_id()
+    model = "miro_linear_guide.xml"
+    robot = RobotModel(model)
+    with ros_context(domain) as context, _start(tmp_path, "compiled", model, domain,
+                                                "-p", "imm_backend:=compiled") as proc:
+        h = Harness(context, robot, mujoco_marker_origin(model), seed=3)
+        h.wait_for_diagnostics(lambda d: d.get("health") == "ok" and _count(d, "accepted") > 100, timeout_s=20.0)
+        t0 = h.now()
+        h.run(1.5)
+        after = h.wait_for_diagnostics(lambda d: d["health"] == "ok")
+        err_b, err_b_dot, rows = _tracking_errors(h, t0 + 0.2, h.now())
+        _report(f"compiled IMM (guide, wall clock): RMS b {1e3 * err_b} mm, b-dot {1e3 * err_b_dot} mm/s; "
+                f"update p50/p99 {after['update_p50_us']}/{after['update_p99_us']} us")
+        assert proc.poll() is None
+        assert after["filter"] == "compiled IMM of 2 KalmanFilter" and after["jump_model"] == "imm"
+        assert len(rows) >= 50, len(rows)
+        assert np.all(err_b <= B_RMS_BOUND_M) and np.all(err_b_dot <= B_DOT_RMS_BOUND_M_S)
+        h.node.destroy_node()
 
 
 # ---------------------------------------------------------------------------- the running node
