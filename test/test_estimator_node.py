@@ -321,7 +321,7 @@ def test_every_filter_setting_is_a_parameter_of_the_same_name_and_default():
         defaults[name] = None if value is None else default
     assert estimator_config(defaults) == _CONFIG
     unitless = {"kind", "gate_probability", "gate_chi2", "model_file", "stiffness.type", "base_frame_id",
-                "marker_frame_id", "jump_model", "jump_false_alarm_probability", "autostart",
+                "marker_frame_id", "jump_model", "imm_backend", "jump_false_alarm_probability", "autostart",
                 "allow_unknown_parameters", "inputs.clock_offset", "robot_description", "robot.base_joints",
                 "robot.arm_joints", "robot.ee_frame", "robot.elbow_joint"}
     for spec in PARAMETERS:  # every other setting carries its SI unit in its name
