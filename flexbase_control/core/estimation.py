@@ -630,7 +630,8 @@ class BaseEstimator:
         self._h = np.zeros((nb, n))
         self._h[:, :nb] = np.eye(nb)
         self._r_meas = config.measurement_std_m**2 * np.eye(nb)
-        # how the third state block follows jumps (estimation_jumps): None, AdaptiveJump or ImmJump
+        # how the third state block follows jumps (estimation_jumps): None, AdaptiveJump, or an IMM: ImmJump
+        # (filterpy's) or CompiledImmJump (estimation_imm)
         self._jump: AdaptiveJump | ImmJump | CompiledImmJump | None = None
         if config.jump_model == "adaptive":
             self._jump = AdaptiveJump(nb, self._model.walk_steady, self._model.walk_jump, config.jump_window_s,

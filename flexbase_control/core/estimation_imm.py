@@ -18,8 +18,9 @@ arrays the object owns:
   the mixing probabilities and the mixture again.
 
 filterpy's objects are the reference: ``test_estimation.py`` checks the two backends against each
-other on random single steps and through whole estimator runs. Each filterpy step is some thirty
-numpy calls of about a microsecond each on the filter's 3 x 3 state; one compiled call does it.
+other on random single steps and through whole estimator runs. filterpy's predict and update of the
+two models are dozens of numpy calls per marker (about 30 of ``dot`` and 8 of ``outer`` among them,
+cProfile) of about a microsecond each on the 3 x 3 state; here each is one compiled call.
 
 No ROS here.
 """

@@ -20,7 +20,8 @@ than such a walk follows. Two ways of following it, chosen by ``EstimatorConfig.
     filterpy's ``IMMEstimator`` over two Kalman filters that differ only in that density: the
     steady walk and the jump walk. Switching steady -> jump at ``jump_rate_hz`` and back after a
     mean ``jump_dwell_s``; the outputs are the mixture's. Linear models only (filterpy's IMM
-    calls ``update(z)`` without the EKF's Jacobians).
+    calls ``update(z)`` without the EKF's Jacobians). ``EstimatorConfig.imm_backend: compiled`` runs
+    the same IMM as numba kernels instead (core.estimation_imm), filterpy's as their reference.
 
 ``"none"``: the steady walk alone.
 
