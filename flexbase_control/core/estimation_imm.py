@@ -58,7 +58,8 @@ def _mixing(mu, switching, cbar, omega):  # pragma: no cover - compiled
 
 @njit(cache=True, nogil=True)
 def _mixture(mu, xs, covs, x, cov):  # pragma: no cover - compiled
-    """The mixture's mean and covariance into x, cov (IMMEstimator._compute_state_estimate)."""
+    """The mixture of the models weighted by mu into x, cov: the state estimate with the mode probabilities
+    (IMMEstimator._compute_state_estimate), a model's mixed start with a column of omega (its predict)."""
     models, n = xs.shape
     x[:] = 0.0
     for i in range(models):
@@ -88,20 +89,10 @@ def predict(mu, switching, xs, covs, phi, q_steady, q_jump, gamma_b, u, with_inp
     P = Phi P0 Phi^T + Q_j; then the mixture. xs, covs, cbar, omega, x, cov are written."""
     models, n = xs.shape
     _mixing(mu, switching, cbar, omega)
-    starts = np.zeros((models, n))
-    start_covs = np.zeros((models, n, n))
-    y = np.empty(n)
+    starts = np.empty((models, n))
+    start_covs = np.empty((models, n, n))
     for j in range(models):
-        for i in range(models):
-            for a in range(n):
-                starts[j, a] += xs[i, a] * omega[i, j]
-        for i in range(models):
-            w = omega[i, j]
-            for a in range(n):
-                y[a] = xs[i, a] - starts[j, a]
-            for a in range(n):
-                for b in range(n):
-                    start_covs[j, a, b] += w * (y[a] * y[b] + covs[i, a, b])
+        _mixture(omega[:, j], xs, covs, starts[j], start_covs[j])
     for j in range(models):
         # filterpy: x = dot(F, x) + dot(B, u); P = dot(dot(F, P), F.T) + Q
         fx = matvec(phi, starts[j])
