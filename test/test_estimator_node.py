@@ -13,6 +13,7 @@ Run with ``-s`` to see the measured rates, errors, latency and cost.
 
 from __future__ import annotations
 
+import itertools
 import math
 import re
 import struct
@@ -371,7 +372,7 @@ def test_publish_sends_the_same_bytes_as_the_plain_computation(model_file):
         try:
             node._stop.set()  # this test calls _publish itself
             node._thread.join(5.0)
-            node._last_published_stamp = -math.inf  # (the loop may have published an idle prediction already)
+            node._forget_published()  # (the loop may have published an idle prediction already)
             sent: list[bytes] = []
 
             class Recorder:
@@ -457,6 +458,68 @@ def test_an_idle_wake_up_under_sim_time_keeps_the_joint_state_for_the_next_marke
                 marker = PoseStampedInput(serialize_message(harness.marker(0.0)))  # as the loop takes it
                 assert node._cycle([marker], idle=False) == estimator_node._PUBLISHED_MARKERS
             assert node.published == 1
+        finally:
+            harness.node.destroy_node()
+            node.close()
+            node.destroy_node()
+
+
+def test_wake_ups_at_one_clock_reading_never_repeat_a_stamp_on_the_wire():
+    """A simulation behind its schedule: the estimator woke for the marker of 1.309 s with the clock at 1.312 s,
+    then for the next markers at the same reading. The first answer's stamp was 1.309 + 30 x 0.1 ms, which is
+    1.3119999999999998 in floating point, the second's 1.312 exactly: newer as a float, the same stamp in whole
+    nanoseconds, and the controller refused it as a duplicate (a realtime run counted 27 in 6 s). Every stamp
+    sent must be newer on the wire, and every wake-up with markers must still send their answer."""
+    robot = RobotModel("miro_linear_guide.xml")
+    with ros_context(fresh_domain_id()) as context:
+        node = EstimatorNode(context=context, parameter_overrides=[
+            rclpy.parameter.Parameter("use_sim_time", value=True),
+            rclpy.parameter.Parameter("model_file", value="miro_linear_guide.xml")])
+        harness = Harness(context, robot, mujoco_marker_origin("miro_linear_guide.xml"), sim_time_s=0.0)
+        try:
+            node._stop.set()  # this test drives the wake-ups and the clock itself
+            node._thread.join(5.0)
+            assert not node._thread.is_alive()
+            sent: list[bytes] = []
+
+            class Recorder:
+                """Stands in for a publisher: keeps the bytes."""
+
+                def publish(self, raw):
+                    sent.append(raw)
+
+            node.pub_momentum = node.pub_base = Recorder()
+            deadline = time.monotonic() + 10.0
+            joint = None
+            while joint is None and time.monotonic() < deadline:
+                harness.pub_joints.publish(harness.joint_state(1.311))
+                time.sleep(0.05)
+                joint = node._take_joint_state()
+            assert joint is not None, "the joint state never arrived"
+            clock = {"now": 1.0}
+            node._now_s = lambda: clock["now"]
+            rng = np.random.default_rng(5)
+            wake_ups = [(1.312, [1.309]), (1.312, [1.310, 1.311])]  # the case a realtime run showed
+            stamp_ms = 1312
+            for _ in range(400):  # and random ones: each reading 1/3 ms on, the markers 1 ms late, some held up
+                reading = stamp_ms + 1 + int(rng.integers(0, 4))
+                markers = [stamp_ms + 1 + i for i in range(int(rng.integers(1, 4)))]
+                stamp_ms = markers[-1]
+                for split in ([markers] if len(markers) == 1 or rng.random() < 0.5 else [markers[:1], markers[1:]]):
+                    wake_ups.append((round(reading * 3 + int(rng.integers(0, 3))) / 3000.0,
+                                     [ms / 1000.0 for ms in split]))
+            node._joint_seen = joint
+            answered = 0
+            for now, stamps in wake_ups:
+                clock["now"] = max(clock["now"], now)
+                msgs = [PoseStampedInput(serialize_message(harness.marker(t))) for t in stamps]
+                with node._lock:
+                    answered += node._cycle(msgs, idle=False) == estimator_node._PUBLISHED_MARKERS
+            wire = [deserialize_message(raw, Odometry).header.stamp for raw in sent[1::2]]  # the base states
+            ns = [stamp.sec * 1_000_000_000 + stamp.nanosec for stamp in wire]
+            assert all(b > a for a, b in itertools.pairwise(ns)), "a stamp was sent twice"
+            assert answered == len(wake_ups) == len(ns), "a wake-up's markers went unanswered"
+            assert ns[0] == 1_312_000_000 and ns[1] == 1_312_100_000  # the second answer: one grid step on
         finally:
             harness.node.destroy_node()
             node.close()

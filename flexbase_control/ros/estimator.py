@@ -35,8 +35,10 @@ one message per marker at the camera's rate while the node keeps up; markers tha
 while it was held up (up to 50, best effort) are all filtered at their own stamps and
 published for once. Markers refused by the checks below publish nothing. When no marker
 reaches the filter for ``idle_publish_period_s`` the prediction is published anyway, so a gap
-shows as ``degraded`` and then ``lost``. A stamp is never published twice: the controller
-refuses repeated stamps.
+shows as ``degraded`` and then ``lost``. A stamp is never published twice, compared as the wire
+carries it (whole nanoseconds): the controller refuses repeated stamps. Where a wake-up's answer to
+markers would repeat the last stamp (two wake-ups at one clock reading, as when a simulation runs
+behind its schedule), it goes out one ``query_grid_s`` after it instead.
 
 Threads and cost. A loop thread waits on the marker subscription of a hidden I/O node (no
 executor spins it) and takes, per marker, only the newest joint state and /clock: 3 kHz joint
@@ -189,6 +191,8 @@ QOS_JOINT_STATES = QoSProfile(depth=20, history=HistoryPolicy.KEEP_LAST, reliabi
 #: lockstep: longest wait (wall time) for the joint state the bridge sent with a marker, s (as the bridge's waits)
 JOINT_TAG_WAIT_S = 1.0
 _TIME_EPS_S = 1e-9
+#: with query_grid_s 0, how far after the last stamp sent a markers' answer goes when it would repeat that stamp, s
+_MIN_STAMP_STEP_S = 1e-6
 CHILD_FRAME_BASE = "base"
 CHILD_FRAME_MOMENTUM = "momentum"
 #: diagnostics level of each health
@@ -476,7 +480,7 @@ class EstimatorNode(ManagedNode):
         self.health_entries = dict.fromkeys((HEALTH_OK, HEALTH_DEGRADED, HEALTH_LOST), 0)
         self.clock_s: float | None = None
         self._newest_now = -math.inf
-        self._last_published_stamp = -math.inf
+        self._forget_published()
         self._last_marker_stamp = -math.inf
         self._last_joint_stamp = -math.inf
         self._last_estimate: BaseEstimate | None = None
@@ -658,7 +662,13 @@ class EstimatorNode(ManagedNode):
             newest_stamp = max(newest_stamp, stamp)
         if not used and not idle:
             return None
-        estimate = self.estimator.estimate(self._query_time(now))
+        query = self._query_time(now)
+        if used and stamp_parts(query) <= self._last_published_parts:
+            # two wake-ups at one clock reading (a bridge behind its schedule) would otherwise share a stamp on
+            # the wire, whole nanoseconds, and the controller refuses the second: the markers' answer then goes
+            # out at the next grid point after the last stamp sent instead
+            query = self._last_published_stamp + (self.query_grid_s or _MIN_STAMP_STEP_S)
+        estimate = self.estimator.estimate(query)
         if used:
             self.filter_us.add((time.perf_counter() - t0) * 1e6)
             self._last_marker_stamp = max(self._last_marker_stamp, newest_stamp)
@@ -775,7 +785,7 @@ class EstimatorNode(ManagedNode):
         for guard in (self.marker_arrivals, self.joint_arrivals):
             if guard is not None:
                 guard.reset()
-        self._last_published_stamp = -math.inf
+        self._forget_published()
         self._last_marker_stamp = -math.inf
         self._last_joint_stamp = -math.inf
         self._last_estimate = None
@@ -846,14 +856,15 @@ class EstimatorNode(ManagedNode):
 
     # ------------------------------------------------------------------ outputs
     def _publish(self, est: BaseEstimate) -> bool:
-        """Both estimates at est.t_s; False (nothing sent) when that stamp is not newer than the last sent."""
-        if est.t_s <= self._last_published_stamp:
+        """Both estimates at est.t_s; False (nothing sent) when that stamp, as the wire carries it (whole
+        nanoseconds), is not newer than the last sent."""
+        stamp = stamp_parts(est.t_s)  # one stamp for both messages
+        if stamp <= self._last_published_parts:
             return False
         known = est.health != HEALTH_UNINITIALISED
         # an uninitialised estimate has infinite variances: send none rather than Inf; lost or uninitialised is
         # ROS's "no estimate", pose covariance[0] = -1
         no_estimate = est.health in (HEALTH_LOST, HEALTH_UNINITIALISED)
-        stamp = stamp_parts(est.t_s)  # one stamp for both messages
         # momentum first: a lockstep bridge goes on when it sees the base state, and the controller's answer
         # to the next joint state must find this step's momentum already sent
         self.pub_momentum.publish(self.wire_momentum.write_estimate(
@@ -863,9 +874,15 @@ class EstimatorNode(ManagedNode):
             stamp, est.b, est.b_dot, None, est.cov_b if known else None, est.cov_b_dot if known else None, None,
             no_estimate))
         self._last_published_stamp = est.t_s
+        self._last_published_parts = stamp
         self._last_estimate = est
         self.published += 1
         return True
+
+    def _forget_published(self) -> None:
+        """No stamp sent yet: the next estimate goes out whatever its stamp."""
+        self._last_published_stamp = -math.inf
+        self._last_published_parts = (-1, 0)  # (sec, nanosec), before any stamp_parts of a time >= 0
 
     def _note_health(self, health: str) -> None:
         previous = self.health
