@@ -64,13 +64,30 @@ def test_render_shows_every_figure():
     figures = {"kernel_floor_us": 10.0, "laws": laws, "estimator": {"p50_us": 1.0, "p99_us": 2.0},
                "estimator_compiled_imm": {"p50_us": 0.5, "p99_us": 0.75},
                "loop": {"rate_hz": 2999.0, "period_jitter_p99_us": 50.0, "missed_ratio": 0.001,
-                        "cpu_percent": {"controller": 40.0}},
+                        "cpu_percent": {"controller": 40.0},
+                        "mode_shares": {"run": 0.9, "fallback": 0.05, "hold": 0.05, "safe": 0.0},
+                        "estimates_per_marker": 0.5, "bridge_real_time_factor": 0.8},
                "loop_floor": {"rate_hz": 3000.0, "period_jitter_p99_us": 14.0, "missed_ratio": 0.0001},
                "lockstep_rtf": 0.5, "offline_rtf": 3.0, "machine": bench.machine_figures()}
     text = bench.render(figures)
     for piece in ("PA cycle", "loop floor", "14 us", "compiled`, p50 / p99 | 0.5 / 0.8 us",
-                  "lockstep real-time factor | 0.50", "2999.0 Hz"):
+                  "lockstep real-time factor | 0.50", "2999.0 Hz", "fallback / hold / safe | 90.0 / 5.0 / 5.0 / 0.0 %",
+                  "estimates published per marker | 0.50", "bridge real-time factor | 0.80"):
         assert piece in text, piece
+
+
+@pytest.mark.ros
+def test_the_loop_figures_say_what_the_realtime_system_did():
+    """Beside the deadlines: the controller's modes, the estimator's answers per marker and the bridge's pace, as
+    counted by the nodes over the same run (shares of every cycle; never more answers than markers)."""
+    figures = bench.loop_figures(2.0)
+    shares = figures["mode_shares"]
+    assert set(shares) >= {"run", "fallback", "hold", "safe"}
+    assert all(0.0 <= share <= 1.0 for share in shares.values()) and sum(shares.values()) == pytest.approx(1.0)
+    assert 0.0 < figures["estimates_per_marker"] <= 1.0
+    assert 0.0 < figures["bridge_real_time_factor"] <= 1.05  # realtime pacing: never ahead of the wall clock
+    assert set(figures["cpu_percent"]) == {"controller", "estimator", "sim_bridge", "recorder"}
+    json.dumps(figures)
 
 
 @pytest.mark.ros

@@ -314,7 +314,31 @@ def loop_figures(duration_s: float, loop: dict[str, Any] | None = None,
     if not loop:
         raise RuntimeError("no diagnostics from the controller's control loop")
     return {"rate_hz": float(loop["rate_hz_run"]), "period_jitter_p99_us": float(loop["period_jitter_p99_us_run"]),
-            "missed_ratio": float(loop["missed_ratio_run"]), "cpu_percent": result["cpu_percent"]}
+            "missed_ratio": float(loop["missed_ratio_run"]), "cpu_percent": result["cpu_percent"],
+            **system_figures(result["diagnostics"])}
+
+
+def system_figures(diagnostics: dict[str, dict[str, str]]) -> dict[str, Any]:
+    """What the realtime system did while the loop was timed, from the nodes' last diagnostics.
+
+    ``mode_shares``: the controller's cycles in each mode (``run``: the law under test; ``fallback``: CI
+    holding the pose because the base estimate was stale or lost; a loop that keeps its deadlines while
+    the law does not run is no figure of the law). ``estimates_per_marker``: the estimator's answers to
+    markers per marker the bridge published (1 when it keeps up; below 1 when it takes several markers per
+    wake-up). ``bridge_real_time_factor``: the bridge's steps per second over the run / 3000.
+    """
+    loop = status_named(diagnostics, "control loop")
+    estimator = status_named(diagnostics, "base estimator")
+    bridge = status_named(diagnostics, "sim_bridge")
+    counts = {key.removeprefix("cycles_in_"): int(value) for key, value in loop.items() if key.startswith("cycles_in_")}
+    total = sum(counts.values())
+    if not counts or total <= 0 or not estimator or not bridge:
+        raise RuntimeError("the controller's, estimator's or sim bridge's diagnostics lack the run's counts")
+    markers = int(bridge["markers_published"])
+    answers = int(estimator["published"]) - int(estimator["published_idle"])
+    return {"mode_shares": {mode: count / total for mode, count in counts.items()},
+            "estimates_per_marker": answers / markers if markers else 0.0,
+            "bridge_real_time_factor": float(bridge["rate_hz_run"]) / CONTROL_RATE_HZ}
 
 
 def loop_floor(duration_s: float) -> dict[str, float]:
@@ -418,6 +442,8 @@ def render(figures: dict[str, Any]) -> str:
                      f"{e['p99_us']:.1f} us |")
     loop, floor = figures["loop"], figures["loop_floor"]
     cpu = ", ".join(f"{k} {v:.0f} %" for k, v in loop["cpu_percent"].items())
+    shares = " / ".join(f"{100 * loop['mode_shares'].get(mode, 0.0):.1f}"
+                        for mode in ("run", "fallback", "hold", "safe"))
     lines += [f"| loop rate | {loop['rate_hz']:.1f} Hz |",
               f"| loop period jitter p99 | {loop['period_jitter_p99_us']:.0f} us |",
               f"| loop missed deadlines | {100 * loop['missed_ratio']:.3f} % |",
@@ -425,6 +451,9 @@ def render(figures: dict[str, Any]) -> str:
               f"{floor['rate_hz']:.1f} Hz, {floor['period_jitter_p99_us']:.0f} us, "
               f"{100 * floor['missed_ratio']:.3f} % |",
               f"| CPU per process | {cpu} |",
+              f"| loop: cycles in run / fallback / hold / safe | {shares} % |",
+              f"| loop: estimates published per marker | {loop['estimates_per_marker']:.2f} |",
+              f"| loop: sim bridge real-time factor | {loop['bridge_real_time_factor']:.2f} |",
               f"| lockstep real-time factor | {figures['lockstep_rtf']:.2f} |",
               f"| offline real-time factor (bags written) | {figures['offline_rtf']:.2f} |"]
     return "\n".join(lines)
