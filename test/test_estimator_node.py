@@ -15,10 +15,12 @@ from __future__ import annotations
 
 import itertools
 import math
+import os
 import re
 import struct
 import subprocess
 import sys
+import threading
 import time
 from dataclasses import dataclass, field, fields
 from pathlib import Path
@@ -324,7 +326,7 @@ def test_every_filter_setting_is_a_parameter_of_the_same_name_and_default():
     unitless = {"kind", "gate_probability", "gate_chi2", "model_file", "stiffness.type", "base_frame_id",
                 "marker_frame_id", "jump_model", "imm_backend", "jump_false_alarm_probability", "autostart",
                 "allow_unknown_parameters", "inputs.clock_offset", "robot_description", "robot.base_joints",
-                "robot.arm_joints", "robot.ee_frame", "robot.elbow_joint"}
+                "robot.arm_joints", "robot.ee_frame", "robot.elbow_joint", "loop.cpu", "loop.realtime_priority"}
     for spec in PARAMETERS:  # every other setting carries its SI unit in its name
         assert spec.name in unitless or re.search(r"_(s|m|n|n_per_m|per_m2|sqrt_s|m_per_s|m_per_s2|hz|kgm2)$",
                                                   spec.name), \
@@ -526,6 +528,48 @@ def test_wake_ups_at_one_clock_reading_never_repeat_a_stamp_on_the_wire():
             node.destroy_node()
 
 
+def _fifo_permitted() -> bool:
+    """Whether this process may put a thread at SCHED_FIFO (root, CAP_SYS_NICE or an rtprio limit)."""
+    result = []
+
+    def probe():
+        try:
+            os.sched_setscheduler(0, os.SCHED_FIFO, os.sched_param(1))
+            result.append(True)
+        except (OSError, AttributeError):
+            result.append(False)
+
+    thread = threading.Thread(target=probe)
+    thread.start()
+    thread.join()
+    return result[0]
+
+
+def test_the_marker_loop_thread_is_pinned_and_at_sched_fifo_as_asked():
+    """loop.cpu and loop.realtime_priority apply to the marker loop's thread (not the node's other threads);
+    where SCHED_FIFO is not permitted the thread runs at normal priority, with a warning."""
+    cpu = max(os.sched_getaffinity(0))
+    with ros_context(fresh_domain_id()) as context:
+        node = EstimatorNode(context=context, parameter_overrides=[
+            rclpy.parameter.Parameter("loop.cpu", value=cpu),
+            rclpy.parameter.Parameter("loop.realtime_priority", value=5)])
+        try:
+            deadline = time.monotonic() + 10.0
+            while time.monotonic() < deadline and (node._thread.native_id is None
+                                                   or os.sched_getaffinity(node._thread.native_id) != {cpu}):
+                time.sleep(0.01)
+            tid = node._thread.native_id
+            assert os.sched_getaffinity(tid) == {cpu}
+            expected = os.SCHED_FIFO if _fifo_permitted() else os.SCHED_OTHER
+            assert os.sched_getscheduler(tid) == expected
+            if expected == os.SCHED_FIFO:
+                assert os.sched_getparam(tid).sched_priority == 5
+            assert os.sched_getscheduler(threading.get_native_id()) == os.SCHED_OTHER  # this (the main) thread
+        finally:
+            node.close()
+            node.destroy_node()
+
+
 # ---------------------------------------------------------------------------- start-up refusal
 
 
@@ -533,6 +577,7 @@ def test_wake_ups_at_one_clock_reading_never_repeat_a_stamp_on_the_wire():
     ("measurement_std_m:=-0.001", "measurement_std_m"),
     ("kind:=particle", "kind"),
     ("imm_backend:=numba", "imm_backend"),
+    ("loop.realtime_priority:=100", "loop.realtime_priority"),
     ("marker_origin_m:=[0.0, 0.6]", "marker_origin_m"),
 ])
 def test_a_bad_parameter_refuses_to_start_naming_it(override, name):

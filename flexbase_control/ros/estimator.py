@@ -51,7 +51,11 @@ two estimates are published as pre-serialised messages patched in place (Odometr
 node's own executor serves parameters and the diagnostics timer (on the steady clock, so a
 paused or restarted simulation does not stop it); under ``use_sim_time`` rclpy's own /clock
 subscription of that node is removed (the loop reads /clock) and use_sim_time cannot change
-while running. OpenBLAS is limited to one thread unless the environment says otherwise.
+while running. OpenBLAS is limited to one thread unless the environment says otherwise. The loop
+thread can be pinned (``loop.cpu``) and run at SCHED_FIFO (``loop.realtime_priority``), as the
+controller's: on a loaded machine a normal-priority estimator takes several markers per wake-up, and
+the controller falls back to CI when its estimate is older than base_state_timeout_s
+(docs/performance.md).
 
 Joint states: the arm's joints are taken by name (a robot's broadcaster publishes its other joints
 too, sometimes in messages of their own on the same topic): of the joint states waiting, the newest
@@ -141,6 +145,7 @@ from flexbase_control.core.inputs import (
     check_vector,
 )
 from flexbase_control.core.model import ModelError, RobotModel
+from flexbase_control.core.realtime import tune_thread
 from flexbase_control.core.stiffness import StiffnessError, stiffness_from_config
 from flexbase_control.ros import schema
 from flexbase_control.ros.common import (
@@ -441,6 +446,7 @@ class EstimatorNode(ManagedNode):
         self.base_frame_id = values["base_frame_id"]
         self.marker_frame_id = values["marker_frame_id"]
         self.idle_period_s = float(values["idle_publish_period_s"])
+        self.loop_thread_settings = (int(values["loop.cpu"]), int(values["loop.realtime_priority"]))
         self.query_grid_s = float(values["query_grid_s"])
         self.clock_jump_tolerance_s = float(values["clock_jump_tolerance_s"])
         self.S = self.robot.base_axes
@@ -580,6 +586,8 @@ class EstimatorNode(ManagedNode):
 
     # ------------------------------------------------------------------ loop
     def _run(self) -> None:
+        for warning in tune_thread(*self.loop_thread_settings):
+            self.get_logger().warning(warning)
         waiter = MessageWaiter(self.sub_marker, self.context)  # no executor in the 1 kHz path
         next_idle = time.monotonic() + self.idle_period_s
         while not self._stop.is_set() and self.context.ok():

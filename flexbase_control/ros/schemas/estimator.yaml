@@ -319,6 +319,23 @@ estimator:
     description: period of /diagnostics
     validation:
       gt<>: [0.0]
+  loop:
+    cpu:
+      type: int
+      default_value: -1
+      read_only: true
+      description: "pin the marker loop's thread to this CPU (-1: no pinning; a CPU the machine lacks: warned,
+        unpinned)"
+      validation:
+        gt_eq<>: [-1]
+    realtime_priority:
+      type: int
+      default_value: 0
+      read_only: true
+      description: "SCHED_FIFO priority of the marker loop's thread (0: normal; 99 is Linux's highest; where not
+        permitted: warned, normal)"
+      validation:
+        bounds<>: [0, 99]
   inputs:
     max_clock_offset_s:
       type: double
