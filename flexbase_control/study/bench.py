@@ -294,6 +294,11 @@ def _ros_system(duration_s: float, pacing: str, out: Path, controller_params: di
 #: warning where not); `flexbase-bench --compare-loops` compares this with the rclpy timer
 LOOP_SETTINGS = {"mode": "thread", "cpu": -1, "realtime_priority": 50}
 
+#: how the benchmark runs the estimator's marker loop beside it: pinned to the first CPU at a SCHED_FIFO priority
+#: below the controller's (as on a robot); at normal priority, on two cores, it took several markers per wake-up
+#: and PA fell back to CI in a third of the cycles (docs/performance.md)
+ESTIMATOR_LOOP_SETTINGS = {"cpu": 0, "realtime_priority": 40}
+
 
 def _last_cpu() -> int:
     """The CPU a benchmarked loop is pinned to (the last one), or -1 (no pinning) on a single core."""
@@ -303,13 +308,15 @@ def _last_cpu() -> int:
 
 def loop_figures(duration_s: float, loop: dict[str, Any] | None = None,
                  estimator_params: dict | None = None) -> dict[str, Any]:
-    """The controller node at 3 kHz beside the realtime sim bridge, estimator (its parameters added) and
-    recorder."""
+    """The controller node at 3 kHz beside the realtime sim bridge, estimator (ESTIMATOR_LOOP_SETTINGS, its
+    parameters added) and recorder."""
     settings = dict(loop or LOOP_SETTINGS)
     if settings.get("cpu") == -1 and settings.get("mode") == "thread":
         settings["cpu"] = _last_cpu()
+    estimator_loop = dict(ESTIMATOR_LOOP_SETTINGS, cpu=ESTIMATOR_LOOP_SETTINGS["cpu"] if _last_cpu() > 0 else -1)
+    estimator = {"loop": estimator_loop, **(estimator_params or {})}
     with tempfile.TemporaryDirectory() as tmp:
-        result = _ros_system(duration_s, "realtime", Path(tmp), {"loop": settings}, estimator_params)
+        result = _ros_system(duration_s, "realtime", Path(tmp), {"loop": settings}, estimator)
     loop = status_named(result["diagnostics"], "control loop")
     if not loop:
         raise RuntimeError("no diagnostics from the controller's control loop")
