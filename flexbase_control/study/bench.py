@@ -15,7 +15,10 @@ Figures (all from this run, on this machine; the JSON has exactly these keys):
   ``imm_backend: compiled`` (the IMM's steps in numba instead of filterpy's IMMEstimator);
 - ``loop``: the controller node at 3 kHz for 30 s (10 s with --quick) beside the sim bridge
   (realtime pacing), the estimator and the recorder, all on this machine: achieved rate,
-  p99 of |period - 333.3 us|, fraction of missed deadlines, CPU use of each process;
+  p99 of |period - 333.3 us|, fraction of missed deadlines, CPU use of each process, and what the
+  nodes counted meanwhile (``system_figures``: the controller's cycles per mode, the estimator's
+  answers per marker, the bridge's real-time factor). The controller's loop runs as LOOP_SETTINGS,
+  the estimator's as ESTIMATOR_LOOP_SETTINGS;
 - ``lockstep_rtf``: real-time factor of the whole loop over DDS with lockstep pacing while it steps
   (the sim bridge's step rate over 3 kHz; the processes' start-up left out);
 - ``offline_rtf``: real-time factor of the offline experiment, bags written, measured in a new
