@@ -22,6 +22,7 @@ import subprocess
 import sys
 import threading
 import time
+from contextlib import contextmanager
 from dataclasses import dataclass, field, fields
 from pathlib import Path
 
@@ -362,6 +363,33 @@ def _publish_reference(wire_momentum: OdometryWire, wire_base: OdometryWire, S: 
                             covariance_6x6(S, est.cov_b_dot if known else None))]
 
 
+class SentBytes(list):
+    """Stands in for the node's publishers: keeps the bytes each publish sends, in order."""
+
+    def publish(self, raw):
+        self.append(raw)
+
+
+@contextmanager
+def stopped_sim_time_node(context):
+    """An estimator node on the guide under use_sim_time, its loop stopped so that the test drives the wake-ups,
+    and a harness beside it."""
+    robot = RobotModel("miro_linear_guide.xml")
+    node = EstimatorNode(context=context, parameter_overrides=[
+        rclpy.parameter.Parameter("use_sim_time", value=True),
+        rclpy.parameter.Parameter("model_file", value="miro_linear_guide.xml")])
+    harness = Harness(context, robot, mujoco_marker_origin("miro_linear_guide.xml"), sim_time_s=0.0)
+    try:
+        node._stop.set()
+        node._thread.join(5.0)
+        assert not node._thread.is_alive()
+        yield node, harness
+    finally:
+        harness.node.destroy_node()
+        node.close()
+        node.destroy_node()
+
+
 @pytest.mark.parametrize("model_file", ["miro_flexbase_3d.xml", "miro_linear_guide.xml"])
 def test_publish_sends_the_same_bytes_as_the_plain_computation(model_file):
     """_publish writes S cov S^T by a precomputed S (x) S into the serialised messages, one stamp for both:
@@ -375,15 +403,7 @@ def test_publish_sends_the_same_bytes_as_the_plain_computation(model_file):
             node._stop.set()  # this test calls _publish itself
             node._thread.join(5.0)
             node._forget_published()  # (the loop may have published an idle prediction already)
-            sent: list[bytes] = []
-
-            class Recorder:
-                """Stands in for a publisher: keeps the bytes."""
-
-                def publish(self, raw):
-                    sent.append(raw)
-
-            node.pub_momentum = node.pub_base = Recorder()
+            node.pub_momentum = node.pub_base = sent = SentBytes()
             S, nb = node.S, node.robot.nb
             # the reference writes through the node's own wires: rclpy leaves the CDR padding of each template
             # unset, so two wires differ there; it rewrites every field, leaving what _publish would have left
@@ -436,34 +456,21 @@ def test_an_idle_wake_up_under_sim_time_keeps_the_joint_state_for_the_next_marke
     (Dropping it made the first marker's fate depend on whether a wake-up fell between the joint state
     and the marker: two lockstep runs of the same seed recorded different base states.)
     """
-    robot = RobotModel("miro_linear_guide.xml")
-    with ros_context(fresh_domain_id()) as context:
-        node = EstimatorNode(context=context, parameter_overrides=[
-            rclpy.parameter.Parameter("use_sim_time", value=True),
-            rclpy.parameter.Parameter("model_file", value="miro_linear_guide.xml")])
-        harness = Harness(context, robot, mujoco_marker_origin("miro_linear_guide.xml"), sim_time_s=0.0)
-        try:
-            node._stop.set()  # this test drives the wake-ups itself
-            node._thread.join(5.0)
-            assert not node._thread.is_alive()
-            deadline = time.monotonic() + 10.0
-            while (harness.pub_joints.get_subscription_count() < 1 or harness.pub_clock.get_subscription_count() < 1
-                   or node.sub_joints.get_publisher_count() < 1) and time.monotonic() < deadline:
-                time.sleep(0.01)
-            time.sleep(0.2)  # both sides of the match settle
-            harness.pub_clock.publish(Clock(clock=s_to_stamp(0.0)))
-            harness.pub_joints.publish(harness.joint_state(0.0))
-            time.sleep(0.2)
-            with node._lock:
-                assert node._cycle([], idle=True) is None  # nothing to predict before the first marker
-                assert node.joint_states_used == 1 and node.published == 0
-                marker = PoseStampedInput(serialize_message(harness.marker(0.0)))  # as the loop takes it
-                assert node._cycle([marker], idle=False) == estimator_node._PUBLISHED_MARKERS
-            assert node.published == 1
-        finally:
-            harness.node.destroy_node()
-            node.close()
-            node.destroy_node()
+    with ros_context(fresh_domain_id()) as context, stopped_sim_time_node(context) as (node, harness):
+        deadline = time.monotonic() + 10.0
+        while (harness.pub_joints.get_subscription_count() < 1 or harness.pub_clock.get_subscription_count() < 1
+               or node.sub_joints.get_publisher_count() < 1) and time.monotonic() < deadline:
+            time.sleep(0.01)
+        time.sleep(0.2)  # both sides of the match settle
+        harness.pub_clock.publish(Clock(clock=s_to_stamp(0.0)))
+        harness.pub_joints.publish(harness.joint_state(0.0))
+        time.sleep(0.2)
+        with node._lock:
+            assert node._cycle([], idle=True) is None  # nothing to predict before the first marker
+            assert node.joint_states_used == 1 and node.published == 0
+            marker = PoseStampedInput(serialize_message(harness.marker(0.0)))  # as the loop takes it
+            assert node._cycle([marker], idle=False) == estimator_node._PUBLISHED_MARKERS
+        assert node.published == 1
 
 
 def test_wake_ups_at_one_clock_reading_never_repeat_a_stamp_on_the_wire():
@@ -472,60 +479,39 @@ def test_wake_ups_at_one_clock_reading_never_repeat_a_stamp_on_the_wire():
     1.3119999999999998 in floating point, the second's 1.312 exactly: newer as a float, the same stamp in whole
     nanoseconds, and the controller refused it as a duplicate (a realtime run counted 27 in 6 s). Every stamp
     sent must be newer on the wire, and every wake-up with markers must still send their answer."""
-    robot = RobotModel("miro_linear_guide.xml")
-    with ros_context(fresh_domain_id()) as context:
-        node = EstimatorNode(context=context, parameter_overrides=[
-            rclpy.parameter.Parameter("use_sim_time", value=True),
-            rclpy.parameter.Parameter("model_file", value="miro_linear_guide.xml")])
-        harness = Harness(context, robot, mujoco_marker_origin("miro_linear_guide.xml"), sim_time_s=0.0)
-        try:
-            node._stop.set()  # this test drives the wake-ups and the clock itself
-            node._thread.join(5.0)
-            assert not node._thread.is_alive()
-            sent: list[bytes] = []
-
-            class Recorder:
-                """Stands in for a publisher: keeps the bytes."""
-
-                def publish(self, raw):
-                    sent.append(raw)
-
-            node.pub_momentum = node.pub_base = Recorder()
-            deadline = time.monotonic() + 10.0
-            joint = None
-            while joint is None and time.monotonic() < deadline:
-                harness.pub_joints.publish(harness.joint_state(1.311))
-                time.sleep(0.05)
-                joint = node._take_joint_state()
-            assert joint is not None, "the joint state never arrived"
-            clock = {"now": 1.0}
-            node._now_s = lambda: clock["now"]
-            rng = np.random.default_rng(5)
-            wake_ups = [(1.312, [1.309]), (1.312, [1.310, 1.311])]  # the case a realtime run showed
-            stamp_ms = 1312
-            for _ in range(400):  # and random ones: each reading 1/3 ms on, the markers 1 ms late, some held up
-                reading = stamp_ms + 1 + int(rng.integers(0, 4))
-                markers = [stamp_ms + 1 + i for i in range(int(rng.integers(1, 4)))]
-                stamp_ms = markers[-1]
-                for split in ([markers] if len(markers) == 1 or rng.random() < 0.5 else [markers[:1], markers[1:]]):
-                    wake_ups.append((round(reading * 3 + int(rng.integers(0, 3))) / 3000.0,
-                                     [ms / 1000.0 for ms in split]))
-            node._joint_seen = joint
-            answered = 0
-            for now, stamps in wake_ups:
-                clock["now"] = max(clock["now"], now)
-                msgs = [PoseStampedInput(serialize_message(harness.marker(t))) for t in stamps]
-                with node._lock:
-                    answered += node._cycle(msgs, idle=False) == estimator_node._PUBLISHED_MARKERS
-            wire = [deserialize_message(raw, Odometry).header.stamp for raw in sent[1::2]]  # the base states
-            ns = [stamp.sec * 1_000_000_000 + stamp.nanosec for stamp in wire]
-            assert all(b > a for a, b in itertools.pairwise(ns)), "a stamp was sent twice"
-            assert answered == len(wake_ups) == len(ns), "a wake-up's markers went unanswered"
-            assert ns[0] == 1_312_000_000 and ns[1] == 1_312_100_000  # the second answer: one grid step on
-        finally:
-            harness.node.destroy_node()
-            node.close()
-            node.destroy_node()
+    with ros_context(fresh_domain_id()) as context, stopped_sim_time_node(context) as (node, harness):
+        node.pub_momentum = node.pub_base = sent = SentBytes()
+        deadline = time.monotonic() + 10.0
+        joint = None
+        while joint is None and time.monotonic() < deadline:
+            harness.pub_joints.publish(harness.joint_state(1.311))
+            time.sleep(0.05)
+            joint = node._take_joint_state()
+        assert joint is not None, "the joint state never arrived"
+        clock = {"now": 1.0}
+        node._now_s = lambda: clock["now"]
+        rng = np.random.default_rng(5)
+        wake_ups = [(1.312, [1.309]), (1.312, [1.310, 1.311])]  # the case a realtime run showed
+        stamp_ms = 1312
+        for _ in range(400):  # and random ones: each reading 1/3 ms on, the markers 1 ms late, some held up
+            reading = stamp_ms + 1 + int(rng.integers(0, 4))
+            markers = [stamp_ms + 1 + i for i in range(int(rng.integers(1, 4)))]
+            stamp_ms = markers[-1]
+            for split in ([markers] if len(markers) == 1 or rng.random() < 0.5 else [markers[:1], markers[1:]]):
+                wake_ups.append((round(reading * 3 + int(rng.integers(0, 3))) / 3000.0,
+                                 [ms / 1000.0 for ms in split]))
+        node._joint_seen = joint
+        answered = 0
+        for now, stamps in wake_ups:
+            clock["now"] = max(clock["now"], now)
+            msgs = [PoseStampedInput(serialize_message(harness.marker(t))) for t in stamps]
+            with node._lock:
+                answered += node._cycle(msgs, idle=False) == estimator_node._PUBLISHED_MARKERS
+        wire = [deserialize_message(raw, Odometry).header.stamp for raw in sent[1::2]]  # the base states
+        ns = [stamp.sec * 1_000_000_000 + stamp.nanosec for stamp in wire]
+        assert all(b > a for a, b in itertools.pairwise(ns)), "a stamp was sent twice"
+        assert answered == len(wake_ups) == len(ns), "a wake-up's markers went unanswered"
+        assert ns[0] == 1_312_000_000 and ns[1] == 1_312_100_000  # the second answer: one grid step on
 
 
 def _fifo_permitted() -> bool:
