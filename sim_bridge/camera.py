@@ -30,6 +30,8 @@ from typing import Any
 
 import numpy as np
 
+from sim_bridge.checks import finite_number
+
 #: capture and delivery instants tolerate this much floating-point noise in the caller's clock.
 _TIME_EPS_S = 1e-9
 
@@ -39,15 +41,7 @@ class CameraConfigError(ValueError):
 
 
 def _number(value: Any, name: str) -> float:
-    if isinstance(value, bool):
-        raise CameraConfigError(f"{name}: expected a number, got {value!r}")
-    try:
-        number = float(value)
-    except (TypeError, ValueError):
-        raise CameraConfigError(f"{name}: expected a number, got {value!r}") from None
-    if not math.isfinite(number):
-        raise CameraConfigError(f"{name}: must be finite, got {number}")
-    return number
+    return finite_number(value, name, CameraConfigError)
 
 
 @dataclass(frozen=True)

@@ -40,6 +40,7 @@ import numpy as np
 from flexbase_control.core.model import META_BASE_BODY, META_EE_SITE
 from flexbase_control.core.stiffness import Stiffness, stiffness_from_config
 from flexbase_control.paths import resolve_model
+from sim_bridge.checks import finite_number
 
 #: the torque interface of the paper runs at 3 kHz; physics may be finer, never coarser.
 MAX_PHYSICS_DT_S = 1.0 / 3000.0
@@ -61,15 +62,7 @@ class PlantError(ValueError):
 
 
 def _finite_float(value: Any, name: str) -> float:
-    if isinstance(value, bool):
-        raise PlantError(f"{name}: expected a number, got {value!r}")
-    try:
-        number = float(value)
-    except (TypeError, ValueError):
-        raise PlantError(f"{name}: expected a number, got {value!r}") from None
-    if not math.isfinite(number):
-        raise PlantError(f"{name}: must be finite, got {number}")
-    return number
+    return finite_number(value, name, PlantError)
 
 
 def _vector(value: Any, size: int, name: str) -> np.ndarray:

@@ -19,7 +19,6 @@ this module does not know are left alone (they belong to the caller).
 
 from __future__ import annotations
 
-import math
 from collections.abc import Mapping, Sequence
 from typing import Any
 
@@ -27,6 +26,7 @@ import numpy as np
 
 from flexbase_control.core.stiffness import StiffnessError
 from sim_bridge.camera import CameraConfig, CameraConfigError, CameraModel
+from sim_bridge.checks import finite_number
 from sim_bridge.plant import EEForce, Plant, PlantError
 
 SCENARIOS = ("release", "disturbance")
@@ -67,16 +67,7 @@ def _get(params: Mapping[str, Any], name: str) -> Any:
 
 
 def _number(params: Mapping[str, Any], name: str) -> float:
-    value = _get(params, name)
-    if isinstance(value, bool):
-        raise ScenarioError(f"{name}: expected a number, got {value!r}")
-    try:
-        number = float(value)
-    except (TypeError, ValueError):
-        raise ScenarioError(f"{name}: expected a number, got {value!r}") from None
-    if not math.isfinite(number):
-        raise ScenarioError(f"{name}: must be finite, got {number}")
-    return number
+    return finite_number(_get(params, name), name, ScenarioError)
 
 
 def _stiffness_mapping(params: Mapping[str, Any]) -> dict[str, Any]:

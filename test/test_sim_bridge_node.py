@@ -312,7 +312,8 @@ def test_realtime_rates_clock_base_truth_and_marker(tmp_path):
         """How many the bridge published from the first to the last one taken here: its publication sequence
         numbers, so that messages this probe's reader lost while the machine held the probe up still count."""
         numbers = [info.get("publication_sequence_number") for _msg, info in got[topic]]
-        return len(numbers) if None in numbers else numbers[-1] - numbers[0] + 1
+        assert None not in numbers, f"{topic}: the middleware gave no publication sequence numbers"
+        return numbers[-1] - numbers[0] + 1
 
     js_sent = sent_at("/joint_states")
     rates = {topic: (published(topic) - 1) / np.ptp(sent_at(topic)) for topic in got if topic != "/diagnostics"}
