@@ -127,6 +127,33 @@ def matmul_at(A, B):
 
 
 @njit(**_JIT)
+def matmul_into(A, B, out):
+    """:func:`matmul` into ``out`` (neither A nor B): the same sums in the same order, no allocation."""
+    p, q = A.shape
+    r = B.shape[1]
+    for i in range(p):
+        for j in range(r):
+            out[i, j] = 0.0
+        for h in range(q):
+            a = A[i, h]
+            for j in range(r):
+                out[i, j] += a * B[h, j]
+
+
+@njit(**_JIT)
+def matmul_bt_into(A, B, out):
+    """:func:`matmul_bt` into ``out`` (neither A nor B)."""
+    p, q = A.shape
+    r = B.shape[0]
+    for i in range(p):
+        for j in range(r):
+            s = 0.0
+            for h in range(q):
+                s += A[i, h] * B[j, h]
+            out[i, j] = s
+
+
+@njit(**_JIT)
 def matvec(A, x):
     """A @ x for any memory layout."""
     p, q = A.shape
@@ -150,10 +177,16 @@ def _solve(A, B):
     """A^-1 B by Gaussian elimination with partial pivoting (LAPACK's getrf/getrs algorithm); raises
     LinAlgError when A is singular. For these 6 x 6 to 10 x 10 systems a LAPACK call through numba costs
     more in copies and checks than the elimination itself."""
+    x = np.empty((A.shape[0], B.shape[1]))
+    _solve_into(A, B, np.empty((A.shape[0], A.shape[0])), x)
+    return x
+
+
+@njit(**_JIT)
+def _solve_into(A, B, a, x):
+    """:func:`_solve` into ``x`` (n, m), with ``a`` (n, n) as the room for the elimination (neither is A or B)."""
     n = A.shape[0]
     m = B.shape[1]
-    a = np.empty((n, n))
-    x = np.empty((n, m))
     for i in range(n):
         for j in range(n):
             a[i, j] = A[i, j]
@@ -187,7 +220,6 @@ def _solve(A, B):
             for h in range(col + 1, n):
                 s -= a[col, h] * x[h, j]
             x[col, j] = s * inv
-    return x
 
 
 @njit(**_JIT)
@@ -266,11 +298,79 @@ def _lu_solve_transposed(lu, swaps, b):
 
 
 @njit(**_JIT)
-def _gamma_times(lu, swaps, M, C, dT, x):
-    """Gamma x = T^-T (C - M T^-1 T_dot) T^-1 x (8a), by solves with T's factors instead of forming Gamma."""
-    y = _lu_solve(lu, swaps, x)
-    y_dot = _lu_solve(lu, swaps, matvec(dT, y))
-    return _lu_solve_transposed(lu, swaps, matvec(C, y) - matvec(M, y_dot))
+def _lu_solve_into(lu, swaps, b, x):
+    """:func:`_lu_solve` into ``x`` (not ``b``): the same operations, no allocation."""
+    n = b.shape[0]
+    for i in range(n):
+        x[i] = b[i]
+    for i in range(n):
+        p = swaps[i]
+        if p != i:
+            x[i], x[p] = x[p], x[i]
+    for i in range(n):
+        s = x[i]
+        for j in range(i):
+            s -= lu[i, j] * x[j]
+        x[i] = s
+    for i in range(n - 1, -1, -1):
+        s = x[i]
+        for j in range(i + 1, n):
+            s -= lu[i, j] * x[j]
+        x[i] = s / lu[i, i]
+
+
+@njit(**_JIT)
+def _lu_solve_transposed_into(lu, swaps, b, x):
+    """:func:`_lu_solve_transposed` into ``x`` (not ``b``): the same operations, no allocation."""
+    n = b.shape[0]
+    for i in range(n):
+        x[i] = b[i]
+    for i in range(n):
+        s = x[i]
+        for j in range(i):
+            s -= lu[j, i] * x[j]
+        x[i] = s / lu[i, i]
+    for i in range(n - 1, -1, -1):
+        s = x[i]
+        for j in range(i + 1, n):
+            s -= lu[j, i] * x[j]
+        x[i] = s
+    for i in range(n - 1, -1, -1):
+        p = swaps[i]
+        if p != i:
+            x[i], x[p] = x[p], x[i]
+
+
+@njit(**_JIT)
+def matvec_into(A, x, out):
+    """:func:`matvec` into ``out``."""
+    p, q = A.shape
+    for i in range(p):
+        s = 0.0
+        for h in range(q):
+            s += A[i, h] * x[h]
+        out[i] = s
+
+
+@njit(**_JIT)
+def _gamma_times(lu, swaps, M, C, dT, x, out, scratch):
+    """Gamma x = T^-T (C - M T^-1 T_dot) T^-1 x (8a) into ``out``, by solves with T's factors instead of forming
+    Gamma; ``scratch`` (3, nv) holds the intermediate vectors."""
+    y, t, y_dot = scratch[0], scratch[1], scratch[2]
+    _lu_solve_into(lu, swaps, x, y)
+    matvec_into(dT, y, t)
+    _lu_solve_into(lu, swaps, t, y_dot)
+    p, q = C.shape
+    for i in range(p):  # C y - M y_dot, each product summed as matvec sums it
+        s = 0.0
+        for h in range(q):
+            s += C[i, h] * y[h]
+        m = 0.0
+        for h in range(q):
+            m += M[i, h] * y_dot[h]
+        t[i] = s - m
+    _lu_solve_transposed_into(lu, swaps, t, out)
+    return out
 
 
 @njit(**_JIT)
@@ -368,49 +468,87 @@ def _transform_core(mats, nulls, vecs, c, M, C, Ag, dAg, com, base_t, dq, nb, se
         r[a] = c[C_COM_RATIO] * s - c[C_R_OFFSET + a]
     J = T[nb:2 * nb, nb:]
     dJ = dT[nb:2 * nb, nb:]
+    # room for the intermediates below, a few allocations a cycle instead of one per product (each costs
+    # about as much as a 6 x 7 product here)
+    wide = np.empty((4, k, n))    # Zp (then ZM), dZM, a second product, the second solve's right side
+    square = np.empty((4, k, k))  # the Gram matrix (then A), dA, its second product, the solves' elimination
+    arm = np.empty((2, n, n))     # the arm blocks of M and M_dot
+    ZJ = np.empty((k, nb))
     # minus the transpose of the pseudo-inverse of J
+    minus_pinv_T = np.empty((nb, n))
     if nb == 1:
         norm2 = 0.0
         for j in range(n):
             norm2 += J[0, j] * J[0, j]
-        minus_pinv_T = np.empty((1, n))
         for j in range(n):
             minus_pinv_T[0, j] = J[0, j] * (-1.0 / norm2)
     else:
-        minus_pinv_T = -_solve(matmul_bt(J, J), J)
+        JJ = np.empty((nb, nb))
+        matmul_bt_into(J, J, JJ)
+        _solve_into(JJ, J, np.empty((nb, nb)), minus_pinv_T)
+        for a in range(nb):
+            for j in range(n):
+                minus_pinv_T[a, j] = -minus_pinv_T[a, j]
     Z = nulls[Z_SLOT]
     if seeded:
-        Zp = Z + matmul(matmul_bt(Z, J), minus_pinv_T)
-        gram = matmul_bt(Zp, Zp)
+        Zp = wide[0]
+        matmul_bt_into(Z, J, ZJ)
+        matmul_into(ZJ, minus_pinv_T, Zp)
+        for i in range(k):
+            for j in range(n):
+                Zp[i, j] = Z[i, j] + Zp[i, j]
+        W = square[0]  # the Gram matrix, then the Newton-Schulz step's factor in its place
+        matmul_bt_into(Zp, Zp, W)
         trace = 0.0
         for i in range(k):
-            trace += gram[i, i]
+            trace += W[i, i]
         if not abs(trace - k) < c[C_DRIFT]:
             return NEEDS_SEED
-        W = -0.5 * gram
+        for i in range(k):
+            for j in range(k):
+                W[i, j] = -0.5 * W[i, j]
         for i in range(k):
             W[i, i] += 1.5
-        Z[:, :] = matmul(W, Zp)
+        matmul_into(W, Zp, Z)
     dZ = nulls[DZ_SLOT]
-    dZ[:, :] = matmul(matmul_bt(Z, dJ), minus_pinv_T)
+    matmul_bt_into(Z, dJ, ZJ)
+    matmul_into(ZJ, minus_pinv_T, dZ)
     # N_r,m = (Z M_m Z^T)^-1 Z M_m (27), with the plain arm block (see coordinates.py); the arm blocks are
     # copied once into contiguous arrays, on which the products below run about a third faster
-    M_mm = np.empty((n, n))
-    Mdot_mm = np.empty((n, n))  # passivity: M_dot = C + C^T
+    M_mm = arm[0]
+    Mdot_mm = arm[1]  # passivity: M_dot = C + C^T
     for i in range(n):
         for j in range(n):
             M_mm[i, j] = M[nb + i, nb + j]
             Mdot_mm[i, j] = C[nb + i, nb + j] + C[nb + j, nb + i]
-    ZM = matmul(Z, M_mm)
-    A = matmul_bt(ZM, Z)
-    dZM = matmul(dZ, M_mm) + matmul(Z, Mdot_mm)
-    dA = matmul_bt(dZM, Z) + matmul_bt(ZM, dZ)
-    N = _solve(A, ZM)
-    dN = _solve(A, dZM - matmul(dA, N))
-    T[2 * nb:, nb:] = N
-    dT[2 * nb:, nb:] = dN
-    xi = vecs[XI_SLOT]
-    xi[:] = matvec(T, dq)
+    ZM = wide[0]
+    matmul_into(Z, M_mm, ZM)
+    A = square[0]
+    matmul_bt_into(ZM, Z, A)
+    dZM = wide[1]
+    product = wide[2]
+    matmul_into(dZ, M_mm, dZM)
+    matmul_into(Z, Mdot_mm, product)
+    for i in range(k):
+        for j in range(n):
+            dZM[i, j] = dZM[i, j] + product[i, j]
+    dA = square[1]
+    dA_second = square[2]
+    matmul_bt_into(dZM, Z, dA)
+    matmul_bt_into(ZM, dZ, dA_second)
+    for i in range(k):
+        for j in range(k):
+            dA[i, j] = dA[i, j] + dA_second[i, j]
+    N = T[2 * nb:, nb:]
+    dN = dT[2 * nb:, nb:]
+    _solve_into(A, ZM, square[3], N)
+    rhs = wide[3]
+    matmul_into(dA, N, product)
+    for i in range(k):
+        for j in range(n):
+            rhs[i, j] = dZM[i, j] - product[i, j]
+    _solve_into(A, rhs, square[3], dN)
+    matvec_into(T, dq, vecs[XI_SLOT])
     return OK
 
 
@@ -586,14 +724,6 @@ def _factor_transform(mats, vecs, M, nb):
 
 
 @njit(**_JIT)
-def _xi_u(xi, nb):
-    """col(p, r_dot, 0): xi with the null-space velocity v set to zero."""
-    out = np.zeros(xi.shape[0])
-    out[:2 * nb] = xi[:2 * nb]
-    return out
-
-
-@njit(**_JIT)
 def lvd_torque(mats, nulls, vecs, c, M, C, Ag, base_t, ee_t, ee_R, J_local, q, elbow, nb):
     """The linear vibration damper (25a-c) via (17) into vecs[TAU_SLOT], after :func:`_transform_core`.
 
@@ -610,9 +740,13 @@ def lvd_torque(mats, nulls, vecs, c, M, C, Ag, base_t, ee_t, ee_R, J_local, q, e
     for a in range(nb):
         f_r[a] = (-k_r * (r[a] - c[C_R_DESIRED + a]) - d_r * xi[nb + a]
                   + k_b * (b[a] - c[C_REST + a])) / c[C_M_R]
-    f = _gamma_times(lu, swaps, M, C, dT, xi)[nb:2 * nb] + matvec(lam, f_r)
+    scratch = np.empty((6, xi.shape[0]))  # the vectors of the two Gamma products below
+    f = _gamma_times(lu, swaps, M, C, dT, xi, scratch[4], scratch)[nb:2 * nb] + matvec(lam, f_r)
     e, J = _task(mats, vecs, c, base_t, ee_t, ee_R, J_local, q[nb:], elbow, nb)
-    gamma_xi_u = _gamma_times(lu, swaps, M, C, dT, _xi_u(xi, nb))
+    xi_u = scratch[3]
+    xi_u[:] = 0.0
+    xi_u[:2 * nb] = xi[:2 * nb]
+    gamma_xi_u = _gamma_times(lu, swaps, M, C, dT, xi_u, scratch[5], scratch)
     u = _null_space_input(nulls, c, xi, gamma_xi_u, e, J, d_v, nb)
     _torque_map(mats, vecs, c, _force(c, b, nb), f, u, nb)
 
@@ -637,13 +771,18 @@ def pa_torque(mats, nulls, vecs, c, M, C, Ag, base_t, ee_t, ee_R, J_local, q, mo
         r_d[a] = c[C_R_DESIRED + a] - k_p * p[a]
         r_dot_d[a] = -k_p * dp[a]
         r_ddot_d[a] = -k_p * ddp[a]
-    xi_f = xi.copy()
+    scratch = np.empty((6, xi.shape[0]))  # the vectors of the two Gamma products below
+    xi_f = scratch[3]
+    xi_f[:] = xi
     xi_f[nb:2 * nb] = r_dot_d
-    f = _gamma_times(lu, swaps, M, C, dT, xi_f)[nb:2 * nb] + matvec(lam, r_ddot_d)
+    f = _gamma_times(lu, swaps, M, C, dT, xi_f, scratch[4], scratch)[nb:2 * nb] + matvec(lam, r_ddot_d)
     for a in range(nb):
         f[a] = f[a] - k_r * (r[a] - r_d[a]) - d_r * (xi[nb + a] - r_dot_d[a])
     e, J = _task(mats, vecs, c, base_t, ee_t, ee_R, J_local, q[nb:], elbow, nb)
-    gamma_xi_u = _gamma_times(lu, swaps, M, C, dT, _xi_u(xi, nb))
+    xi_u = scratch[3]
+    xi_u[:] = 0.0
+    xi_u[:2 * nb] = xi[:2 * nb]
+    gamma_xi_u = _gamma_times(lu, swaps, M, C, dT, xi_u, scratch[5], scratch)
     u = _null_space_input(nulls, c, xi, gamma_xi_u, e, J, d_v, nb)
     _torque_map(mats, vecs, c, _force(c, q[:nb], nb), f, u, nb)
 
