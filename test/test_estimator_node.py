@@ -49,6 +49,7 @@ from flexbase_control.core.estimation import (
     BaseEstimate,
     EstimatorConfig,
 )
+from flexbase_control.core.inputs import StampGuard
 from flexbase_control.core.model import RobotModel
 from flexbase_control.ros import estimator as estimator_node
 from flexbase_control.ros.common import QOS_HIGH_RATE, QOS_RELIABLE, TOPIC_CLOCK, TOPIC_DIAGNOSTICS, s_to_stamp
@@ -61,7 +62,7 @@ from flexbase_control.ros.estimator import (
     estimator_config,
     marker_origin_from_model,
 )
-from flexbase_control.ros.wire import PoseStampedInput
+from flexbase_control.ros.wire import JointStateInput, PoseStampedInput
 from flexbase_control.topics import TOPIC_BASE_STATE, TOPIC_JOINT_STATES, TOPIC_MARKER_POSE, TOPIC_MOMENTUM
 
 pytestmark = pytest.mark.ros
@@ -512,6 +513,24 @@ def test_wake_ups_at_one_clock_reading_never_repeat_a_stamp_on_the_wire():
         assert all(b > a for a, b in itertools.pairwise(ns)), "a stamp was sent twice"
         assert answered == len(wake_ups) == len(ns), "a wake-up's markers went unanswered"
         assert ns[0] == 1_312_000_000 and ns[1] == 1_312_100_000  # the second answer: one grid step on
+
+
+def test_a_joint_state_ahead_of_the_clock_under_sim_time_is_used_within_the_controllers_allowance():
+    """Under simulation time /clock can reach the node after the joint state it dates: DDS keeps no order between
+    topics, and a realtime run refused 8 joint states 2.3-3.7 ms ahead of the estimator's clock in 6 s, each a
+    lost arm-CoM sample and a warning. The estimator allows a joint state as far ahead as the controller does
+    (its StampGuard's), and refuses one beyond that as before."""
+    allowance = StampGuard().max_future_s
+    with ros_context(fresh_domain_id()) as context, stopped_sim_time_node(context) as (node, harness):
+        def joint(stamp: float) -> JointStateInput:
+            return JointStateInput(node._joint_wire, bytes(serialize_message(harness.joint_state(stamp))), 0.0)
+
+        with node._lock:
+            node._use_joint_state(joint(1.0037), 1.0)
+            assert node.joint_states_used == 1 and node.faults.total() == 0
+            node._use_joint_state(joint(1.0 + allowance + 1e-3), 1.0)
+            assert node.joint_states_used == 1
+            assert node.faults.counts == {(TOPIC_JOINT_STATES, "future_stamp"): 1}
 
 
 def _fifo_permitted() -> bool:

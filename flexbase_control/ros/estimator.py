@@ -457,7 +457,9 @@ class EstimatorNode(ManagedNode):
         self.reader = JointStateReader(self.robot.arm_joint_names)
         self._arm_joints = frozenset(self.robot.arm_joint_names)
         self.marker_stamps = StampGuard(max_future_s=self.config.max_future_s)
-        self.joint_stamps = StampGuard(max_future_s=self.config.max_future_s)
+        # the controller's allowance for a /clock that reaches the node after the joint state it dates (DDS keeps
+        # no order between topics), not the filter's max_future_s for markers: a joint state only dates the arm's CoM
+        self.joint_stamps = StampGuard()
         # wall clock: the camera and the robot stamp with their own clocks; the stamps are checked against the
         # arrivals and, with inputs.clock_offset measured, turned into capture times in this node's clock
         self.marker_arrivals: ArrivalGuard | None = None
