@@ -27,6 +27,11 @@ def test_machine_names_the_cpu_and_its_cores():
     json.dumps(figures)
 
 
+def test_the_kernel_floor_is_a_median_and_its_tail():
+    median, p99 = bench.kernel_floor_percentiles(repeats=500)
+    assert 0 < median <= p99
+
+
 def test_law_and_estimator_figures_are_percentiles_of_real_cycles(trajectory):
     states, origin = trajectory
     laws = bench.law_cycle_times(states, "release")
@@ -61,7 +66,8 @@ def test_the_offline_step_parts_are_disjoint_shares_of_real_steps():
 
 def test_render_shows_every_figure():
     laws = {law: {"p50_us": 10.0, "p99_us": 20.0, "max_us": 30.0, "ratio_to_floor": 2.0} for law in LAW_NAMES}
-    figures = {"kernel_floor_us": 10.0, "laws": laws, "estimator": {"p50_us": 1.0, "p99_us": 2.0},
+    figures = {"kernel_floor_us": 10.0, "kernel_floor_p99_us": 12.5, "laws": laws,
+               "estimator": {"p50_us": 1.0, "p99_us": 2.0},
                "estimator_compiled_imm": {"p50_us": 0.5, "p99_us": 0.75},
                "loop": {"rate_hz": 2999.0, "period_jitter_p99_us": 50.0, "missed_ratio": 0.001,
                         "cpu_percent": {"controller": 40.0},
@@ -70,7 +76,8 @@ def test_render_shows_every_figure():
                "loop_floor": {"rate_hz": 3000.0, "period_jitter_p99_us": 14.0, "missed_ratio": 0.0001},
                "lockstep_rtf": 0.5, "offline_rtf": 3.0, "machine": bench.machine_figures()}
     text = bench.render(figures)
-    for piece in ("PA cycle", "loop floor", "14 us", "compiled`, p50 / p99 | 0.5 / 0.8 us",
+    for piece in ("PA cycle", "loop floor", "14 us", "its own p99 12.5 us, 1.25 x",
+                  "compiled`, p50 / p99 | 0.5 / 0.8 us",
                   "lockstep real-time factor | 0.50", "2999.0 Hz", "fallback / hold / safe | 90.0 / 5.0 / 5.0 / 0.0 %",
                   "estimates published per marker | 0.50", "bridge real-time factor | 0.80"):
         assert piece in text, piece

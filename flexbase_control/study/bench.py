@@ -6,7 +6,8 @@ Figures (all from this run, on this machine; the JSON has exactly these keys):
 - ``kernel_floor_us``: the median time of one call each of pinocchio's computeAllTerms,
   computeCoriolisMatrix, computeJointJacobiansTimeVariation, updateFramePlacements and one
   getFrameJacobian of the end-effector frame, on the same model: what any law's cycle
-  cannot avoid;
+  cannot avoid; ``kernel_floor_p99_us`` the same calls' p99, how far the machine's own noise
+  stretches that fixed work at the tail;
 - ``laws``: per law, one full controller cycle (ControllerCore.step: mode, law, guard)
   timed over >= 20,000 states of a real closed-loop trajectory (the release scenario, run
   first and replayed), p50 / p99 / max and the p99's ratio to the floor;
@@ -61,6 +62,12 @@ CONTROL_RATE_HZ = 3000.0
 
 def kernel_floor_us(model_file: str = "miro_linear_guide.xml", repeats: int = 20000) -> float:
     """Median of the five pinocchio calls every cycle needs, in microseconds."""
+    return kernel_floor_percentiles(model_file, repeats)[0]
+
+
+def kernel_floor_percentiles(model_file: str = "miro_linear_guide.xml", repeats: int = 20000) -> tuple[float, float]:
+    """Median and p99 of the five pinocchio calls every cycle needs, in microseconds: the p99 over the median is
+    how much this machine's own noise stretches a fixed amount of work at the tail, beside the laws' p99."""
     from flexbase_control.core.model import RobotModel
 
     robot = RobotModel(model_file)
@@ -79,7 +86,7 @@ def kernel_floor_us(model_file: str = "miro_linear_guide.xml", repeats: int = 20
         pin.updateFramePlacements(model, data)
         pin.getFrameJacobian(model, data, frame, _LOCAL)
         samples[i] = clock() - t0
-    return float(np.median(samples) / 1e3)
+    return float(np.median(samples) / 1e3), float(np.percentile(samples, 99) / 1e3)
 
 
 def _trajectory(scenario_name: str, cycles: int) -> tuple[list[tuple], np.ndarray]:
@@ -396,7 +403,7 @@ def lockstep_rtf(duration_s: float) -> float:
 def run(quick: bool = False) -> dict[str, Any]:
     """Every figure of the benchmark, in the JSON shape of docs/performance.md."""
     cycles = 20_000 if quick else 30_000
-    floor = kernel_floor_us()
+    floor, floor_p99 = kernel_floor_percentiles()
     states, marker_origin = _trajectory("release", cycles)
     laws = law_cycle_times(states, "release")
     for figures in laws.values():
@@ -404,6 +411,7 @@ def run(quick: bool = False) -> dict[str, Any]:
     duration = 10.0 if quick else 30.0
     return {
         "kernel_floor_us": floor,
+        "kernel_floor_p99_us": floor_p99,
         "laws": laws,
         "estimator": estimator_update_times(states, "release", marker_origin),
         "estimator_compiled_imm": estimator_update_times(states, "release", marker_origin, "compiled"),
@@ -437,10 +445,16 @@ def machine() -> str:
             f"Python {platform.python_version()}")
 
 
+def _floor_tail(figures: dict[str, Any]) -> str:
+    """The floor's own p99 where the figures have it (runs before it was measured do not)."""
+    p99 = figures.get("kernel_floor_p99_us")
+    return "" if p99 is None else f" (its own p99 {p99:.1f} us, {p99 / figures['kernel_floor_us']:.2f} x)"
+
+
 def render(figures: dict[str, Any]) -> str:
     """The benchmark as a Markdown table."""
     lines = [f"machine: {machine()}", "", "| figure | value |", "|---|---|",
-             f"| kernel floor | {figures['kernel_floor_us']:.1f} us |"]
+             f"| kernel floor | {figures['kernel_floor_us']:.1f} us{_floor_tail(figures)} |"]
     for law, f in figures["laws"].items():
         lines.append(f"| {law.upper()} cycle p50 / p99 / max | {f['p50_us']:.1f} / {f['p99_us']:.1f} / "
                      f"{f['max_us']:.1f} us ({f['ratio_to_floor']:.1f} x floor at p99) |")
