@@ -355,7 +355,7 @@ def matvec_into(A, x, out):
 @njit(**_JIT)
 def _gamma_times(lu, swaps, M, C, dT, x, out, scratch):
     """Gamma x = T^-T (C - M T^-1 T_dot) T^-1 x (8a) into ``out``, by solves with T's factors instead of forming
-    Gamma; ``scratch`` (3, nv) holds the intermediate vectors."""
+    Gamma; rows 0-2 of ``scratch`` (nv wide) hold the intermediate vectors."""
     y, t, y_dot = scratch[0], scratch[1], scratch[2]
     _lu_solve_into(lu, swaps, x, y)
     matvec_into(dT, y, t)
@@ -468,8 +468,7 @@ def _transform_core(mats, nulls, vecs, c, M, C, Ag, dAg, com, base_t, dq, nb, se
         r[a] = c[C_COM_RATIO] * s - c[C_R_OFFSET + a]
     J = T[nb:2 * nb, nb:]
     dJ = dT[nb:2 * nb, nb:]
-    # room for the intermediates below, a few allocations a cycle instead of one per product (each costs
-    # about as much as a 6 x 7 product here)
+    # room for the intermediates below: a few allocations a cycle instead of one per product and solve
     wide = np.empty((4, k, n))    # Zp (then ZM), dZM, a second product, the second solve's right side
     square = np.empty((4, k, k))  # the Gram matrix (then A), dA, its second product, the solves' elimination
     arm = np.empty((2, n, n))     # the arm blocks of M and M_dot
