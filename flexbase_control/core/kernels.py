@@ -93,14 +93,8 @@ class Workspace:
 def matmul(A, B):
     """A @ B for any memory layout (numba's @ wants contiguous operands); A.T @ B and A.T @ x below pass
     transposed views, which sum in the same order."""
-    p, q = A.shape
-    r = B.shape[1]
-    out = np.zeros((p, r))
-    for i in range(p):
-        for h in range(q):
-            a = A[i, h]
-            for j in range(r):
-                out[i, j] += a * B[h, j]
+    out = np.empty((A.shape[0], B.shape[1]))
+    matmul_into(A, B, out)
     return out
 
 
@@ -108,15 +102,8 @@ def matmul(A, B):
 def matmul_bt(A, B):
     """A @ B.T, as row-by-row dot products (both operands read along their rows: the null-space algebra's most
     frequent product runs about a tenth faster so than through a transposed view)."""
-    p, q = A.shape
-    r = B.shape[0]
-    out = np.zeros((p, r))
-    for i in range(p):
-        for j in range(r):
-            s = 0.0
-            for h in range(q):
-                s += A[i, h] * B[j, h]
-            out[i, j] = s
+    out = np.empty((A.shape[0], B.shape[0]))
+    matmul_bt_into(A, B, out)
     return out
 
 
@@ -128,7 +115,7 @@ def matmul_at(A, B):
 
 @njit(**_JIT)
 def matmul_into(A, B, out):
-    """:func:`matmul` into ``out`` (neither A nor B): the same sums in the same order, no allocation."""
+    """A @ B into ``out`` (neither A nor B), for any memory layout."""
     p, q = A.shape
     r = B.shape[1]
     for i in range(p):
@@ -142,7 +129,7 @@ def matmul_into(A, B, out):
 
 @njit(**_JIT)
 def matmul_bt_into(A, B, out):
-    """:func:`matmul_bt` into ``out`` (neither A nor B)."""
+    """A @ B.T into ``out`` (neither A nor B)."""
     p, q = A.shape
     r = B.shape[0]
     for i in range(p):
@@ -156,13 +143,8 @@ def matmul_bt_into(A, B, out):
 @njit(**_JIT)
 def matvec(A, x):
     """A @ x for any memory layout."""
-    p, q = A.shape
-    out = np.zeros(p)
-    for i in range(p):
-        s = 0.0
-        for h in range(q):
-            s += A[i, h] * x[h]
-        out[i] = s
+    out = np.empty(A.shape[0])
+    matvec_into(A, x, out)
     return out
 
 
@@ -256,50 +238,22 @@ def _lu(A):
 @njit(**_JIT)
 def _lu_solve(lu, swaps, b):
     """x with A x = b, from the factors of :func:`_lu`."""
-    n = b.shape[0]
-    x = b.copy()
-    for i in range(n):
-        p = swaps[i]
-        if p != i:
-            x[i], x[p] = x[p], x[i]
-    for i in range(n):
-        s = x[i]
-        for j in range(i):
-            s -= lu[i, j] * x[j]
-        x[i] = s
-    for i in range(n - 1, -1, -1):
-        s = x[i]
-        for j in range(i + 1, n):
-            s -= lu[i, j] * x[j]
-        x[i] = s / lu[i, i]
+    x = np.empty(b.shape[0])
+    _lu_solve_into(lu, swaps, b, x)
     return x
 
 
 @njit(**_JIT)
 def _lu_solve_transposed(lu, swaps, b):
     """x with A^T x = b, from the factors of :func:`_lu` (U^T, then L^T, then the swaps undone)."""
-    n = b.shape[0]
-    x = b.copy()
-    for i in range(n):
-        s = x[i]
-        for j in range(i):
-            s -= lu[j, i] * x[j]
-        x[i] = s / lu[i, i]
-    for i in range(n - 1, -1, -1):
-        s = x[i]
-        for j in range(i + 1, n):
-            s -= lu[j, i] * x[j]
-        x[i] = s
-    for i in range(n - 1, -1, -1):
-        p = swaps[i]
-        if p != i:
-            x[i], x[p] = x[p], x[i]
+    x = np.empty(b.shape[0])
+    _lu_solve_transposed_into(lu, swaps, b, x)
     return x
 
 
 @njit(**_JIT)
 def _lu_solve_into(lu, swaps, b, x):
-    """:func:`_lu_solve` into ``x`` (not ``b``): the same operations, no allocation."""
+    """x with A x = b into ``x`` (not ``b``), from the factors of :func:`_lu`."""
     n = b.shape[0]
     for i in range(n):
         x[i] = b[i]
@@ -321,7 +275,8 @@ def _lu_solve_into(lu, swaps, b, x):
 
 @njit(**_JIT)
 def _lu_solve_transposed_into(lu, swaps, b, x):
-    """:func:`_lu_solve_transposed` into ``x`` (not ``b``): the same operations, no allocation."""
+    """x with A^T x = b into ``x`` (not ``b``), from the factors of :func:`_lu` (U^T, then L^T, then the swaps
+    undone)."""
     n = b.shape[0]
     for i in range(n):
         x[i] = b[i]
@@ -343,7 +298,7 @@ def _lu_solve_transposed_into(lu, swaps, b, x):
 
 @njit(**_JIT)
 def matvec_into(A, x, out):
-    """:func:`matvec` into ``out``."""
+    """A @ x into ``out`` (not x), for any memory layout."""
     p, q = A.shape
     for i in range(p):
         s = 0.0
