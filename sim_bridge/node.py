@@ -112,6 +112,7 @@ import numpy as np
 from diagnostic_msgs.msg import DiagnosticArray
 from geometry_msgs.msg import PoseStamped
 from nav_msgs.msg import Odometry
+from rclpy.duration import Duration
 from rclpy.executors import SingleThreadedExecutor
 from rclpy.parameter import Parameter
 from rosgraph_msgs.msg import Clock
@@ -168,6 +169,8 @@ DIAGNOSTICS_PERIOD_S = 1.0
 TIMER_SLACK_NS = 1000
 #: deactivation: longest wait (wall time) for the loop to pause, beyond the waits of one lockstep step
 PAUSE_WAIT_S = 2.0
+#: at the end of a run, longest wait (wall time) for the reliable readers of /diagnostics to acknowledge the last status
+FINAL_STATUS_ACK_S = 2.0
 #: floating-point tolerance of time comparisons (ages, durations)
 _TIME_EPS_S = 1e-9
 
@@ -395,6 +398,9 @@ class SimBridge(ManagedNode):
             self._loop()
             if not self._stopping():
                 self._publish_diagnostics(time.monotonic())
+                # the run's last status, with its whole-run figures: acknowledged by its reliable readers (a recorder,
+                # a monitor) before the process ends, or a loaded machine's reader may never get it
+                self._diag_pub.wait_for_all_acked(Duration(seconds=FINAL_STATUS_ACK_S))
         except Exception as exc:
             if not self._stopping():  # errors while ROS shuts down are expected, not a failure
                 self._error = exc

@@ -275,9 +275,20 @@ def _ros_system(duration_s: float, pacing: str, out: Path, controller_params: di
     run_file.write_text(yaml.safe_dump(run))
     env = ros_environment(None if "ROS_DOMAIN_ID" in os.environ else 150 - os.getpid() % 40)
     diagnostics: dict[str, dict[str, str]] = {}
-    with NodeSystem([*scenario.files, run_file], out, env) as system:
+    # listening before the nodes start: on a loaded machine a listener created after their bring-up was not yet
+    # matched with every node's /diagnostics when a short run ended, and lost their statuses
+    listener = DiagnosticsListener(env)
+    try:
+        return _run_system([*scenario.files, run_file], out, env, duration_s, listener, diagnostics)
+    finally:
+        listener.close()
+
+
+def _run_system(param_files: list, out: Path, env: dict[str, str], duration_s: float, listener: DiagnosticsListener,
+                diagnostics: dict[str, dict[str, str]]) -> dict[str, Any]:
+    """The nodes' run of _ros_system, the listener's statuses collected into ``diagnostics``."""
+    with NodeSystem(param_files, out, env) as system:
         procs = system.processes
-        listener = DiagnosticsListener(system.env)
         cpu0 = {name: _cpu_seconds(p.pid) for name, p in procs.items()}
         wall0 = time.monotonic()
         cpu_seconds = dict(cpu0)
@@ -295,7 +306,6 @@ def _ros_system(duration_s: float, pacing: str, out: Path, controller_params: di
         wall = time.monotonic() - wall0
         cpu = {name: 100.0 * (cpu_seconds[name] - cpu0[name]) / max(cpu_wall[name] - wall0, 1e-9) for name in procs}
         listener.spin(0.6, diagnostics)
-        listener.close()
     return {"diagnostics": diagnostics, "cpu_percent": cpu, "wall_s": wall}
 
 
