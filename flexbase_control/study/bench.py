@@ -274,19 +274,19 @@ def _ros_system(duration_s: float, pacing: str, out: Path, controller_params: di
     run_file = out / "run.yaml"
     run_file.write_text(yaml.safe_dump(run))
     env = ros_environment(None if "ROS_DOMAIN_ID" in os.environ else 150 - os.getpid() % 40)
-    diagnostics: dict[str, dict[str, str]] = {}
     # listening before the nodes start: on a loaded machine a listener created after their bring-up was not yet
     # matched with every node's /diagnostics when a short run ended, and lost their statuses
     listener = DiagnosticsListener(env)
     try:
-        return _run_system([*scenario.files, run_file], out, env, duration_s, listener, diagnostics)
+        return _run_system([*scenario.files, run_file], out, env, duration_s, listener)
     finally:
         listener.close()
 
 
-def _run_system(param_files: list, out: Path, env: dict[str, str], duration_s: float, listener: DiagnosticsListener,
-                diagnostics: dict[str, dict[str, str]]) -> dict[str, Any]:
-    """The nodes' run of _ros_system, the listener's statuses collected into ``diagnostics``."""
+def _run_system(param_files: list, out: Path, env: dict[str, str], duration_s: float,
+                listener: DiagnosticsListener) -> dict[str, Any]:
+    """The nodes' run of _ros_system, with the statuses the listener received."""
+    diagnostics: dict[str, dict[str, str]] = {}
     with NodeSystem(param_files, out, env) as system:
         procs = system.processes
         cpu0 = {name: _cpu_seconds(p.pid) for name, p in procs.items()}
