@@ -25,6 +25,14 @@ def compiled_kernels() -> None:
     compile_kernels(tuple(MODEL_FILES))
 
 
+@pytest.fixture(autouse=True)
+def machine_counters() -> None:
+    """Start rosutil.machine_busy()'s window at this test's start: it judges the load of this test alone."""
+    from rosutil import mark_test_start
+
+    mark_test_start()
+
+
 @pytest.fixture(scope="session", params=MODEL_FILES)
 def robot(request) -> RobotModel:
     return RobotModel(request.param)

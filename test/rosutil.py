@@ -36,9 +36,64 @@ UDP_ONLY = {"ROS_AUTOMATIC_DISCOVERY_RANGE": "SYSTEM_DEFAULT",
             "FASTRTPS_DEFAULT_PROFILES_FILE": str(config_dir() / "fastdds_udp_localhost.xml")}
 
 
+def _cpu_pressure_s() -> float | None:
+    """Seconds, since boot, in which some runnable task waited for a CPU (Linux PSI); None where not available."""
+    try:
+        with open("/proc/pressure/cpu") as f:
+            some = f.readline().split()
+        return int(some[-1].removeprefix("total=")) * 1e-6
+    except (OSError, ValueError, IndexError):
+        return None
+
+
+def _steal_s() -> float:
+    """Seconds, since boot, in which the hypervisor ran something else on this VM's CPUs (summed over CPUs)."""
+    try:
+        with open("/proc/stat") as f:
+            fields = f.readline().split()
+        return int(fields[8]) / os.sysconf("SC_CLK_TCK")
+    except (OSError, ValueError, IndexError):
+        return 0.0
+
+
+class _Baseline:
+    """The machine's counters when the current test began (set by conftest's autouse fixture)."""
+
+    wall_s = time.monotonic()
+    pressure_s = _cpu_pressure_s()
+    steal_s = _steal_s()
+
+
+def mark_test_start() -> None:
+    """Take the counters machine_busy() compares with: called at the start of every test."""
+    _Baseline.wall_s, _Baseline.pressure_s, _Baseline.steal_s = time.monotonic(), _cpu_pressure_s(), _steal_s()
+
+
+#: CPU pressure over the test so far, as a share of its wall time, beyond which the machine counts as busy: a
+#: node test on a quiet 2-core machine shows about 3 % (test_joint_states.py, 2026-12-24, AMD EPYC), one beside
+#: stress-ng --cpu 1 most of its time
+BUSY_PRESSURE_SHARE = 0.15
+#: stolen CPU time over the test so far beyond which the machine counts as held up: a 0.1 s stall of the VM
+#: refuses inputs as stale, so 50 ms of it (summed over the CPUs) is already a machine not the test's own
+BUSY_STEAL_S = 0.05
+
+
 def machine_busy() -> bool:
-    """Whether other work already fills the cores (1-minute load average): timing bounds then only warn."""
-    return os.getloadavg()[0] > (os.cpu_count() or 1) - 0.5
+    """Whether other work held this machine up during the current test: timing bounds then only warn.
+
+    Three signs, any one enough: the 1-minute load average fills the cores; tasks waited for a CPU for more
+    than BUSY_PRESSURE_SHARE of the test's time so far (PSI, which sees a hog within seconds where the load
+    average lags by a minute); or the hypervisor took more than BUSY_STEAL_S from this VM during the test (a
+    stall of the whole VM, which neither of the others shows).
+    """
+    if os.getloadavg()[0] > (os.cpu_count() or 1) - 0.5:
+        return True
+    elapsed = max(time.monotonic() - _Baseline.wall_s, 1e-3)
+    pressure = _cpu_pressure_s()
+    if pressure is not None and _Baseline.pressure_s is not None \
+            and pressure - _Baseline.pressure_s > BUSY_PRESSURE_SHARE * elapsed:
+        return True
+    return _steal_s() - _Baseline.steal_s > BUSY_STEAL_S
 
 
 def fresh_domain_id() -> int:
