@@ -21,6 +21,7 @@ from flexbase_control.core.laws.params import gains_from
 from flexbase_control.study.experiment import OfflineLoop, Scenario
 from flexbase_control.study.tune import (
     CONSTRAINT_NAMES,
+    STORAGE_CREATION_RETRY_S,
     Goals,
     ParamRange,
     TuneError,
@@ -136,15 +137,19 @@ def test_bad_options_exit_with_code_2(tmp_path):
 
 
 def _completed(storage: Path) -> dict[int, tuple]:
-    """{number: (values, params)} of the completed trials in a study file, read as another process would."""
+    """{number: (values, params)} of the completed trials in a study file, read as another process would.
+
+    Read-only: opening a storage writes its tables and schema version where they are not there yet, and a
+    reader doing that while the tune creates them made the tune fail (tune.open_storage)."""
     import optuna
 
     optuna.logging.set_verbosity(optuna.logging.ERROR)
     if not storage.exists():
         return {}
+    url = f"sqlite:///file:{storage}?mode=ro&uri=true"
     try:
-        (summary,) = optuna.get_all_study_summaries(f"sqlite:///{storage}")
-        study = optuna.load_study(study_name=summary.study_name, storage=f"sqlite:///{storage}")
+        (summary,) = optuna.get_all_study_summaries(url)
+        study = optuna.load_study(study_name=summary.study_name, storage=url)
     except (ValueError, KeyError, optuna.exceptions.OptunaError, Exception):  # not created yet
         return {}
     return {t.number: (tuple(t.values), dict(t.params)) for t in study.trials if t.state.name == "COMPLETE"}
@@ -184,6 +189,62 @@ def test_a_study_killed_with_sigkill_resumes_without_losing_a_completed_trial(tm
         assert after[number] == record, number
     report = json.loads((out / "report.json").read_text())
     assert report["trials_completed"] == target
+
+
+#: one process opening a new storage, after every other is ready to, and creating the study in it
+_OPEN_AT_ONCE = """
+import sys, time
+from pathlib import Path
+import optuna
+from flexbase_control.study.tune import open_storage
+url, ready, go = sys.argv[1], Path(sys.argv[2]), Path(sys.argv[3])
+ready.touch()
+while not go.exists():
+    time.sleep(0.001)
+optuna.logging.set_verbosity(optuna.logging.ERROR)
+optuna.create_study(storage=open_storage(url), study_name="shared", load_if_exists=True)
+"""
+
+
+def test_processes_that_open_a_new_storage_at_the_same_moment_all_get_the_study(tmp_path):
+    """Several machines' flexbase-tune may create one study's storage together: every one of them opens it.
+    (Without the retry, half of three processes started together failed in Optuna's table creation.)"""
+    env = {**os.environ, "PYTHONPATH": str(ROOT) + os.pathsep + os.environ.get("PYTHONPATH", "")}
+    for round_ in range(3):
+        url = f"sqlite:///{tmp_path / f'study{round_}.db'}"
+        go = tmp_path / f"go{round_}"
+        ready = [tmp_path / f"ready{round_}_{k}" for k in range(3)]
+        processes = [subprocess.Popen([sys.executable, "-c", _OPEN_AT_ONCE, url, str(r), str(go)], env=env,
+                                      stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True) for r in ready]
+        try:
+            deadline = time.monotonic() + 120
+            while not all(r.exists() for r in ready):
+                assert all(p.poll() is None for p in processes), [p.communicate() for p in processes]
+                assert time.monotonic() < deadline, "the processes did not start"
+                time.sleep(0.01)
+            go.touch()
+            results = [(p.wait(timeout=120), p.communicate()[1]) for p in processes]
+        finally:
+            for p in processes:
+                if p.poll() is None:
+                    p.kill()
+        assert [code for code, _ in results] == [0, 0, 0], results
+        import optuna
+
+        (summary,) = optuna.get_all_study_summaries(url)
+        assert summary.study_name == "shared"
+
+
+def test_a_storage_that_cannot_be_opened_is_a_clear_error_at_once(tmp_path, capsys):
+    """A storage URL that fails for another reason than the creation race is not retried."""
+    url = f"sqlite:///{tmp_path / 'no_such_folder' / 'study.db'}"
+    started = time.monotonic()
+    code = main(["--law", "pa", "--trials", "1", "--duration", "0.6", "--out", str(tmp_path / "out"),
+                 "--storage", url])
+    assert code == 1
+    assert time.monotonic() - started < STORAGE_CREATION_RETRY_S / 2  # not the retry of the race
+    err = capsys.readouterr().err
+    assert f"storage {url}: cannot open it" in err and "unable to open database file" in err, err
 
 
 def test_the_results_list_the_tuned_gains_and_their_targets():

@@ -82,6 +82,8 @@ LAW_GROUPS = {"ci": "impedance", "ivd": "ivd", "lvd": "lvd", "pa": "pa"}
 #: heartbeat of the trials this process runs (s), and how long a silent trial may stay running
 HEARTBEAT_S = 10
 GRACE_S = 60
+#: how long opening a storage keeps retrying while other processes create its tables at the same moment
+STORAGE_CREATION_RETRY_S = 60.0
 
 
 class TuneError(ValueError):
@@ -383,13 +385,40 @@ def _constraints(trial) -> list[float]:
     return [float(stored.get(name, 1.0)) for name in CONSTRAINT_NAMES]
 
 
+def open_storage(url: str, retry_s: float = STORAGE_CREATION_RETRY_S):
+    """Optuna's RDBStorage at ``url`` with this package's heartbeat, safe against other processes opening the
+    same new storage at the same moment.
+
+    Opening a storage creates its tables and stamps its schema version when they are not there yet, as a check
+    then a write: two processes that open a new storage together (several machines' flexbase-tune on one study,
+    or any reader, beside a tune that is creating it) race there, and the loser fails with "table ... already
+    exists" or a UNIQUE constraint on the version (optuna/optuna#1092; with SQLite, half of three processes
+    started together failed). Whatever the winner wrote stays, so the loser tries again, after a short random
+    wait, for up to ``retry_s``. Any other database error (a wrong URL, a file that cannot be written) raises
+    TuneError at once.
+    """
+    optuna = _optuna()
+    from sqlalchemy.exc import IntegrityError, SQLAlchemyError
+
+    give_up = time.monotonic() + retry_s
+    rng = np.random.default_rng()
+    while True:
+        try:
+            with warnings.catch_warnings():
+                warnings.simplefilter("ignore", optuna.exceptions.ExperimentalWarning)  # the heartbeat's
+                return optuna.storages.RDBStorage(url, heartbeat_interval=HEARTBEAT_S, grace_period=GRACE_S)
+        except SQLAlchemyError as exc:
+            lost_the_race = isinstance(exc, IntegrityError) or "already exists" in str(exc)
+            if not lost_the_race or time.monotonic() >= give_up:
+                first_line = str(exc).splitlines()[0] if str(exc) else type(exc).__name__
+                raise TuneError(f"storage {url}: cannot open it: {first_line}") from exc
+            time.sleep(rng.uniform(0.05, 0.3))
+
+
 def open_study(spec: TuneSpec):
     """Create the study in its storage, or load it to resume (the same name and objectives); (study, storage)."""
     optuna = _optuna()
-    with warnings.catch_warnings():
-        warnings.simplefilter("ignore", optuna.exceptions.ExperimentalWarning)  # the heartbeat's
-        storage = optuna.storages.RDBStorage(spec.storage_url, heartbeat_interval=HEARTBEAT_S,
-                                             grace_period=GRACE_S)
+    storage = open_storage(spec.storage_url)
     # constant liar: the trials in flight count as bad guesses, so parallel workers do not ask the same gains
     sampler = optuna.samplers.TPESampler(seed=spec.seed, multivariate=True, constant_liar=True,
                                          n_startup_trials=10)
