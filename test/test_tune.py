@@ -163,12 +163,13 @@ def test_a_study_killed_with_sigkill_resumes_without_losing_a_completed_trial(tm
                "--out", str(out), "--param", "pa.kp_s_per_kg=2e-4:4e-3:log"]
     env = {**os.environ, "PYTHONPATH": str(ROOT) + os.pathsep + os.environ.get("PYTHONPATH", "")}
     # far more trials than it can run before it is killed: the kill comes while trials remain
-    process = subprocess.Popen([*command, "--trials", "500"], env=env, stdout=subprocess.DEVNULL,
-                               stderr=subprocess.DEVNULL)
+    log = tmp_path / "tune.log"
+    with open(log, "w") as log_file:
+        process = subprocess.Popen([*command, "--trials", "500"], env=env, stdout=log_file, stderr=subprocess.STDOUT)
     try:
         deadline = time.monotonic() + 300
         while not _completed(out / "study.db"):
-            assert process.poll() is None, "the tune stopped by itself"
+            assert process.poll() is None, f"the tune stopped by itself:\n{log.read_text()[-3000:]}"
             assert time.monotonic() < deadline, "no trial completed"
             time.sleep(0.05)
         process.send_signal(signal.SIGKILL)
