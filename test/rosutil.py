@@ -70,8 +70,8 @@ def mark_test_start() -> None:
 
 
 #: CPU pressure over the test so far, as a share of its wall time, beyond which the machine counts as busy: a
-#: node test on a quiet 2-core machine shows about 3 % (test_joint_states.py, 2026-12-24, AMD EPYC), one beside
-#: stress-ng --cpu 1 most of its time
+#: node test on a quiet 2-core machine shows about 3 % (test_joint_states.py, 2026-12-24, AMD EPYC); two busy
+#: processes beside stress-ng --cpu 1 on the same machine, about half
 BUSY_PRESSURE_SHARE = 0.15
 #: stolen CPU time over the test so far beyond which the machine counts as held up: a 0.1 s stall of the VM
 #: refuses inputs as stale, so 50 ms of it (summed over the CPUs) is already a machine not the test's own
