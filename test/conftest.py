@@ -25,6 +25,16 @@ def compiled_kernels() -> None:
     compile_kernels(tuple(MODEL_FILES))
 
 
+@pytest.fixture(scope="session", autouse=True)
+def no_shared_memory_left_behind():
+    """At the end of the run, remove the Fast DDS segments its killed nodes left in /dev/shm (rosutil)."""
+    from rosutil import remove_dead_shm_segments, shm_segments
+
+    present_before = shm_segments()
+    yield
+    remove_dead_shm_segments(present_before, ending_pid=os.getpid())
+
+
 @pytest.fixture(autouse=True)
 def machine_counters() -> None:
     """Start rosutil.machine_busy()'s window at this test's start: it judges the load of this test alone."""

@@ -5,6 +5,7 @@ from __future__ import annotations
 
 import contextlib
 import os
+import re
 import signal
 import subprocess
 import sys
@@ -94,6 +95,55 @@ def machine_busy() -> bool:
             and pressure - _Baseline.pressure_s > BUSY_PRESSURE_SHARE * elapsed:
         return True
     return _steal_s() - _Baseline.steal_s > BUSY_STEAL_S
+
+
+#: a Fast DDS participant's own shared-memory segment and its companion file (not the ports' files, which every
+#: participant on a port shares and Fast DDS reuses)
+_PARTICIPANT_SEGMENT = re.compile(r"fastrtps_[0-9a-f]{16}")
+
+
+def _mapped_files(but_pid: int | None = None) -> set[str]:
+    """Every file some process on this machine (but ``but_pid``) has mapped now (from /proc/*/maps)."""
+    mapped: set[str] = set()
+    for maps in Path("/proc").glob("[0-9]*/maps"):
+        if maps.parent.name == str(but_pid):
+            continue
+        try:
+            lines = maps.read_text().splitlines()
+        except OSError:  # the process ended meanwhile, or is not ours to read
+            continue
+        mapped.update(parts[5] for parts in (line.split(maxsplit=5) for line in lines) if len(parts) == 6)
+    return mapped
+
+
+def shm_segments(shm: Path = Path("/dev/shm")) -> set[str]:
+    """The names of the Fast DDS participants' segments in ``shm`` now."""
+    return {entry.name for entry in shm.glob("fastrtps_*") if _PARTICIPANT_SEGMENT.fullmatch(entry.name)}
+
+
+def remove_dead_shm_segments(present_before: set[str], shm: Path = Path("/dev/shm"),
+                             ending_pid: int | None = None) -> list[str]:
+    """Remove the participants' segments that appeared since ``present_before`` and that no process maps any
+    more, but ``ending_pid``, with their companion files; the names removed.
+
+    A node killed with SIGKILL (the fault and recorder tests) leaves its segment behind, about 0.5 MB of
+    memory each: a suite run left some 15. A segment no process maps belongs to a participant that is gone;
+    one that was there before the run is left to whoever made it. The test process, which calls this as it
+    ends (``ending_pid``), still maps the killed nodes' segments it received from: Fast DDS keeps them
+    mapped until the process exits. Removing a name another process no longer needs frees its memory once
+    that last mapping goes.
+    """
+    mapped = _mapped_files(ending_pid)
+    removed = []
+    for name in sorted(shm_segments(shm) - present_before):
+        segment = shm / name
+        if str(segment) in mapped:
+            continue
+        for path in (segment, shm / f"{name}_el"):
+            with contextlib.suppress(FileNotFoundError):
+                path.unlink()
+        removed.append(name)
+    return removed
 
 
 def fresh_domain_id() -> int:

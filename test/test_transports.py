@@ -9,6 +9,7 @@ Fast DDS's shared-memory transport maps its segment and ports from /dev/shm/fast
 from __future__ import annotations
 
 import json
+import os
 import subprocess
 import sys
 import time
@@ -71,3 +72,32 @@ def test_fastdds_builtin_transports_alone_keeps_shared_memory_under_the_localhos
         report = _listen(fresh_domain_id(), **env)
         assert report["received"] == 20, (env, report)
         assert any("fastrtps_port" in path for path in report["shm"]), (env, report)
+
+
+def test_the_suites_clean_up_removes_only_dead_segments_that_appeared_during_the_run(tmp_path):
+    """conftest's clean-up at the end of a run: a segment no process maps and that appeared during the run goes,
+    with its companion file; one still mapped, one there before the run and the ports' files stay."""
+    import mmap
+
+    from rosutil import remove_dead_shm_segments, shm_segments
+
+    def segment(name: str) -> None:
+        (tmp_path / name).write_bytes(b"\0" * 4096)
+        (tmp_path / f"{name}_el").touch()
+
+    segment("fastrtps_00000000000000aa")  # there before the run, dead
+    (tmp_path / "fastrtps_port7411").write_bytes(b"\0" * 4096)
+    before = shm_segments(tmp_path)
+    assert before == {"fastrtps_00000000000000aa"}
+    segment("fastrtps_00000000000000bb")  # a killed node's
+    segment("fastrtps_00000000000000cc")  # a live participant's: this process maps it
+    with open(tmp_path / "fastrtps_00000000000000cc", "r+b") as f, mmap.mmap(f.fileno(), 4096) as live:
+        assert remove_dead_shm_segments(before, tmp_path) == ["fastrtps_00000000000000bb"]
+        live[0] = 1
+        segment("fastrtps_00000000000000dd")  # a killed node's that only the ending test process still maps
+        with open(tmp_path / "fastrtps_00000000000000dd", "r+b") as g, mmap.mmap(g.fileno(), 4096):
+            assert remove_dead_shm_segments(before, tmp_path, ending_pid=os.getpid() + 1) == []
+            assert remove_dead_shm_segments(before, tmp_path, ending_pid=os.getpid()) == [
+                "fastrtps_00000000000000cc", "fastrtps_00000000000000dd"]
+    assert sorted(p.name for p in tmp_path.iterdir()) == [
+        "fastrtps_00000000000000aa", "fastrtps_00000000000000aa_el", "fastrtps_port7411"]
