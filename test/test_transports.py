@@ -75,8 +75,9 @@ def test_fastdds_builtin_transports_alone_keeps_shared_memory_under_the_localhos
 
 
 def test_the_suites_clean_up_removes_only_dead_segments_that_appeared_during_the_run(tmp_path):
-    """conftest's clean-up at the end of a run: a segment no process maps and that appeared during the run goes,
-    with its companion file; one still mapped, one there before the run and the ports' files stay."""
+    """conftest's clean-up at the end of a run: a segment that appeared during the run and that no process but the
+    ending one maps goes, with its companion file; one mapped by another process, one there before the run and
+    the ports' files stay."""
     import mmap
 
     from rosutil import remove_dead_shm_segments, shm_segments
@@ -91,9 +92,8 @@ def test_the_suites_clean_up_removes_only_dead_segments_that_appeared_during_the
     assert before == {"fastrtps_00000000000000aa"}
     segment("fastrtps_00000000000000bb")  # a killed node's
     segment("fastrtps_00000000000000cc")  # a live participant's: this process maps it
-    with open(tmp_path / "fastrtps_00000000000000cc", "r+b") as f, mmap.mmap(f.fileno(), 4096) as live:
+    with open(tmp_path / "fastrtps_00000000000000cc", "r+b") as f, mmap.mmap(f.fileno(), 4096):
         assert remove_dead_shm_segments(before, tmp_path) == ["fastrtps_00000000000000bb"]
-        live[0] = 1
         segment("fastrtps_00000000000000dd")  # a killed node's that only the ending test process still maps
         with open(tmp_path / "fastrtps_00000000000000dd", "r+b") as g, mmap.mmap(g.fileno(), 4096):
             assert remove_dead_shm_segments(before, tmp_path, ending_pid=os.getpid() + 1) == []

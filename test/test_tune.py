@@ -209,7 +209,10 @@ optuna.create_study(storage=open_storage(url), study_name="shared", load_if_exis
 
 def test_processes_that_open_a_new_storage_at_the_same_moment_all_get_the_study(tmp_path):
     """Several machines' flexbase-tune may create one study's storage together: every one of them opens it.
-    (Without the retry, half of three processes started together failed in Optuna's table creation.)"""
+    (Without the retry, half of three processes started together failed in Optuna's table creation; the race is
+    not lost every time, so the next test checks the retry itself.)"""
+    import optuna
+
     env = {**os.environ, "PYTHONPATH": str(ROOT) + os.pathsep + os.environ.get("PYTHONPATH", "")}
     for round_ in range(3):
         url = f"sqlite:///{tmp_path / f'study{round_}.db'}"
@@ -224,16 +227,47 @@ def test_processes_that_open_a_new_storage_at_the_same_moment_all_get_the_study(
                 assert time.monotonic() < deadline, "the processes did not start"
                 time.sleep(0.01)
             go.touch()
-            results = [(p.wait(timeout=120), p.communicate()[1]) for p in processes]
+            errors = [p.communicate(timeout=120)[1] for p in processes]  # (reading the pipes while it waits)
+            results = list(zip([p.returncode for p in processes], errors, strict=True))
         finally:
             for p in processes:
                 if p.poll() is None:
                     p.kill()
         assert [code for code, _ in results] == [0, 0, 0], results
-        import optuna
-
         (summary,) = optuna.get_all_study_summaries(url)
         assert summary.study_name == "shared"
+
+
+def test_a_lost_creation_race_is_opened_again_and_nothing_else_is(tmp_path, monkeypatch):
+    """open_storage tries again after the errors of a lost race only, whenever the race above happens to be lost
+    or not: the first two openings fail as Optuna's do when another process created the tables first."""
+    import optuna
+    from sqlalchemy.exc import IntegrityError, OperationalError
+
+    from flexbase_control.study import tune
+
+    real = optuna.storages.RDBStorage
+    lost = [IntegrityError("INSERT INTO alembic_version", {}, Exception("UNIQUE constraint failed")),
+            OperationalError("CREATE TABLE studies", {}, Exception("table studies already exists"))]
+    calls = []
+
+    def racing(url, **kwargs):
+        calls.append(url)
+        if lost:
+            raise lost.pop(0)
+        return real(url, **kwargs)
+
+    monkeypatch.setattr(optuna.storages, "RDBStorage", racing)
+    url = f"sqlite:///{tmp_path / 'study.db'}"
+    assert isinstance(tune.open_storage(url), real) and calls == [url] * 3
+    monkeypatch.setattr(optuna.storages, "RDBStorage", lambda url, **kwargs: (_ for _ in ()).throw(
+        OperationalError("SELECT", {}, Exception("disk I/O error"))))
+    with pytest.raises(TuneError, match="disk I/O error"):
+        tune.open_storage(url)
+    lost.append(IntegrityError("INSERT", {}, Exception("UNIQUE constraint failed")))
+    monkeypatch.setattr(optuna.storages, "RDBStorage", racing)
+    with pytest.raises(TuneError, match="UNIQUE"):
+        tune.open_storage(url, retry_s=0.0)  # lost for longer than the retry: given up
 
 
 def test_a_storage_that_cannot_be_opened_is_a_clear_error_at_once(tmp_path, capsys):
