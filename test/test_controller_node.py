@@ -262,6 +262,7 @@ def test_runs_at_3_khz_with_finite_torques_within_limits(running):
     assert len(windows) >= 3, "no diagnostics during the run"
     # the compiled kernels were ready (compiled or loaded from the cache) before the first cycle
     assert diag["ready"] == "true" and 0.0 < float(diag["kernel_load_s"]) < 600.0, diag
+    assert diag["cpu_dma_latency_us"] == "-1", diag  # by default the machine's idle states are left alone
     met = 0
     for previous, window, following in zip(windows, windows[1:], windows[2:], strict=False):
         rate = float(window["rate_hz"])

@@ -1,12 +1,24 @@
 # SPDX-License-Identifier: BSD-3-Clause
-"""The deadline loop and its statistics on a virtual clock: the schedule the controller's thread keeps."""
+"""The deadline loop and its statistics on a virtual clock: the schedule the controller's thread keeps; the CPU
+wake-up latency request it can hold."""
 
 import os
+import struct
+import subprocess
+import sys
 
 import numpy as np
 import pytest
 
-from flexbase_control.core.realtime import STALL_PERIODS, RateStats, run_at_rate, tune_thread
+from flexbase_control.core.realtime import (
+    CPU_LATENCY_DEVICE,
+    MAX_CPU_LATENCY_US,
+    STALL_PERIODS,
+    CpuLatencyRequest,
+    RateStats,
+    run_at_rate,
+    tune_thread,
+)
 
 PERIOD = 1.0 / 3000.0
 
@@ -123,3 +135,73 @@ def test_tuning_an_impossible_cpu_warns_instead_of_failing():
     warnings = tune_thread(cpu=100_000, realtime_priority=0)
     assert len(warnings) == 1 and "loop.cpu" in warnings[0]
     assert os.sched_getaffinity(0) == before
+
+
+def _descriptors_open_on(path) -> int:
+    """How many of this process's file descriptors are open on ``path``."""
+    fds = "/proc/self/fd"
+    return sum(1 for fd in os.listdir(fds) if os.path.realpath(os.path.join(fds, fd)) == os.path.realpath(path))
+
+
+def test_a_latency_request_is_written_as_linux_reads_it_and_withdrawn_by_closing(tmp_path):
+    device = tmp_path / "cpu_dma_latency"
+    device.write_bytes(b"")
+    request = CpuLatencyRequest(str(device))
+    assert request.hold(-1) == [] and request.held_us == -1 and device.read_bytes() == b""
+    assert request.hold(0) == [] and request.held_us == 0
+    assert device.read_bytes() == struct.pack("=i", 0)  # a native 32-bit integer, as the kernel reads it
+    assert request.hold(20) == [] and request.held_us == 20
+    assert device.read_bytes() == struct.pack("=i", 20)
+    assert _descriptors_open_on(device) == 1  # the first request closed, the new one held
+    request.release()
+    assert request.held_us == -1 and _descriptors_open_on(device) == 0
+    request.release()  # nothing held: nothing to do
+
+
+def test_a_latency_request_that_cannot_be_made_warns_and_holds_nothing(tmp_path):
+    request = CpuLatencyRequest(str(tmp_path / "no such directory" / "cpu_dma_latency"))
+    warnings = request.hold(0)
+    assert len(warnings) == 1 and warnings[0].startswith("loop.cpu_dma_latency_us: cannot request 0 us")
+    assert request.held_us == -1
+    with pytest.raises(ValueError, match=r"loop\.cpu_dma_latency_us"):
+        request.hold(-2)
+    with pytest.raises(ValueError, match=r"loop\.cpu_dma_latency_us"):
+        request.hold(2**31)
+
+
+def _current_cpu_latency_us() -> int:
+    with open(CPU_LATENCY_DEVICE, "rb") as device:
+        return struct.unpack("=i", device.read(4))[0]
+
+
+_needs_the_device = pytest.mark.skipif(not os.access(CPU_LATENCY_DEVICE, os.R_OK | os.W_OK),
+                                       reason=f"{CPU_LATENCY_DEVICE} is not writable here (it needs root)")
+
+
+@_needs_the_device
+def test_the_kernel_honours_a_held_request():
+    request = CpuLatencyRequest()
+    assert request.hold(0) == []
+    try:
+        # the kernel's value is the smallest request any process holds: 0 while this one is held
+        assert _current_cpu_latency_us() == 0
+    finally:
+        request.release()
+
+
+@_needs_the_device
+def test_a_killed_holder_leaves_no_request_behind():
+    if _current_cpu_latency_us() != MAX_CPU_LATENCY_US:
+        pytest.skip("another process holds a CPU latency request: the kernel's value cannot show this one's end")
+    holder = subprocess.Popen([sys.executable, "-c", "import time\n"
+                               "from flexbase_control.core.realtime import CpuLatencyRequest\n"
+                               "assert CpuLatencyRequest().hold(3) == []\n"
+                               "print('held', flush=True)\ntime.sleep(60)"], stdout=subprocess.PIPE, text=True)
+    try:
+        assert holder.stdout.readline().strip() == "held"
+        assert _current_cpu_latency_us() == 3
+    finally:
+        holder.kill()
+        holder.wait(10)
+        holder.stdout.close()
+    assert _current_cpu_latency_us() == MAX_CPU_LATENCY_US

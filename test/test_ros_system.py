@@ -19,8 +19,10 @@ import pytest
 from rosutil import fresh_domain_id
 
 from flexbase_control.bag import bag_custom_data, read_bag
+from flexbase_control.core.realtime import CPU_LATENCY_DEVICE
 from flexbase_control.study.analysis import compute_metrics
 from flexbase_control.study.experiment import Scenario
+from flexbase_control.study.processes import EXPERIMENT_CPU_DMA_LATENCY_US
 from flexbase_control.study.ros_runs import run_ros
 from flexbase_control.topics import (
     TOPIC_BASE_STATE,
@@ -63,6 +65,23 @@ def test_four_nodes_run_the_release_scenario(tmp_path, isolated):
     assert metrics["base_settling_time_s"] < 3.0
     facts = bag_custom_data(result.bag)
     assert facts["transport"] == "ros" and facts["law"] == "pa" and facts["pacing"] == "lockstep"
+    # the run's controller held the wake-up latency request while active, where this machine lets it
+    held = str(EXPERIMENT_CPU_DMA_LATENCY_US) if os.access(CPU_LATENCY_DEVICE, os.W_OK) else "-1"
+    active = [values for values in _statuses(result.bag, "controller: control loop") if values["ready"] == "true"]
+    assert active and {values["cpu_dma_latency_us"] for values in active} == {held}
+
+
+def _statuses(bag, name: str) -> list[dict[str, str]]:
+    """The key-value pairs of every /diagnostics status called ``name`` in a bag, in the order recorded."""
+    from rosbags.highlevel import AnyReader
+
+    from flexbase_control.bag import jazzy_typestore
+
+    with AnyReader([bag], default_typestore=jazzy_typestore()) as reader:
+        connections = [c for c in reader.connections if c.topic == "/diagnostics"]
+        return [{pair.key: pair.value for pair in status.values}
+                for conn, _t, raw in reader.messages(connections=connections)
+                for status in reader.deserialize(raw, conn.msgtype).status if status.name == name]
 
 
 #: the contract topics whose bytes two lockstep runs must repeat (none of them holds a receive time)

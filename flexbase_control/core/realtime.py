@@ -10,6 +10,7 @@ from __future__ import annotations
 
 import ctypes
 import os
+import struct
 import time
 from collections.abc import Callable
 
@@ -51,6 +52,57 @@ def tune_thread(cpu: int, realtime_priority: int) -> list[str]:
             warnings.append(f"loop.realtime_priority: SCHED_FIFO {realtime_priority} not permitted ({exc}); "
                             "running at normal priority")
     return warnings
+
+
+#: Linux's PM QoS request for the CPUs' wake-up latency (what cyclictest holds while it measures)
+CPU_LATENCY_DEVICE = "/dev/cpu_dma_latency"
+#: Linux's own default of the request, "no bound"
+MAX_CPU_LATENCY_US = 2_000_000_000
+
+
+class CpuLatencyRequest:
+    """Keeps every CPU out of idle states slower to leave than a bound, for as long as it is held.
+
+    Linux honours the request written to /dev/cpu_dma_latency (a 32-bit count of microseconds) while the
+    file stays open, and withdraws it when the file is closed or the process ends, however it ends: nothing
+    is left to undo after a crash. With 0 an idle CPU polls instead of halting, so that a thread woken on it
+    starts at once and finds its caches as it left them; on a virtual machine it also spares the
+    hypervisor's wake-up of a halted virtual CPU (docs/performance.md measures both). The price: idle CPUs
+    stay busy, every CPU of the machine, not only the loop's.
+    """
+
+    def __init__(self, device: str = CPU_LATENCY_DEVICE):
+        self.device = device
+        self._fd: int | None = None
+        self.held_us = -1
+
+    def hold(self, latency_us: int) -> list[str]:
+        """Request at most ``latency_us`` (>= 0) until :meth:`release`; -1 requests nothing. Returns a warning
+        where the request cannot be made (the machine then keeps its own idle states)."""
+        if not -1 <= latency_us <= MAX_CPU_LATENCY_US:
+            raise ValueError(f"loop.cpu_dma_latency_us: expected -1 or [0, {MAX_CPU_LATENCY_US}], got {latency_us}")
+        self.release()
+        if latency_us < 0:
+            return []
+        try:
+            fd = os.open(self.device, os.O_WRONLY | os.O_CLOEXEC)
+        except OSError as exc:
+            return [f"loop.cpu_dma_latency_us: cannot request {latency_us} us at {self.device} ({exc}); the CPUs "
+                    "keep their idle states"]
+        try:
+            os.write(fd, struct.pack("=i", latency_us))
+        except OSError as exc:
+            os.close(fd)
+            return [f"loop.cpu_dma_latency_us: {self.device} refused {latency_us} us ({exc}); the CPUs keep "
+                    "their idle states"]
+        self._fd, self.held_us = fd, latency_us
+        return []
+
+    def release(self) -> None:
+        """Withdraw the request (nothing if none is held)."""
+        if self._fd is not None:
+            os.close(self._fd)
+            self._fd, self.held_us = None, -1
 
 
 class Deadlines:

@@ -90,7 +90,7 @@ from flexbase_control.core.inputs import (
 )
 from flexbase_control.core.laws.params import LawParameterError
 from flexbase_control.core.model import ModelError, RobotModel
-from flexbase_control.core.realtime import RateStats, run_at_rate, tune_thread
+from flexbase_control.core.realtime import CpuLatencyRequest, RateStats, run_at_rate, tune_thread
 from flexbase_control.core.safety import SafetyConfigError
 from flexbase_control.core.stiffness import StiffnessError, stiffness_from_config
 from flexbase_control.ros import schema
@@ -229,6 +229,7 @@ class ControllerNode(ManagedNode):
         self._handover_left = 0
         self.cycles_published = 0
         self._first_joint_msg: bytes | None = None
+        self.cpu_latency = CpuLatencyRequest()
         self.autostart()
 
     def configure(self) -> None:
@@ -349,6 +350,9 @@ class ControllerNode(ManagedNode):
         self._handover_done.clear()
         self._stop.clear()
         self.activations += 1
+        # held while the loop runs; the kernel withdraws it by itself if the process dies
+        for warning in self.cpu_latency.hold(values["loop.cpu_dma_latency_us"]):
+            self.get_logger().warning(warning)
         if values["loop.mode"] == "thread":
             self._thread = threading.Thread(target=self._run_thread, name="control-loop", daemon=True)
             self._thread.start()
@@ -416,6 +420,7 @@ class ControllerNode(ManagedNode):
         if self._loop_timer is not None:
             self.destroy_timer(self._loop_timer)
             self._loop_timer = None
+        self.cpu_latency.release()
 
     def _take_task_from_current(self) -> None:
         """task.desired_from current: x_d from the newest joint state of the arm (waited for, bounded)."""
@@ -802,6 +807,7 @@ class ControllerNode(ManagedNode):
             level = OK if mode in ("run", "hold") else (WARN if mode in ("fallback", MODE_HANDOVER) else ERROR)
         values = {"ready": str(state == "active").lower(), "lifecycle_state": state,
                   "kernel_load_s": round(self.kernel_load_s, 3), "law": core.law_name,
+                  "cpu_dma_latency_us": self.cpu_latency.held_us,
                   "mode": mode, **summary, "task_from": self.task_from,
                   "task_q_desired_rad": "[" + ", ".join(f"{v:.4f}" for v in core.task.q_desired) + "]",
                   "activations": self.activations, "handovers": self.handovers, "law_failures": core.law_failures,

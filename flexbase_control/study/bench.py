@@ -53,7 +53,13 @@ import numpy as np
 import pinocchio as pin
 
 from flexbase_control.core.laws.params import LAW_NAMES
-from flexbase_control.study.processes import DiagnosticsListener, NodeSystem, ros_environment, status_named
+from flexbase_control.study.processes import (
+    EXPERIMENT_CPU_DMA_LATENCY_US,
+    DiagnosticsListener,
+    NodeSystem,
+    ros_environment,
+    status_named,
+)
 
 _LOCAL = pin.ReferenceFrame.LOCAL
 #: the rate of the control loop and of a lockstep bridge's steps in the scenarios
@@ -311,8 +317,10 @@ def _run_system(param_files: list, out: Path, env: dict[str, str], duration_s: f
 
 #: how the benchmark runs the controller's loop: its own thread with absolute deadlines, pinned to the
 #: last CPU at SCHED_FIFO priority where permitted (the node falls back to normal scheduling with a
-#: warning where not); `flexbase-bench --compare-loops` compares this with the rclpy timer
-LOOP_SETTINGS = {"mode": "thread", "cpu": -1, "realtime_priority": 50}
+#: warning where not), idle CPUs polling while it runs (as the experiments' controller, ros_runs.run_parameters);
+#: `flexbase-bench --compare-loops` compares this with the rclpy timer
+LOOP_SETTINGS = {"mode": "thread", "cpu": -1, "realtime_priority": 50,
+                 "cpu_dma_latency_us": EXPERIMENT_CPU_DMA_LATENCY_US}
 
 #: how the benchmark runs the estimator's marker loop beside it: pinned to the first CPU at a SCHED_FIFO priority
 #: below the controller's (as on a robot); at normal priority, on two cores, it took several markers per wake-up
@@ -376,10 +384,11 @@ def loop_floor(duration_s: float) -> dict[str, float]:
     """
     import threading
 
-    from flexbase_control.core.realtime import RateStats, run_at_rate, tune_thread
+    from flexbase_control.core.realtime import CpuLatencyRequest, RateStats, run_at_rate, tune_thread
 
     stats = RateStats(1.0 / CONTROL_RATE_HZ)
-    warnings: list[str] = []
+    latency = CpuLatencyRequest()
+    warnings: list[str] = latency.hold(LOOP_SETTINGS["cpu_dma_latency_us"])
 
     def body() -> None:
         warnings.extend(tune_thread(_last_cpu(), LOOP_SETTINGS["realtime_priority"]))
@@ -389,6 +398,7 @@ def loop_floor(duration_s: float) -> dict[str, float]:
     thread = threading.Thread(target=body, name="loop-floor")
     thread.start()
     thread.join()
+    latency.release()
     for warning in warnings:
         print(f"flexbase-bench: {warning}", file=sys.stderr)
     run = stats.run_summary()

@@ -22,6 +22,7 @@ import yaml
 
 from flexbase_control.study.experiment import ExperimentError, RunResult, Scenario, custom_data
 from flexbase_control.study.processes import (
+    EXPERIMENT_CPU_DMA_LATENCY_US,
     STARTUP_TIMEOUT_S,
     DiagnosticsListener,
     NodeFailure,
@@ -52,7 +53,8 @@ def run_parameters(law: str, bag: Path, duration_s: float, pacing: str) -> dict:
         "sim_bridge": {"ros__parameters": {"pacing": pacing, "duration_s": float(duration_s), "sim_time": True,
                                            "lockstep": {"joint_state_subscribers": 3}}},
         "controller": {"ros__parameters": {**sim, "law": law,
-                                           "loop": {"mode": "triggered" if pacing == "lockstep" else "thread"}}},
+                                           "loop": {"mode": "triggered" if pacing == "lockstep" else "thread",
+                                                    "cpu_dma_latency_us": EXPERIMENT_CPU_DMA_LATENCY_US}}},
         "estimator": {"ros__parameters": sim},
         # every topic matched before the run starts: its first messages are in the bag
         "recorder": {"ros__parameters": {**sim, "output_dir": str(bag), "match_wait_s": RECORDER_MATCH_WAIT_S}},

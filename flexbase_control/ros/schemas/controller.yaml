@@ -367,6 +367,16 @@ controller:
         permitted: warned, normal)"
       validation:
         bounds<>: [0, 99]
+    cpu_dma_latency_us:
+      type: int
+      default_value: -1
+      unit: us
+      read_only: true
+      description: "while active, hold Linux's CPU wake-up latency request (/dev/cpu_dma_latency) at this bound
+        (0: idle CPUs poll instead of halting; -1: leave the machine's idle states alone; where not permitted:
+        warned, not held). It applies to every CPU of the machine"
+      validation:
+        bounds<>: [-1, 2000000000]
   base_frame_id:
     type: string
     default_value: world
