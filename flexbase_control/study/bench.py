@@ -396,9 +396,11 @@ def loop_floor(duration_s: float) -> dict[str, float]:
         run_at_rate(1.0 / CONTROL_RATE_HZ, lambda: None, lambda: time.monotonic() < end, stats)
 
     thread = threading.Thread(target=body, name="loop-floor")
-    thread.start()
-    thread.join()
-    latency.release()
+    try:
+        thread.start()
+        thread.join()
+    finally:
+        latency.release()
     for warning in warnings:
         print(f"flexbase-bench: {warning}", file=sys.stderr)
     run = stats.run_summary()

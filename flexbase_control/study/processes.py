@@ -38,8 +38,8 @@ TAKE_DOWN_TIMEOUT_S = 30.0
 #: how long the recorder, estimator and controller may take to come up, s
 STARTUP_TIMEOUT_S = 60.0
 #: the wake-up latency request the runs' controller holds while active (its loop.cpu_dma_latency_us): 0, idle
-#: CPUs poll instead of halting; on a 2-core virtual machine a lockstep run was a third faster so
-#: (docs/performance.md). Withdrawn when the controller stops, however it stops
+#: CPUs poll instead of halting; on one 2-core virtual machine a lockstep run was a quarter faster so, on a
+#: slower one no faster (docs/performance.md). Withdrawn when the controller stops, however it stops
 EXPERIMENT_CPU_DMA_LATENCY_US = 0
 
 
