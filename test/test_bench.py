@@ -9,6 +9,7 @@ from __future__ import annotations
 
 import json
 
+import numpy as np
 import pytest
 
 from flexbase_control.core.laws import LAW_NAMES
@@ -52,6 +53,51 @@ def test_the_loop_floor_runs_the_deadline_loop():
     assert 0.0 <= floor["missed_ratio"] <= 1.0 and floor["period_jitter_p99_us"] >= 0
 
 
+def test_spin_gaps_finds_exactly_the_gaps_longer_than_the_threshold():
+    # a clock read every 0.2 us, taken away twice: for 12 us, and for exactly the threshold (not a gap)
+    readings, now = [], 0
+    for step in range(60):
+        now += 12_000 if step == 10 else 5_000 if step == 30 else 200
+        readings.append(now)
+    clock = iter([0, *readings]).__next__
+    gaps, elapsed = bench.spin_gaps(readings[-1] / 1e9, threshold_us=5.0, clock=clock)
+    assert gaps.tolist() == [12.0]
+    assert elapsed == pytest.approx(readings[-1] / 1e9)
+
+
+def test_the_interruption_figures_count_rate_length_and_time_lost():
+    figures = bench.interruption_figures(np.array([10.0, 20.0, 30.0, 40.0]), 0.5)
+    assert figures["per_s"] == pytest.approx(8.0)
+    assert figures["p50_us"] == pytest.approx(25.0) and 30.0 < figures["p99_us"] <= 40.0
+    assert figures["lost_ratio"] == pytest.approx(100e-6 / 0.5)
+    # eight a second: one cycle in a hundred meets one when it lasts 1/800 s
+    assert figures["cycle_hit_in_1_percent_us"] == pytest.approx(1250.0)
+    quiet = bench.interruption_figures(np.array([]), 1.0)
+    assert quiet["per_s"] == 0.0 and quiet["lost_ratio"] == 0.0 and quiet["cycle_hit_in_1_percent_us"] is None
+    json.dumps(quiet)
+    with pytest.raises(ValueError, match="elapsed_s"):
+        bench.interruption_figures(np.array([10.0]), 0.0)
+
+
+def test_the_machine_interruptions_are_measured_on_a_spinning_thread():
+    figures = bench.machine_interruptions(0.2)
+    assert figures["per_s"] >= 0 and 0.0 <= figures["lost_ratio"] < 1.0
+    assert 0.0 <= figures["p50_us"] <= figures["p99_us"]
+    if figures["per_s"] > 0:  # a gap is longer than the threshold by definition
+        assert figures["p50_us"] > bench.INTERRUPTION_THRESHOLD_US
+    json.dumps(figures)
+
+
+def test_the_interruptions_command_prints_the_figures_as_json(monkeypatch, capsys):
+    from flexbase_control.cli import bench as cli
+
+    asked = []
+    monkeypatch.setattr(cli, "machine_interruptions",
+                        lambda duration_s: asked.append(duration_s) or bench.interruption_figures(np.array([9.0]), 1.0))
+    assert cli.main(["--interruptions"]) == 0
+    assert asked == [10.0] and json.loads(capsys.readouterr().out)["per_s"] == 1.0
+
+
 def test_the_offline_step_parts_are_disjoint_shares_of_real_steps():
     figures = bench.offline_step_parts(0.1)
     parts = figures["parts_us_per_step"]
@@ -74,9 +120,13 @@ def test_render_shows_every_figure():
                         "mode_shares": {"run": 0.9, "fallback": 0.05, "hold": 0.05, "safe": 0.0},
                         "estimates_per_marker": 0.5, "bridge_real_time_factor": 0.8},
                "loop_floor": {"rate_hz": 3000.0, "period_jitter_p99_us": 14.0, "missed_ratio": 0.0001},
-               "lockstep_rtf": 0.5, "offline_rtf": 3.0, "machine": bench.machine_figures()}
+               "lockstep_rtf": 0.5, "offline_rtf": 3.0,
+               "machine": {**bench.machine_figures(), "interruptions": {
+                   "per_s": 500.0, "p50_us": 30.0, "p99_us": 80.0, "lost_ratio": 0.016,
+                   "cycle_hit_in_1_percent_us": 20.0}}}
     text = bench.render(figures)
     for piece in ("PA cycle", "loop floor", "14 us", "its own p99 12.5 us, 1.25 x",
+                  "500 /s, 30 / 80 us, 1.60 % (they set the p99 of any cycle longer than 20 us)",
                   "compiled`, p50 / p99 | 0.5 / 0.8 us",
                   "lockstep real-time factor | 0.50", "2999.0 Hz", "fallback / hold / safe | 90.0 / 5.0 / 5.0 / 0.0 %",
                   "estimates published per marker | 0.50", "bridge real-time factor | 0.80"):

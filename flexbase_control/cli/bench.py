@@ -9,7 +9,15 @@ import signal
 import sys
 from collections.abc import Sequence
 
-from flexbase_control.study.bench import LOOP_SETTINGS, loop_figures, loop_floor, offline_step_parts, render, run
+from flexbase_control.study.bench import (
+    LOOP_SETTINGS,
+    loop_figures,
+    loop_floor,
+    machine_interruptions,
+    offline_step_parts,
+    render,
+    run,
+)
 
 
 def main(argv: Sequence[str] | None = None) -> int:
@@ -26,12 +34,18 @@ def main(argv: Sequence[str] | None = None) -> int:
     parser.add_argument("--publish-floor", action="store_true",
                         help="only the middleware's floor: what one publish of the command costs at 3 kHz with 0 to 3 "
                              "reader processes, and what each more reader adds (JSON)")
+    parser.add_argument("--interruptions", action="store_true",
+                        help="only the machine's interruptions: how often and how long it takes the CPU from a "
+                             "thread that only reads the clock, for 10 s on the controller's CPU (JSON)")
     parser.add_argument("--offline-parts", action="store_true",
                         help="only where one offline step goes: each part's time per step, and the bag's share, "
                              "for 3 s of the release scenario with PA on the estimated state (JSON)")
     args = parser.parse_args(argv)
     if args.offline_parts:
         print(json.dumps(offline_step_parts(3.0), indent=2))
+        return 0
+    if args.interruptions:
+        print(json.dumps(machine_interruptions(10.0), indent=2))
         return 0
     if args.publish_floor:
         from flexbase_control.study.publish_floor import measure

@@ -27,12 +27,14 @@ Figures (all from this run, on this machine; the JSON has exactly these keys):
 - ``loop_floor``: the machine's own floor, measured in the same run: the controller's deadline loop
   with an empty cycle and nothing beside it (rate, period jitter p99, missed fraction), against
   which the ``loop`` figures are judged;
-- ``machine``: the CPU model and the number of cores that produced the figures.
+- ``machine``: the CPU model and the number of cores that produced the figures, and its ``interruptions``:
+  how often and for how long it takes the CPU from a thread that only reads the clock (2 s on the
+  controller's CPU, ``machine_interruptions``), with the cycle length above which they set a cycle's p99.
 
 ``--compare-loops`` runs only the loop figure, once per loop mode; ``--loop-floor`` runs the
 controller's deadline loop with an empty cycle and nothing beside it: what the machine itself
-allows any 3 kHz loop; ``--offline-parts`` only where one step of the offline loop goes
-(``offline_step_parts``).
+allows any 3 kHz loop; ``--interruptions`` only the machine's interruptions (10 s);
+``--offline-parts`` only where one step of the offline loop goes (``offline_step_parts``).
 
 Shared machines are noisy: compare ratios and percentiles from one run, not absolute
 numbers across runs.
@@ -408,6 +410,66 @@ def loop_floor(duration_s: float) -> dict[str, float]:
             "missed_ratio": run["missed_ratio_run"]}
 
 
+#: a gap longer than this between two readings of the clock, by a thread that does nothing else, is the machine
+#: taking the CPU away: such a thread reads the clock every 0.2 us or so, and on the 2-core AMD EPYC VM of
+#: docs/performance.md its gaps fall into two groups, 1-5 us (the thread's own interpreter) and 8-100 us
+INTERRUPTION_THRESHOLD_US = 5.0
+
+
+def spin_gaps(duration_s: float, threshold_us: float = INTERRUPTION_THRESHOLD_US,
+              clock: Any = time.perf_counter_ns) -> tuple[np.ndarray, float]:
+    """Read ``clock`` (ns) back to back for ``duration_s``: the gaps between readings longer than ``threshold_us``
+    (us) and the seconds the reading lasted."""
+    threshold_ns, gaps = threshold_us * 1e3, []
+    first = last = clock()
+    end = first + duration_s * 1e9
+    while last < end:
+        now = clock()
+        if now - last > threshold_ns:
+            gaps.append(now - last)
+        last = now
+    return np.asarray(gaps, dtype=float) / 1e3, (last - first) / 1e9
+
+
+def interruption_figures(gaps_us: np.ndarray, elapsed_s: float) -> dict[str, float]:
+    """How often and how long the machine took the CPU from a spinning thread (``spin_gaps``'s result).
+
+    ``cycle_hit_in_1_percent_us`` is the cycle length that one in a hundred cycles sees interrupted at this
+    rate: a cycle longer than it has its p99 set by the machine's interruptions, whatever it computes (None when
+    the thread was never interrupted).
+    """
+    if elapsed_s <= 0:
+        raise ValueError(f"elapsed_s: expected a positive duration, got {elapsed_s}")
+    per_s = len(gaps_us) / elapsed_s
+    some = len(gaps_us) > 0
+    return {"per_s": per_s,
+            "p50_us": float(np.percentile(gaps_us, 50)) if some else 0.0,
+            "p99_us": float(np.percentile(gaps_us, 99)) if some else 0.0,
+            "lost_ratio": float(gaps_us.sum()) / 1e6 / elapsed_s,
+            "cycle_hit_in_1_percent_us": 1e6 * 0.01 / per_s if some else None}
+
+
+def machine_interruptions(duration_s: float) -> dict[str, float]:
+    """``interruption_figures`` of a thread pinned to the CPU the controller's loop runs on (the last), at normal
+    priority: a SCHED_FIFO thread that never sleeps would meet the kernel's throttling of real-time threads
+    instead of the machine's own interruptions."""
+    import threading
+
+    from flexbase_control.core.realtime import tune_thread
+
+    result: list[tuple[np.ndarray, float]] = []
+
+    def body() -> None:
+        for warning in tune_thread(_last_cpu(), 0):
+            print(f"flexbase-bench: {warning}", file=sys.stderr)
+        result.append(spin_gaps(duration_s))
+
+    thread = threading.Thread(target=body, name="interruptions")
+    thread.start()
+    thread.join()
+    return interruption_figures(*result[0])
+
+
 def lockstep_rtf(duration_s: float) -> float:
     """Simulated seconds per wall second of the closed loop over DDS with lockstep pacing, while it steps.
 
@@ -441,7 +503,7 @@ def run(quick: bool = False) -> dict[str, Any]:
         "loop_floor": loop_floor(duration),
         "lockstep_rtf": lockstep_rtf(3.0 if quick else 10.0),
         "offline_rtf": offline_rtf_fresh(1.0 if quick else 3.0),
-        "machine": machine_figures(),
+        "machine": {**machine_figures(), "interruptions": machine_interruptions(2.0)},
     }
 
 
@@ -473,6 +535,17 @@ def _floor_tail(figures: dict[str, Any]) -> str:
     return "" if p99 is None else f" (its own p99 {p99:.1f} us, {p99 / figures['kernel_floor_us']:.2f} x)"
 
 
+def _interruptions_row(figures: dict[str, Any]) -> list[str]:
+    """The machine's interruptions where the figures have them (runs before they were measured do not)."""
+    i = figures.get("machine", {}).get("interruptions")
+    if i is None:
+        return []
+    limit = i["cycle_hit_in_1_percent_us"]
+    tail = "" if limit is None else f" (they set the p99 of any cycle longer than {limit:.0f} us)"
+    return [f"| machine's interruptions of a spinning thread: rate, p50 / p99, time lost | {i['per_s']:.0f} /s, "
+            f"{i['p50_us']:.0f} / {i['p99_us']:.0f} us, {100 * i['lost_ratio']:.2f} %{tail} |"]
+
+
 def render(figures: dict[str, Any]) -> str:
     """The benchmark as a Markdown table."""
     lines = [f"machine: {machine()}", "", "| figure | value |", "|---|---|",
@@ -496,6 +569,7 @@ def render(figures: dict[str, Any]) -> str:
               f"| machine's loop floor (empty cycle): rate, jitter p99, missed | "
               f"{floor['rate_hz']:.1f} Hz, {floor['period_jitter_p99_us']:.0f} us, "
               f"{100 * floor['missed_ratio']:.3f} % |",
+              *_interruptions_row(figures),
               f"| CPU per process | {cpu} |",
               f"| loop: cycles in run / fallback / hold / safe | {shares} % |",
               f"| loop: estimates published per marker | {loop['estimates_per_marker']:.2f} |",
