@@ -39,6 +39,7 @@ def test_law_and_estimator_figures_are_percentiles_of_real_cycles(trajectory):
     assert set(laws) == set(LAW_NAMES)
     for figures in laws.values():
         assert 0 < figures["p50_us"] <= figures["p99_us"] <= figures["max_us"]
+        assert 0.0 <= figures["slowed_share"] <= 0.5
     estimator = bench.estimator_update_times(states, "release", origin)
     assert 0 < estimator["p50_us"] <= estimator["p99_us"]
     compiled = bench.estimator_update_times(states, "release", origin, imm_backend="compiled")
@@ -51,6 +52,12 @@ def test_the_loop_floor_runs_the_deadline_loop():
     # an empty cycle can never run faster than its deadlines, and the 0.3 s run has ~900 cycles
     assert 0 < floor["rate_hz"] <= bench.CONTROL_RATE_HZ * 1.001
     assert 0.0 <= floor["missed_ratio"] <= 1.0 and floor["period_jitter_p99_us"] >= 0
+
+
+def test_the_slowed_share_counts_the_cycles_10_us_or_more_over_the_median():
+    cycles = np.array([10.0] * 96 + [19.9, 20.0, 35.0, 400.0])
+    assert bench.slowed_share(cycles) == pytest.approx(0.03)
+    assert bench.slowed_share(np.full(50, 12.0)) == 0.0
 
 
 def test_spin_gaps_finds_exactly_the_gaps_longer_than_the_threshold():
@@ -111,7 +118,8 @@ def test_the_offline_step_parts_are_disjoint_shares_of_real_steps():
 
 
 def test_render_shows_every_figure():
-    laws = {law: {"p50_us": 10.0, "p99_us": 20.0, "max_us": 30.0, "ratio_to_floor": 2.0} for law in LAW_NAMES}
+    laws = {law: {"p50_us": 10.0, "p99_us": 20.0, "max_us": 30.0, "ratio_to_floor": 2.0, "slowed_share": 0.0125}
+            for law in LAW_NAMES}
     figures = {"kernel_floor_us": 10.0, "kernel_floor_p99_us": 12.5, "laws": laws,
                "estimator": {"p50_us": 1.0, "p99_us": 2.0},
                "estimator_compiled_imm": {"p50_us": 0.5, "p99_us": 0.75},
@@ -127,6 +135,7 @@ def test_render_shows_every_figure():
     text = bench.render(figures)
     for piece in ("PA cycle", "loop floor", "14 us", "its own p99 12.5 us, 1.25 x",
                   "500 /s, 30 / 80 us, 1.60 % (they set the p99 of any cycle longer than 20 us)",
+                  "(2.0 x floor at p99; 1.25 % of cycles slowed by 10 us or more)",
                   "compiled`, p50 / p99 | 0.5 / 0.8 us",
                   "lockstep real-time factor | 0.50", "2999.0 Hz", "fallback / hold / safe | 90.0 / 5.0 / 5.0 / 0.0 %",
                   "estimates published per marker | 0.50", "bridge real-time factor | 0.80"):

@@ -10,7 +10,8 @@ Figures (all from this run, on this machine; the JSON has exactly these keys):
   stretches that fixed work at the tail;
 - ``laws``: per law, one full controller cycle (ControllerCore.step: mode, law, guard)
   timed over >= 20,000 states of a real closed-loop trajectory (the release scenario, run
-  first and replayed), p50 / p99 / max and the p99's ratio to the floor;
+  first and replayed), p50 / p99 / max, the p99's ratio to the floor, and the share of cycles
+  slowed by 10 us or more beyond the median (``slowed_share``);
 - ``estimator``: one marker update (add_measurement + estimate) p50 / p99 on that trajectory, the arm's
   CoM fed every cycle as in a run; ``estimator_compiled_imm``: the same with the estimator's
   ``imm_backend: compiled`` (the IMM's steps in numba instead of filterpy's IMMEstimator);
@@ -29,7 +30,8 @@ Figures (all from this run, on this machine; the JSON has exactly these keys):
   which the ``loop`` figures are judged;
 - ``machine``: the CPU model and the number of cores that produced the figures, and its ``interruptions``:
   how often and for how long it takes the CPU from a thread that only reads the clock (2 s on the
-  controller's CPU, ``machine_interruptions``), with the cycle length above which they set a cycle's p99.
+  controller's CPU right after the laws' cycles, ``machine_interruptions``), with the cycle length above
+  which they set a cycle's p99.
 
 ``--compare-loops`` runs only the loop figure, once per loop mode; ``--loop-floor`` runs the
 controller's deadline loop with an empty cycle and nothing beside it: what the machine itself
@@ -110,8 +112,15 @@ def _trajectory(scenario_name: str, cycles: int) -> tuple[list[tuple], np.ndarra
     return states, loop.plant.marker_origin
 
 
+#: a cycle at least this much longer than its median was slowed by something outside it: twice the shortest gap
+#: counted as one of the machine's interruptions (INTERRUPTION_THRESHOLD_US)
+SLOWED_BY_US = 10.0
+
+
 def law_cycle_times(states: list[tuple], scenario_name: str) -> dict[str, dict[str, float]]:
-    """Per law: ControllerCore.step times (us) over the replayed states."""
+    """Per law: ControllerCore.step times (us) over the replayed states, p50 / p99 / max, and the share of cycles
+    longer than their median by SLOWED_BY_US or more (``slowed_share``; to read beside the machine's
+    interruptions, which slow a share of about their rate times the cycle's length)."""
     from flexbase_control.core.controller import ControllerCore
     from flexbase_control.core.stiffness import stiffness_from_config
     from flexbase_control.study.experiment import Scenario
@@ -131,8 +140,13 @@ def law_cycle_times(states: list[tuple], scenario_name: str) -> dict[str, dict[s
             samples[i] = clock() - t0
         samples /= 1e3
         out[law] = {"p50_us": float(np.percentile(samples, 50)), "p99_us": float(np.percentile(samples, 99)),
-                    "max_us": float(samples.max())}
+                    "max_us": float(samples.max()), "slowed_share": slowed_share(samples)}
     return out
+
+
+def slowed_share(samples_us: np.ndarray) -> float:
+    """The share of the cycles (times in us) longer than their median by SLOWED_BY_US or more."""
+    return float(np.mean(samples_us >= np.median(samples_us) + SLOWED_BY_US))
 
 
 def estimator_update_times(states: list[tuple], scenario_name: str, marker_origin: np.ndarray,
@@ -492,6 +506,8 @@ def run(quick: bool = False) -> dict[str, Any]:
     laws = law_cycle_times(states, "release")
     for figures in laws.values():
         figures["ratio_to_floor"] = figures["p99_us"] / floor
+    # right after the laws' cycles, so that the two meet the machine in the same state
+    interruptions = machine_interruptions(2.0)
     duration = 10.0 if quick else 30.0
     return {
         "kernel_floor_us": floor,
@@ -503,7 +519,7 @@ def run(quick: bool = False) -> dict[str, Any]:
         "loop_floor": loop_floor(duration),
         "lockstep_rtf": lockstep_rtf(3.0 if quick else 10.0),
         "offline_rtf": offline_rtf_fresh(1.0 if quick else 3.0),
-        "machine": {**machine_figures(), "interruptions": machine_interruptions(2.0)},
+        "machine": {**machine_figures(), "interruptions": interruptions},
     }
 
 
@@ -551,8 +567,10 @@ def render(figures: dict[str, Any]) -> str:
     lines = [f"machine: {machine()}", "", "| figure | value |", "|---|---|",
              f"| kernel floor | {figures['kernel_floor_us']:.1f} us{_floor_tail(figures)} |"]
     for law, f in figures["laws"].items():
+        slowed = ("" if "slowed_share" not in f
+                  else f"; {100 * f['slowed_share']:.2f} % of cycles slowed by 10 us or more")
         lines.append(f"| {law.upper()} cycle p50 / p99 / max | {f['p50_us']:.1f} / {f['p99_us']:.1f} / "
-                     f"{f['max_us']:.1f} us ({f['ratio_to_floor']:.1f} x floor at p99) |")
+                     f"{f['max_us']:.1f} us ({f['ratio_to_floor']:.1f} x floor at p99{slowed}) |")
     e = figures["estimator"]
     lines.append(f"| estimator update p50 / p99 | {e['p50_us']:.1f} / {e['p99_us']:.1f} us |")
     e = figures.get("estimator_compiled_imm")
