@@ -426,7 +426,7 @@ def loop_floor(duration_s: float) -> dict[str, float]:
 
 #: a gap longer than this between two readings of the clock, by a thread that does nothing else, is the machine
 #: taking the CPU away: such a thread reads the clock every 0.2 us or so, and on the 2-core AMD EPYC VM of
-#: docs/performance.md its gaps fall into two groups, 1-5 us (the thread's own interpreter) and 8-100 us
+#: docs/performance.md its gaps fall into two groups, 1-5 us and 8-100 us, with few in between
 INTERRUPTION_THRESHOLD_US = 5.0
 
 
