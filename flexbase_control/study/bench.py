@@ -445,7 +445,7 @@ def spin_gaps(duration_s: float, threshold_us: float = INTERRUPTION_THRESHOLD_US
     return np.asarray(gaps, dtype=float) / 1e3, (last - first) / 1e9
 
 
-def interruption_figures(gaps_us: np.ndarray, elapsed_s: float) -> dict[str, float]:
+def interruption_figures(gaps_us: np.ndarray, elapsed_s: float) -> dict[str, float | None]:
     """How often and how long the machine took the CPU from a spinning thread (``spin_gaps``'s result).
 
     ``cycle_hit_in_1_percent_us`` is the cycle length that one in a hundred cycles sees interrupted at this
@@ -463,7 +463,7 @@ def interruption_figures(gaps_us: np.ndarray, elapsed_s: float) -> dict[str, flo
             "cycle_hit_in_1_percent_us": 1e6 * 0.01 / per_s if some else None}
 
 
-def machine_interruptions(duration_s: float) -> dict[str, float]:
+def machine_interruptions(duration_s: float) -> dict[str, float | None]:
     """``interruption_figures`` of a thread pinned to the CPU the controller's loop runs on (the last), at normal
     priority: a SCHED_FIFO thread that never sleeps would meet the kernel's throttling of real-time threads
     instead of the machine's own interruptions."""
@@ -481,6 +481,8 @@ def machine_interruptions(duration_s: float) -> dict[str, float]:
     thread = threading.Thread(target=body, name="interruptions")
     thread.start()
     thread.join()
+    if not result:
+        raise RuntimeError("the interruptions' measuring thread ended without a result (its error is above)")
     return interruption_figures(*result[0])
 
 
