@@ -39,7 +39,12 @@ def test_law_and_estimator_figures_are_percentiles_of_real_cycles(trajectory):
     assert set(laws) == set(LAW_NAMES)
     for figures in laws.values():
         assert 0 < figures["p50_us"] <= figures["p99_us"] <= figures["max_us"]
-        assert 0.0 <= figures["slowed_share"] <= 0.5
+        # an identity of the two statistics: when the p99 lies within 10 us of the median, every slowed cycle is
+        # among those above the p99, at most 1 % of them (and one more for np.percentile's interpolation)
+        if figures["p99_us"] < figures["p50_us"] + bench.SLOWED_BY_US:
+            assert figures["slowed_share"] <= (0.01 * (len(states) - 1) + 1) / len(states)
+        else:  # and some cycle reaches the p99, so at least one was slowed
+            assert figures["slowed_share"] >= 1 / len(states)
     estimator = bench.estimator_update_times(states, "release", origin)
     assert 0 < estimator["p50_us"] <= estimator["p99_us"]
     compiled = bench.estimator_update_times(states, "release", origin, imm_backend="compiled")

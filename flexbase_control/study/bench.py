@@ -553,15 +553,12 @@ def _floor_tail(figures: dict[str, Any]) -> str:
     return "" if p99 is None else f" (its own p99 {p99:.1f} us, {p99 / figures['kernel_floor_us']:.2f} x)"
 
 
-def _interruptions_row(figures: dict[str, Any]) -> list[str]:
-    """The machine's interruptions where the figures have them (runs before they were measured do not)."""
-    i = figures.get("machine", {}).get("interruptions")
-    if i is None:
-        return []
-    limit = i["cycle_hit_in_1_percent_us"]
+def _interruptions_row(interruptions: dict[str, Any]) -> str:
+    """The table's row of the machine's interruptions (``machine_interruptions``)."""
+    i, limit = interruptions, interruptions["cycle_hit_in_1_percent_us"]
     tail = "" if limit is None else f" (they set the p99 of any cycle longer than {limit:.0f} us)"
-    return [f"| machine's interruptions of a spinning thread: rate, p50 / p99, time lost | {i['per_s']:.0f} /s, "
-            f"{i['p50_us']:.0f} / {i['p99_us']:.0f} us, {100 * i['lost_ratio']:.2f} %{tail} |"]
+    return (f"| machine's interruptions of a spinning thread: rate, p50 / p99, time lost | {i['per_s']:.0f} /s, "
+            f"{i['p50_us']:.0f} / {i['p99_us']:.0f} us, {100 * i['lost_ratio']:.2f} %{tail} |")
 
 
 def render(figures: dict[str, Any]) -> str:
@@ -569,10 +566,9 @@ def render(figures: dict[str, Any]) -> str:
     lines = [f"machine: {machine()}", "", "| figure | value |", "|---|---|",
              f"| kernel floor | {figures['kernel_floor_us']:.1f} us{_floor_tail(figures)} |"]
     for law, f in figures["laws"].items():
-        slowed = ("" if "slowed_share" not in f
-                  else f"; {100 * f['slowed_share']:.2f} % of cycles slowed by 10 us or more")
         lines.append(f"| {law.upper()} cycle p50 / p99 / max | {f['p50_us']:.1f} / {f['p99_us']:.1f} / "
-                     f"{f['max_us']:.1f} us ({f['ratio_to_floor']:.1f} x floor at p99{slowed}) |")
+                     f"{f['max_us']:.1f} us ({f['ratio_to_floor']:.1f} x floor at p99; "
+                     f"{100 * f['slowed_share']:.2f} % of cycles slowed by 10 us or more) |")
     e = figures["estimator"]
     lines.append(f"| estimator update p50 / p99 | {e['p50_us']:.1f} / {e['p99_us']:.1f} us |")
     e = figures.get("estimator_compiled_imm")
@@ -589,7 +585,7 @@ def render(figures: dict[str, Any]) -> str:
               f"| machine's loop floor (empty cycle): rate, jitter p99, missed | "
               f"{floor['rate_hz']:.1f} Hz, {floor['period_jitter_p99_us']:.0f} us, "
               f"{100 * floor['missed_ratio']:.3f} % |",
-              *_interruptions_row(figures),
+              _interruptions_row(figures["machine"]["interruptions"]),
               f"| CPU per process | {cpu} |",
               f"| loop: cycles in run / fallback / hold / safe | {shares} % |",
               f"| loop: estimates published per marker | {loop['estimates_per_marker']:.2f} |",
