@@ -404,16 +404,18 @@ def test_holds_the_last_command_and_brakes_within_5_ms_of_the_timeout(tmp_path):
         assert held and all(stamp_s(m) == 0.0 for m in held), "the run should stand at t = 0 before a command"
         assert list(held[-1].name) == joints and not np.any(held[-1].effort)
         taken, sent_until = [], time.monotonic() + 1.0
-        last_sent, sent = 0.0, 0
+        last_sent, sent, sends_s = 0.0, 0, []
         while time.monotonic() < sent_until:
             if time.monotonic() - last_sent > 0.0005:
                 sending_ns = time.time_ns()
                 probe.command(command)
                 last_sent, sent = time.monotonic(), sent + 1
+                sends_s.append(last_sent)
                 # the last send lies between the two: a probe held up right after it returns from the send
                 last_sending_ns, last_sent_ns = sending_ns, time.time_ns()
             taken.extend(probe.take("/joint_states"))
             time.sleep(0.0002)
+        sending_ended_s = time.monotonic()
         time.sleep(0.1)
         taken.extend(probe.take("/joint_states"))
         last = probe.status_from(stamp_s(taken[-1][0]))
@@ -439,13 +441,24 @@ def test_holds_the_last_command_and_brakes_within_5_ms_of_the_timeout(tmp_path):
     tail = published_ns > last_sending_ns
     assert last["brakes_on"] == "True" and int(last["command_timeouts"]) >= 1
     assert 100 < int(last["commands_received"]) <= sent
+    # this process held up at the end of its sending for longer than the bridge's timeout: between two sends in
+    # the last 20 ms (the probe braked the bridge itself, and only the last command, one best-effort message,
+    # could carry the joint states after it), or after its last send (a process starved that long also stops
+    # taking its joint states in, and best effort can drop what no longer fits in the meantime)
+    sends_s = np.array(sends_s)
+    final = sends_s >= sends_s[-1] - 0.020
+    end_gap_s = max(float(np.diff(sends_s[final]).max(initial=0.0)), sending_ended_s - sends_s[-1])
+    probe_held_up = end_gap_s > 0.005
     if not np.any(matches & tail):
-        # commands and joint states are best effort, as a controller's are: on a starved machine the last
-        # command, or the few joint states that carried it, can be lost on the way; the bridge's status above
-        # says its brakes came on all the same
-        assert busy_before or machine_busy(), "the last command never reached the joints"
+        # commands and joint states are best effort, as a controller's are: on a starved machine, or with this
+        # probe held up, the last command or the few joint states that carried it can be lost on the way; the
+        # bridge's status above says its brakes came on all the same
+        assert busy_before or machine_busy() or probe_held_up, (
+            f"the last command never reached the joints (the probe's longest hold-up at the end of its sending: "
+            f"{1e3 * end_gap_s:.1f} ms)")
         assert tail.any(), "no joint state came after the last command"
-        warnings.warn("the last command's joint states never came, on a busy machine", stacklevel=1)
+        warnings.warn(f"the last command's joint states never came, on a busy machine (the probe's longest hold-up "
+                      f"at the end of its sending: {1e3 * end_gap_s:.1f} ms)", stacklevel=1)
         return
     last_held = np.flatnonzero(matches & tail)[-1]
     zero = brakes & (np.arange(len(taken)) > last_held)
